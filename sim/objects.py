@@ -615,6 +615,11 @@ def load_mesh(path: pathlib.Path) -> trimesh.Trimesh:
     return mesh
 
 
+def _flat_color_visual(rgba, n_faces: int) -> "trimesh.visual.ColorVisuals":
+    """One colour on every face (an (n_faces, 4) uint8 array: trimesh cannot broadcast a single colour)."""
+    c = np.round(np.asarray(rgba, dtype=np.float64) * 255).astype(np.uint8)
+    return trimesh.visual.ColorVisuals(face_colors=np.tile(c, (n_faces, 1)))
+
 def _texture_of(mesh: trimesh.Trimesh) -> np.ndarray | None:
     """(H, W, 3) uint8 texture of a textured mesh (downsampled to <= YCB_TEXTURE_SIZE), replacing it in place."""
     vis = mesh.visual
@@ -708,7 +713,7 @@ def _load_ycb_mesh(folder: pathlib.Path, cache_dir: pathlib.Path):
                 rgba = None
             else:
                 texture, rgba = None, tuple(float(c) for c in d["rgba"])
-                visual = trimesh.visual.ColorVisuals(face_colors=np.round(np.array(rgba) * 255).astype(np.uint8))
+                visual = _flat_color_visual(rgba, len(d["faces"]))
             mesh = trimesh.Trimesh(d["vertices"], d["faces"], visual=visual, process=False)
             return mesh, texture, rgba, d["geom_vertices"], d["geom_faces"]
         except Exception as e:
@@ -718,7 +723,7 @@ def _load_ycb_mesh(folder: pathlib.Path, cache_dir: pathlib.Path):
     rgba = None
     if texture is None:  # untextured (e.g. 061_foam_brick): the material's diffuse colour
         rgba = _main_color(mesh)
-        mesh.visual = trimesh.visual.ColorVisuals(mesh, face_colors=np.round(np.array(rgba) * 255).astype(np.uint8))
+        mesh.visual = _flat_color_visual(rgba, len(mesh.faces))
     geom = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)  # merged across UV seams
     arrays = dict(
         vertices=np.asarray(mesh.vertices), faces=np.asarray(mesh.faces),

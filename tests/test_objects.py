@@ -421,3 +421,12 @@ def test_ycb_cache_reuse(ycb, ycb_dir, tmp_path):
             np.testing.assert_array_equal(a.texture, b.texture)
             np.testing.assert_array_equal(a.visual_mesh.visual.uv, b.visual_mesh.visual.uv)
         np.testing.assert_array_equal(a.surface_points, b.surface_points)
+
+
+def test_every_visual_mesh_copies_with_colours(ycb_dir):
+    """Regression: an untextured YCB class (foam brick) once carried a (4,) face colour that broke mesh.copy()."""
+    for set_name, d in (("primitives", None), ("ycb", ycb_dir)):
+        for c in objects.load_object_set(set_name, d).classes:
+            m = c.visual_mesh.copy()
+            if c.texture is None:
+                assert m.visual.face_colors.shape == (len(m.faces), 4)
