@@ -1,0 +1,29 @@
+# python -m experiments.bench_piles key=value ...   (see experiments/bench_piles.py)
+# CPU default is tiny; GPU (H100):  batches=[256,1024,4096]
+out: out/bench_piles.json   # JSON results (a table is printed too)
+objects: primitives         # primitives | ycb
+objects_dir: null
+cache_dir: null
+classes: [1, 2, 3, 4, 7, 8] # class subset (names or ids; [] = whole set). MJX compile grows ~ (hulls in set)^2
+objects_per_pile: 4
+composition: per_pile       # per_pile (one slot per class, unused parked) | per_batch (only the pile's classes)
+backends: [mujoco, mjx]
+batches: [4]                # piles per batch; every backend runs the same scenes per batch size
+seed: 0
+jax_cache_dir: ""          # if set: JAX persistent compilation cache folder (skips MJX recompiles across runs)
+nthread: 0                  # mujoco threads; 0 = all CPU cores
+time_budget_s: 420          # skip (and report) runs whose estimated time would exceed this total
+xla_fast_compile: false     # XLA -O0 (about halves MJX compile time on CPU; slower programs)
+height_tolerance: 0.01      # m, backends "agree" if their mean object heights differ by less
+# physics / pile settings (same meaning as in gen_piles.yaml)
+collision: convex           # hulls | convex (one hull per object)
+bin_half_size: [0.15, 0.15]
+bin_height: 0.3
+region_margin: 0.05
+chunk_steps: 50
+drop_steps: 1000
+settle_steps: 1500
+speed_threshold: 0.01
+max_retries: 2
+timestep: 0.004
+render_size: 128

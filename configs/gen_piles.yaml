@@ -1,0 +1,29 @@
+# python -m experiments.gen_piles key=value ...   (see experiments/gen_piles.py)
+out: out/piles            # output folder: piles_{k:05d}.npz shards + manifest.json + contact_sheet.png
+n: 64                     # total number of piles (pile i is seeded by (seed, i): extend n to add more)
+objects: primitives       # object set: primitives | ycb
+objects_dir: null         # folder of the set's models (ycb: <dir>/<class>/textured_simple.obj); null = default
+cache_dir: null           # hull cache folder; null = sim.objects default
+classes: []               # restrict to these class names or ids (empty = the whole set)
+backend: mujoco           # mujoco (native, all CPU cores) | mjx (jit + vmap, GPU)
+seed: 0
+objects_per_pile: 5
+composition: per_pile     # per_pile: any classes per pile (model with one slot per class, unused parked)
+                          # per_batch: one class combination per shard (model with only those: faster MJX)
+batch: 32                 # piles per shard = per backend call
+jax_cache_dir: ""          # if set: JAX persistent compilation cache folder (skips MJX recompiles across runs)
+nthread: 0                # mujoco backend threads; 0 = all CPU cores
+render: true              # compute top-down visibility
+contact_sheet: 16         # piles shown in contact_sheet.png (0 = none)
+sheet_tile: 192           # px per contact-sheet tile
+collision: hulls          # hulls (all convex parts) | convex (one hull per object; cheaper in MJX)
+bin_half_size: [0.15, 0.15] # m, inner half extents of the temporary bin
+bin_height: 0.3           # m
+region_margin: 0.05       # m beyond the bin footprint still counted as inside
+chunk_steps: 50           # physics steps between settle checks
+drop_steps: 1000          # max steps with the bin
+settle_steps: 1500        # max steps after removing the bin
+speed_threshold: 0.01     # m/s
+max_retries: 5            # re-samplings of objects that end outside the region
+timestep: 0.004           # s
+render_size: 128          # px, visibility renders

@@ -1,0 +1,180 @@
+"""Benchmark pile generation on both backends: ``python -m experiments.bench_piles key=value ...``
+(configs/bench_piles.yaml; GPU: ``batches=[256,1024,4096]``).
+
+For every batch size B the SAME B pile specs (seed) are settled with the same criterion by each backend
+(``sim.piles.PileGenerator.run``, no rendering). Reported per (backend, B):
+
+* ``piles_per_s`` = B / wall time of the physics pipeline (drop, settle, region retries, host-side settle
+  checks; after compilation; quality measurement not timed);
+* ``env_steps_per_s`` = sum over piles of the physics steps the pile needed / wall time (same count
+  on both backends for the same piles), and ``raw_env_steps_per_s`` = steps the backend actually
+  computed / wall (MJX steps all B piles every chunk, settled ones frozen);
+* ``compile_s`` (MJX: trace + XLA compile of the chunk program, plus ``put_model_s``);
+* quality at the end, so speed is compared at equal quality: fraction stable, fraction of piles with
+  all objects inside, max object speed (m/s), max penetration (m), mean object-centre height (m),
+  mean replaced objects per pile;
+* per B, the ratio ``mjx / mujoco`` of piles/s and whether the mean heights agree within
+  ``height_tolerance`` (the issue's statistical agreement check; run it with B >= 32).
+
+Runs whose estimated time (previous batch size of that backend: its compile time + its run time scaled
+linearly in B) would exceed ``time_budget_s`` are skipped and listed as such. Each batch size compiles
+its own MJX program. Writes ``out`` (JSON) atomically and prints a table.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pathlib
+import platform
+import sys
+import time
+
+
+from experiments import gen_piles
+from experiments.config import load_config
+from sim import io as sio
+from sim import piles
+
+FAST_XLA = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def _device() -> str:
+    try:
+        import jax
+
+        d = jax.devices()[0]
+        return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+    except Exception as e:  # noqa: BLE001 - report, the mujoco backend still runs
+        return f"no jax ({type(e).__name__})"
+
+
+def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -> dict:
+    B = len(spec)
+    row = {"backend": backend, "batch": B}
+    compile_s = put_s = 0.0
+    if backend == "mjx":
+        t = time.perf_counter()
+        sim = gen.make_sim("mjx", B, compiler_options=FAST_XLA if cfg.xla_fast_compile else None)
+        put_s = time.perf_counter() - t
+        sim._program(gen.params.chunk_steps)  # compile once, outside the timed run
+        compile_s = sim.compile_s
+    else:
+        sim = gen.make_sim("mujoco", B, nthread=cfg.nthread or None)
+    try:
+        t = time.perf_counter()
+        spec_f, qpos, diag = gen.simulate(spec, backend=backend, sim=sim)  # timed: physics incl. retries
+        wall = time.perf_counter() - t
+        raw = sim.raw_steps
+    finally:
+        sim.close()
+    res = gen.measure(spec_f, qpos, diag, render=False)  # quality checks, not timed
+    row.update(
+        wall_s=wall,
+        compile_s=compile_s,
+        put_model_s=put_s,
+        piles_per_s=B / wall,
+        env_steps_per_s=float(res.steps.sum()) / wall,
+        raw_env_steps_per_s=raw / wall,
+        steps_mean=float(res.steps.mean()),
+        stable_fraction=float(res.stable.mean()),
+        inside_fraction=float(res.inside.all(1).mean()),
+        max_speed=float(res.max_speed.max()),
+        max_penetration=float(res.max_penetration.max()),
+        mean_height=float(res.height.mean()),
+        replaced_mean=float(res.replaced.mean()),
+        nthread=(sim.nthread if backend == "mujoco" else None),
+    )
+    return row
+
+
+def main(argv=None) -> dict:
+    cfg = load_config("bench_piles", sys.argv[1:] if argv is None else argv)
+    for b in cfg.backends:
+        if b not in ("mujoco", "mjx"):
+            raise ValueError(f"backends: unknown backend {b!r}; valid: mujoco, mjx")
+    if not cfg.batches or min(cfg.batches) < 1:
+        raise ValueError(f"batches must be a non-empty list of sizes >= 1, got {cfg.batches}")
+    if "mjx" in cfg.backends:
+        piles._require_mjx()
+        if cfg.jax_cache_dir:
+            piles.enable_jax_compilation_cache(cfg.jax_cache_dir)
+    if cfg.composition not in ("per_pile", "per_batch"):
+        raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
+    oset = gen_piles.load_objects(cfg)
+    params = gen_piles.pile_params(cfg)
+    if cfg.composition == "per_batch":  # one class combination: model holds only the pile's objects
+        oset = piles.batch_composition(oset, cfg.objects_per_pile, cfg.seed, 0)
+    gen = piles.PileGenerator(oset, params)
+    t_start = time.perf_counter()
+    rows, ratios, last = [], [], {}
+    for B in cfg.batches:
+        spec = piles.sample_pile_specs(oset, B, cfg.seed, params)
+        by_backend = {}
+        for backend in cfg.backends:
+            elapsed = time.perf_counter() - t_start
+            if backend in last:
+                pb, pt, pc = last[backend]
+                est = pc + pt * B / pb  # a new batch size compiles again (MJX)
+                if elapsed + est > cfg.time_budget_s:
+                    rows.append({"backend": backend, "batch": B, "skipped": f"estimated {est:.0f} s exceeds the time budget"})
+                    print(f"skip {backend} B={B}: estimated {est:.0f} s, {elapsed:.0f} s of {cfg.time_budget_s} s used", flush=True)
+                    continue
+            print(f"run {backend} B={B} ...", flush=True)
+            row = run_one(gen, spec, backend, cfg)
+            last[backend] = (B, row["wall_s"], row["compile_s"] + row["put_model_s"])
+            rows.append(row)
+            by_backend[backend] = row
+        if "mujoco" in by_backend and "mjx" in by_backend:
+            a, b = by_backend["mjx"], by_backend["mujoco"]
+            dh = abs(a["mean_height"] - b["mean_height"])
+            ratios.append(
+                {
+                    "batch": B,
+                    "piles_per_s_mjx_over_mujoco": a["piles_per_s"] / b["piles_per_s"],
+                    "env_steps_per_s_mjx_over_mujoco": a["env_steps_per_s"] / b["env_steps_per_s"],
+                    "mean_height_diff_m": dh,
+                    "heights_agree": bool(dh < cfg.height_tolerance),
+                }
+            )
+    result = {
+        "config": cfg.to_dict(),
+        "object_set": {"name": oset.name, "ids": list(oset.ids), "hulls": int(sum(len(c.hulls) for c in oset.classes))},
+        "host": {"cpu_count": os.cpu_count(), "machine": platform.machine(), "jax_device": _device()},
+        "physics_model": {"nbody": gen.physics.nbody, "nv": gen.physics.nv, "ngeom": gen.physics.ngeom, "nmesh": gen.physics.nmesh},
+        "rows": rows,
+        "ratios": ratios,
+        "total_s": time.perf_counter() - t_start,
+    }
+    out = pathlib.Path(cfg.out)
+    sio.atomic_write_json(out, result)
+    print(format_table(result))
+    print(f"wrote {out}")
+    return result
+
+
+def format_table(result: dict) -> str:
+    cols = [
+        ("backend", "{}"), ("batch", "{}"), ("piles_per_s", "{:.2f}"), ("env_steps_per_s", "{:.0f}"),
+        ("raw_env_steps_per_s", "{:.0f}"), ("compile_s", "{:.1f}"), ("wall_s", "{:.1f}"), ("stable_fraction", "{:.2f}"),
+        ("inside_fraction", "{:.2f}"), ("max_speed", "{:.1e}"), ("max_penetration", "{:.1e}"), ("mean_height", "{:.4f}"),
+    ]
+    lines = [" | ".join(c for c, _ in cols)]
+    for r in result["rows"]:
+        if "skipped" in r:
+            lines.append(f"{r['backend']} | {r['batch']} | skipped: {r['skipped']}")
+        else:
+            lines.append(" | ".join(f.format(r[c]) if r.get(c) is not None else "-" for c, f in cols))
+    for q in result["ratios"]:
+        lines.append(
+            f"B={q['batch']}: mjx/mujoco piles/s = {q['piles_per_s_mjx_over_mujoco']:.3f}, env-steps/s = "
+            f"{q['env_steps_per_s_mjx_over_mujoco']:.3f}, |mean height diff| = {q['mean_height_diff_m'] * 100:.2f} cm "
+            f"({'agree' if q['heights_agree'] else 'DISAGREE'})"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

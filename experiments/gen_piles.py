@@ -1,0 +1,189 @@
+"""Generate settled piles: ``python -m experiments.gen_piles out=DIR n=INT objects=primitives|ycb
+objects_dir=PATH backend=mjx|mujoco seed=INT objects_per_pile=INT batch=INT ...`` (configs/gen_piles.yaml).
+
+Output folder ``out``:
+* ``piles_{k:05d}.npz``: shard ``k`` = piles ``k*batch .. (k+1)*batch-1`` (the last one may be shorter),
+  arrays of :class:`sim.piles.PileResult` (index, class_ids (B,N), quat (B,N,4) wxyz, pos (B,N,3) m,
+  visibility (B,N), inside (B,N), stable (B,), replaced, retries, steps, max_speed, max_penetration, height).
+* ``manifest.json`` (``sim.io.ShardedOutput``): the config that defines the job + finished shards with a
+  summary each. Shards are written atomically and recorded after they are complete, so an interrupted
+  job rerun with the same arguments continues with the missing shards (no pile lost or duplicated);
+  a larger ``n`` extends the job (pile i depends only on (seed, i)).
+* ``contact_sheet.png``: top-down RGB renders of the first ``contact_sheet`` piles, labelled
+  ``#index classes`` and ``stable`` / ``UNSTABLE``.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import pathlib
+import sys
+import time
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from experiments.config import load_config
+from sim import io as sio
+from sim import objects as sobj
+from sim import piles, scene
+
+# config keys that do not change the piles (left out of the manifest's job identity)
+_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir")
+
+
+def load_objects(cfg):
+    """Object set named by the config (optionally restricted to ``cfg.classes``)."""
+    if cfg.objects_dir is not None:
+        d = pathlib.Path(str(cfg.objects_dir)).expanduser()
+        if not d.is_dir():
+            raise FileNotFoundError(f"objects_dir={cfg.objects_dir!r} does not exist or is not a folder")
+        if not any(d.iterdir()):
+            raise FileNotFoundError(f"objects_dir={cfg.objects_dir!r} is empty")
+    oset = sobj.load_object_set(cfg.objects, cfg.objects_dir, cfg.cache_dir)
+    if cfg.classes:
+        chosen = []
+        for c in cfg.classes:
+            try:
+                chosen.append(oset.by_id(int(c)) if str(c).isdigit() else oset.by_name(str(c)))
+            except KeyError as e:
+                raise ValueError(f"classes: {e.args[0]}") from None
+        oset = sobj.ObjectSet(f"{oset.name}[{','.join(c.name for c in chosen)}]", tuple(chosen))
+    return oset
+
+
+def pile_params(cfg) -> piles.PileParams:
+    return piles.PileParams(
+        objects_per_pile=cfg.objects_per_pile,
+        bin=scene.BinSpec(half_size=tuple(float(v) for v in cfg.bin_half_size), height=cfg.bin_height),
+        region_margin=cfg.region_margin,
+        chunk_steps=cfg.chunk_steps,
+        drop_steps=cfg.drop_steps,
+        settle_steps=cfg.settle_steps,
+        speed_threshold=cfg.speed_threshold,
+        max_retries=cfg.max_retries,
+        collision=cfg.collision,
+        options=scene.SceneOptions(timestep=cfg.timestep),
+        render_size=cfg.render_size,
+    )
+
+
+def contact_sheet(imgs: np.ndarray, res: piles.PileResult, tile: int, cols: int = 4) -> np.ndarray:
+    """Grid image (uint8 RGB) of the top-down renders ``imgs`` (P, tile, tile, 3) of the piles in ``res``, labelled."""
+    rows = -(-len(imgs) // cols)
+    sheet = np.full((rows * tile, cols * tile, 3), 255, np.uint8)
+    for k, img in enumerate(imgs):
+        img = np.ascontiguousarray(img)
+        names = ",".join(str(int(c)) for c in res.class_ids[k])
+        ok = bool(res.stable[k]) and bool(res.inside[k].all())
+        cv2.putText(img, f"#{int(res.index[k])} [{names}]", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, "stable" if ok else "UNSTABLE", (4, tile - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 110, 0) if ok else (200, 0, 0), 1, cv2.LINE_AA)
+        r, c = divmod(k, cols)
+        sheet[r * tile : (r + 1) * tile, c * tile : (c + 1) * tile] = img
+    return sheet
+
+
+def read_shards(out: pathlib.Path, keys) -> dict[str, np.ndarray]:
+    """Concatenate the arrays of shard files ``keys`` (in order)."""
+    parts = [dict(np.load(out / k)) for k in keys]
+    return {f: np.concatenate([p[f] for p in parts]) for f in parts[0]} if parts else {}
+
+
+def main(argv=None) -> dict:
+    cfg = load_config("gen_piles", sys.argv[1:] if argv is None else argv)
+    if cfg.n < 1 or cfg.batch < 1:
+        raise ValueError(f"n and batch must be >= 1, got n={cfg.n}, batch={cfg.batch}")
+    if cfg.backend not in ("mujoco", "mjx"):
+        raise ValueError(f"backend={cfg.backend!r} unknown; valid: mujoco, mjx")
+    if cfg.backend == "mjx":
+        piles._require_mjx()
+        if cfg.jax_cache_dir:
+            piles.enable_jax_compilation_cache(cfg.jax_cache_dir)
+    if cfg.composition not in ("per_pile", "per_batch"):
+        raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
+    oset = load_objects(cfg)
+    params = pile_params(cfg)
+    gens: dict[tuple, piles.PileGenerator] = {}
+
+    def generator(k: int) -> piles.PileGenerator:
+        """Generator for shard k: the whole set (per_pile) or the shard's composition (per_batch)."""
+        sub = oset if cfg.composition == "per_pile" else piles.batch_composition(oset, cfg.objects_per_pile, cfg.seed, k)
+        if sub.ids not in gens:
+            gens[sub.ids] = piles.PileGenerator(sub, params)
+        return gens[sub.ids]
+
+    generator(0)  # validates the set / params before any output is written
+    out = pathlib.Path(cfg.out)
+    meta = {k: v for k, v in cfg.to_dict().items() if k not in _NOT_IN_META}
+    meta["object_set"] = {"name": oset.name, "ids": list(oset.ids), "names": list(oset.names)}
+    shards = sio.ShardedOutput(out, meta)
+    nshard = -(-cfg.n // cfg.batch)
+    keys = [f"piles_{k:05d}.npz" for k in range(nshard)]
+    counts = [min(cfg.batch, cfg.n - k * cfg.batch) for k in range(nshard)]
+    # a shard is done when recorded with (at least) its full count and its file exists; a short last
+    # shard is redone when n grows
+    todo = [
+        k
+        for k in range(nshard)
+        if (shards.items.get(keys[k]) or {}).get("count", 0) < counts[k] or not (out / keys[k]).exists()
+    ]
+    nthread = cfg.nthread or None
+    t0 = time.perf_counter()
+    with tqdm(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
+        for k in todo:
+            start, b = k * cfg.batch, counts[k]
+            ts = time.perf_counter()
+            gen = generator(k)
+            spec = piles.sample_pile_specs(gen.object_set, b, cfg.seed, params, start=start)
+            res = gen.run(spec, backend=cfg.backend, render=cfg.render, nthread=nthread)
+            sio.atomic_save_npz(out / keys[k], **res.arrays())
+            shards.add(
+                keys[k],
+                {
+                    "start": start,
+                    "count": b,
+                    "stable": int(res.stable.sum()),
+                    "all_inside": int(res.inside.all(1).sum()),
+                    "replaced": int(res.replaced.sum()),
+                    "max_penetration_m": float(res.max_penetration.max()),
+                    "seconds": round(time.perf_counter() - ts, 3),
+                },
+            )
+            bar.update(b)
+            bar.set_postfix(stable=f"{res.stable.mean():.2f}", steps=int(res.steps.mean()))
+    summary = {"out": str(out), "shards": nshard, "new_shards": len(todo), "seconds": time.perf_counter() - t0}
+    if cfg.contact_sheet > 0:
+        m = min(cfg.contact_sheet, cfg.n)
+        imgs, parts = [], []
+        for k in range(-(-m // cfg.batch)):
+            arr = read_shards(out, keys[k : k + 1])
+            take = min(cfg.batch, m - k * cfg.batch)
+            part = piles.PileResult(**{f: v[:take] for f, v in arr.items()})
+            imgs.append(generator(k).render_rgb(part, range(take), size=cfg.sheet_tile))
+            parts.append(arr)
+        res = piles.PileResult(**{f: np.concatenate([a[f] for a in parts])[:m] for f in parts[0]})
+        sheet = contact_sheet(np.concatenate(imgs), res, cfg.sheet_tile)
+        ok, png = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+        sio.atomic_write_bytes(out / "contact_sheet.png", png.tobytes())
+        summary["contact_sheet"] = str(out / "contact_sheet.png")
+    arr = {f: v[: cfg.n] for f, v in read_shards(out, keys).items()}
+    summary.update(
+        piles=int(len(arr["index"])),
+        stable_fraction=float(arr["stable"].mean()),
+        inside_fraction=float(arr["inside"].all(1).mean()),
+        max_penetration_m=float(arr["max_penetration"].max()),
+    )
+    print(
+        f"{summary['piles']} piles in {out} ({len(todo)} new shards, {summary['seconds']:.1f} s): "
+        f"stable {summary['stable_fraction']:.2%}, all inside {summary['inside_fraction']:.2%}, "
+        f"max penetration {summary['max_penetration_m'] * 1e3:.2f} mm"
+    )
+    return summary
+
+
+if __name__ == "__main__":
+    main()

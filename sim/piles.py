@@ -1,0 +1,759 @@
+"""Batched pile generation: drop objects into a temporary bin, settle, remove the bin, settle again.
+
+Pipeline (MoreFusion thesis data generation)
+--------------------------------------------
+1. :func:`sample_pile_specs` (host numpy, backend independent): pile ``i`` of a job with ``seed`` uses
+   ``np.random.default_rng([seed, i])``: ``objects_per_pile`` DISTINCT classes of the set (like
+   YCB-Video scenes) and, for each, an orientation uniform on SO(3) and a drop position. Objects are
+   stacked in vertical layers (layer height = 2 x the object's bounding radius, gap ``drop_gap``) so no
+   two start interpenetrating; their centres are uniform in ``drop_xy_fraction`` of the bin's inner
+   footprint (minus their radius). So a seed gives the same PileSpec whichever backend runs it, and
+   pile ``i`` does not depend on how piles are batched or sharded.
+2. :func:`generate_piles`: drop phase with the bin (mocap walls) present, then the bin is moved away
+   (``scene.BIN_AWAY``) and the pile settles again. Each phase runs in chunks of ``chunk_steps``; after
+   each chunk a pile whose max object speed is below ``speed_threshold`` is *settled* and frozen (no
+   longer stepped), and a phase stops when all piles are settled or ``drop_steps`` / ``settle_steps``
+   are reached. Speed of an object = ``|v_origin| + |omega| * r`` with ``r`` the largest distance of a
+   hull vertex from the body origin: an upper bound of the speed of any point of the object.
+3. Region check: an object is *inside* when its centre (hull bounding-box centre) lies within the bin
+   footprint + ``region_margin`` in x and y and above the floor. Piles with outside objects get those
+   objects re-sampled (``np.random.default_rng([seed, i, retry])``, same layer height, new xy and
+   rotation) and the WHOLE pile is re-simulated from the drop (objects are never re-dropped into a
+   spread pile, where re-inserting the bin walls would cut through objects). At most ``max_retries``
+   retries; ``replaced`` counts re-sampled objects.
+4. Outputs (:class:`PileResult`): class ids, world poses, top-down visibility (visible pixels / pixels
+   when rendered alone, ``mujoco.Renderer`` segmentation from camera ``top``), stable flag (settled
+   below the speed threshold at the end of the last settle phase) and diagnostics.
+
+Model design (measured choice, see ``experiments/bench_piles.py``)
+------------------------------------------------------------------
+MJX needs one model for the whole batch. Default (``composition="per_pile"`` in the CLIs): the physics
+model has ONE SLOT PER CLASS of the object set (``sim.scene.build_scene(object_set.classes,
+visual=False)``); a pile uses ``objects_per_pile`` distinct classes and the unused slots are parked
+upright on the floor far from the bin, 1 m apart (``PARK_ORIGIN``), touching nothing but the floor.
+Both backends step the very same ``MjModel`` (MJX via ``mjx.put_model``), so their difference is the
+solver implementation only. Cost: MJX-JAX has no dynamic broadphase; it compiles one collision
+function per distinct (mesh, mesh) pair and allocates constraint rows for every pair, and its dense
+solver grows with nv^2..nv^3, so compile time and step cost grow with the square of the number of hulls
+in the set. Measured on the 2-core dev CPU (XLA -O0): 2 classes / 6 collision groups: trace 19 s +
+compile 64 s; 6 classes / 28 groups: trace 63 s + compile 216 s (wall, machine shared). Groups for
+the primitives set (14 classes): 401 with ``collision="hulls"``, 120 with ``"convex"``.
+Lever ``composition="per_batch"`` (:func:`batch_composition`): one class combination per batch, model
+with only those N objects (no parked slots; N=4: 14 groups), one compile per combination. Native MuJoCo
+has a real broadphase and sparse solver, so parked slots cost it little.
+Rendering uses a second model with the visual meshes and the same qpos layout.
+
+Backend agreement, measured (dev CPU, ``experiments.bench_piles batches=[32] classes=[2,3,7]
+objects_per_pile=2``): 32 piles, both backends 100 % stable and inside, max penetration 0.47 / 0.38 mm,
+mean object height 4.85 / 4.84 cm (difference 0.01 cm); native 16.8k env-steps/s on 2 shared cores,
+MJX on CPU (XLA -O0) 145 raw env-steps/s after a 125 s compile: MJX is for the GPU.
+
+Backends (same function, ``backend=``)
+-------------------------------------
+* ``"mujoco"``: native MuJoCo, ``mujoco.rollout.Rollout`` with ``nthread`` threads (default all CPU
+  cores, one MjData per thread); only unsettled piles are stepped.
+* ``"mjx"``: ``mjx.put_model`` + ``jit(vmap(lax.scan(mjx.step)))`` over the whole batch; settled piles
+  are frozen with ``where`` (fixed shapes), so a pile's result does not depend on its batch mates.
+
+Units: metres, seconds, radians; quaternions (w, x, y, z), poses ``T_world_obj`` of the object frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+from typing import Any, Sequence
+
+import mujoco
+import numpy as np
+
+from sim import scene as scn
+
+PARK_ORIGIN = np.array([3.0, 3.0])  # xy of the first parked slot (m); slot s at +s m in x
+
+
+@dataclasses.dataclass(frozen=True)
+class PileParams:
+    """Static pile-generation settings (SI units)."""
+
+    objects_per_pile: int = 5
+    bin: scn.BinSpec = scn.BinSpec(half_size=(0.15, 0.15))
+    region_margin: float = 0.05  # m beyond the bin footprint that still counts as inside
+    drop_xy_fraction: float = 0.7  # object centres uniform in this fraction of the free footprint
+    drop_gap: float = 0.01  # m between stacked drop layers (and above the floor)
+    chunk_steps: int = 50  # steps between settle checks
+    drop_steps: int = 1000  # max steps with the bin
+    settle_steps: int = 1500  # max steps after the bin is removed
+    speed_threshold: float = 1e-2  # m/s, settled below this
+    max_retries: int = 5  # re-samplings of objects that end outside the region
+    fill_fraction: float = 0.5  # max (sum of object bbox volumes) / (bin volume)
+    collision: str = "hulls"  # "hulls" (all ObjectClass.hulls) | "convex" (one hull per object)
+    options: scn.SceneOptions = scn.SceneOptions()
+    render_size: int = 128  # px, square top-down visibility renders
+
+    def __post_init__(self):
+        if self.objects_per_pile < 1:
+            raise ValueError(f"objects_per_pile must be >= 1, got {self.objects_per_pile}")
+        if self.chunk_steps < 1 or self.drop_steps < 1 or self.settle_steps < 1:
+            raise ValueError("chunk_steps, drop_steps and settle_steps must be >= 1")
+        if not self.speed_threshold > 0:
+            raise ValueError(f"speed_threshold must be > 0 m/s, got {self.speed_threshold}")
+        if self.max_retries < 0:
+            raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+        if not 0 < self.drop_xy_fraction <= 1:
+            raise ValueError(f"drop_xy_fraction must be in (0, 1], got {self.drop_xy_fraction}")
+        if self.collision not in ("hulls", "convex"):
+            raise ValueError(f"collision must be 'hulls' or 'convex', got {self.collision!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PileSpec:
+    """Initial (drop) configuration of B piles of N objects (host numpy).
+
+    index (B,) int64: pile index within the job (seeds its RNG). class_ids (B, N) int32.
+    quat (B, N, 4) wxyz and pos (B, N, 3) m: world pose of each object frame at the drop.
+    layer_z (B, N) m: height of each object's centre at the drop (kept when it is re-sampled).
+    """
+
+    seed: int
+    index: np.ndarray
+    class_ids: np.ndarray
+    quat: np.ndarray
+    pos: np.ndarray
+    layer_z: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.class_ids.shape[0])
+
+    def take(self, rows) -> "PileSpec":
+        rows = np.asarray(rows)
+        return PileSpec(self.seed, self.index[rows], self.class_ids[rows], self.quat[rows], self.pos[rows], self.layer_z[rows])
+
+
+@dataclasses.dataclass(frozen=True)
+class PileResult:
+    """Settled piles (host numpy). B piles, N objects each.
+
+    class_ids (B, N) int32; quat (B, N, 4) wxyz; pos (B, N, 3) m: world pose ``T_world_obj``.
+    visibility (B, N) float32 in [0, 1] (NaN if not rendered); inside (B, N) bool; stable (B,) bool.
+    replaced (B,) int32 objects re-sampled; retries (B,) int32; steps (B,) int32 physics steps simulated
+    for the pile (all attempts); max_speed (B,) m/s at the end; max_penetration (B,) m (>= 0, deepest
+    contact involving a pile object at the end); height (B, N) m: z of each object's centre.
+    """
+
+    index: np.ndarray
+    class_ids: np.ndarray
+    quat: np.ndarray
+    pos: np.ndarray
+    visibility: np.ndarray
+    inside: np.ndarray
+    stable: np.ndarray
+    replaced: np.ndarray
+    retries: np.ndarray
+    steps: np.ndarray
+    max_speed: np.ndarray
+    max_penetration: np.ndarray
+    height: np.ndarray
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+
+# ----------------------------------------------------------------------------------------------- geometry
+
+
+def _random_quat(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 4) wxyz uniform on SO(3) (normalised Gaussian), w >= 0."""
+    q = rng.standard_normal((n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    return q * np.where(q[:, :1] < 0, -1.0, 1.0)
+
+
+def _quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """(..., 4) wxyz -> (..., 3, 3)."""
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class _ClassGeom:
+    center: np.ndarray  # (C, 3) hull bbox centre, object frame
+    radius: np.ndarray  # (C,) max distance of a hull vertex from the centre
+    origin_radius: np.ndarray  # (C,) max distance of a hull vertex from the object origin
+    bbox_volume: np.ndarray  # (C,)
+    min_z: np.ndarray  # (C,) lowest hull vertex z (object frame, identity pose)
+
+
+def _class_geometry(object_set) -> _ClassGeom:
+    c, r, ro, vol, mz = [], [], [], [], []
+    for cls in object_set.classes:
+        v = np.concatenate([np.asarray(h, np.float64) for h in cls.hulls], 0)
+        lo, hi = v.min(0), v.max(0)
+        ctr = (lo + hi) / 2
+        c.append(ctr)
+        r.append(np.linalg.norm(v - ctr, axis=1).max())
+        ro.append(np.linalg.norm(v, axis=1).max())
+        vol.append(float(np.prod(hi - lo)))
+        mz.append(lo[2])
+    return _ClassGeom(np.stack(c), np.asarray(r), np.asarray(ro), np.asarray(vol), np.asarray(mz))
+
+
+def check_object_set(object_set, params: PileParams) -> None:
+    """Raise ValueError if ``params.objects_per_pile`` objects of the set cannot fit in the bin."""
+    if object_set is None or len(object_set.classes) == 0:
+        raise ValueError("object set is empty: no classes to build piles from")
+    n, C = params.objects_per_pile, len(object_set.classes)
+    if n > C:
+        raise ValueError(
+            f"objects_per_pile={n} is more than the {C} classes of object set {object_set.name!r} "
+            "(a pile holds distinct classes)"
+        )
+    g = _class_geometry(object_set)
+    hx, hy = params.bin.half_size
+    largest = np.sort(g.bbox_volume)[::-1][:n].sum()
+    capacity = params.fill_fraction * 4 * hx * hy * params.bin.height
+    if largest > capacity:
+        raise ValueError(
+            f"objects_per_pile={n} does not fit: the {n} largest objects have bounding-box volume "
+            f"{largest * 1e3:.2f} L > {params.fill_fraction:.0%} of the bin's {4 * hx * hy * params.bin.height * 1e3:.2f} L "
+            "(use fewer objects or a bigger bin)"
+        )
+    too_big = [cls.name for cls, rad in zip(object_set.classes, g.radius) if rad > min(hx, hy)]
+    if too_big:
+        raise ValueError(f"objects {too_big} are wider than the bin (half size {params.bin.half_size} m)")
+
+
+def _drop_xy(rng: np.random.Generator, radius: np.ndarray, params: PileParams) -> np.ndarray:
+    half = np.asarray(params.bin.half_size)[None, :]
+    free = np.maximum(half - radius[:, None], 0.005) * params.drop_xy_fraction
+    return np.asarray(params.bin.center)[None, :] + rng.uniform(-1.0, 1.0, (len(radius), 2)) * free
+
+
+def _pose_from_center(quat: np.ndarray, center_world: np.ndarray, center_obj: np.ndarray) -> np.ndarray:
+    """Object-frame origin such that the object's centre (object frame ``center_obj``) is at ``center_world``."""
+    return center_world - np.einsum("...ij,...j->...i", _quat_to_mat(quat), center_obj)
+
+
+def sample_pile_specs(object_set, n: int, seed: int, params: PileParams, start: int = 0) -> PileSpec:
+    """Piles ``start .. start+n-1`` of the job ``seed`` (numpy; same on every backend)."""
+    check_object_set(object_set, params)
+    if n < 1:
+        raise ValueError(f"number of piles must be >= 1, got {n}")
+    g = _class_geometry(object_set)
+    ids = np.asarray([c.class_id for c in object_set.classes], np.int32)
+    N = params.objects_per_pile
+    cls_idx = np.zeros((n, N), np.int64)
+    quat = np.zeros((n, N, 4))
+    pos = np.zeros((n, N, 3))
+    layer_z = np.zeros((n, N))
+    for b in range(n):
+        rng = np.random.default_rng([int(seed), int(start + b)])
+        ci = rng.choice(len(ids), size=N, replace=False)
+        q = _random_quat(rng, N)
+        rad = g.radius[ci]
+        z = params.drop_gap + np.cumsum(2 * rad + params.drop_gap) - rad
+        xy = _drop_xy(rng, rad, params)
+        cls_idx[b], quat[b], layer_z[b] = ci, q, z
+        pos[b] = _pose_from_center(q, np.concatenate([xy, z[:, None]], 1), g.center[ci])
+    return PileSpec(int(seed), np.arange(start, start + n, dtype=np.int64), ids[cls_idx], quat, pos, layer_z)
+
+
+def batch_composition(object_set, n_objects: int, seed: int, batch_index: int):
+    """Object set of ``n_objects`` classes for batch ``batch_index`` of job ``seed`` (composition
+    ``per_batch``): ``np.random.default_rng([seed, batch_index, 7919])`` picks them, ids sorted.
+
+    A PileGenerator on this subset with ``objects_per_pile = n_objects`` has no parked slots, so MJX
+    steps only the pile's own objects (cost independent of the set size) at the price of one model
+    (and one MJX compilation) per composition and one class combination per batch.
+    """
+    C = len(object_set.classes)
+    if n_objects > C:
+        raise ValueError(f"objects_per_pile={n_objects} is more than the {C} classes of object set {object_set.name!r}")
+    rng = np.random.default_rng([int(seed), int(batch_index), 7919])
+    idx = np.sort(rng.choice(C, size=n_objects, replace=False))
+    classes = tuple(object_set.classes[i] for i in idx)
+    cls_type = type(object_set)
+    return cls_type(f"{object_set.name}[{','.join(str(c.class_id) for c in classes)}]", classes)
+
+
+def _resample(spec: PileSpec, rows: np.ndarray, mask: np.ndarray, retry: int, object_set, params: PileParams) -> PileSpec:
+    """New xy + rotation (same layer height) for objects ``mask`` (B, N) of piles ``rows``."""
+    g = _class_geometry(object_set)
+    id_to_idx = {c.class_id: k for k, c in enumerate(object_set.classes)}
+    quat, pos = spec.quat.copy(), spec.pos.copy()
+    for b in rows:
+        js = np.nonzero(mask[b])[0]
+        if len(js) == 0:
+            continue
+        rng = np.random.default_rng([int(spec.seed), int(spec.index[b]), int(retry)])
+        ci = np.array([id_to_idx[int(c)] for c in spec.class_ids[b, js]])
+        q = _random_quat(rng, len(js))
+        xy = _drop_xy(rng, g.radius[ci], params)
+        quat[b, js] = q
+        pos[b, js] = _pose_from_center(q, np.concatenate([xy, spec.layer_z[b, js, None]], 1), g.center[ci])
+    return dataclasses.replace(spec, quat=quat, pos=pos)
+
+
+# ------------------------------------------------------------------------------------------------ backends
+
+
+class _MujocoSim:
+    """Native MuJoCo batch: states kept on the host, stepped with mujoco.rollout on all cores."""
+
+    def __init__(self, model: mujoco.MjModel, B: int, nthread: int | None = None, max_rollout: int = 256):
+        import mujoco.rollout as mjr
+
+        self.m, self.B = model, B
+        self.nthread = int(nthread or os.cpu_count() or 1)
+        self.datas = [mujoco.MjData(model) for _ in range(self.nthread)]
+        self.roll = mjr.Rollout(nthread=self.nthread)
+        self.max_rollout = max_rollout
+        self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+        self.nstate = mujoco.mj_stateSize(model, self.spec)
+        d = mujoco.MjData(model)
+        self.state = np.zeros((B, self.nstate))
+        mujoco.mj_getState(model, d, self.state[0], self.spec)
+        self.state[:] = self.state[0]
+        # offsets of components inside the FULLPHYSICS state vector (components are in bit order)
+        self._off = {}
+        for bit in (mujoco.mjtState.mjSTATE_QPOS, mujoco.mjtState.mjSTATE_QVEL):
+            lower = self.spec & (bit.value - 1)
+            self._off[bit.name] = (mujoco.mj_stateSize(model, lower), mujoco.mj_stateSize(model, bit.value))
+        # mocap poses are not part of the physics state: rollout takes them as a (constant) "control"
+        self.ctrl_spec = mujoco.mjtState.mjSTATE_MOCAP_POS.value
+        self.mocap = np.tile(np.asarray(d.mocap_pos).reshape(1, -1), (B, 1))
+        self.raw_steps = 0
+
+    def _sl(self, name):
+        o, n = self._off[name]
+        return slice(o, o + n)
+
+    def set_state(self, rows, qpos, qvel, mocap_pos):
+        self.state[rows, self._sl("mjSTATE_QPOS")] = qpos
+        self.state[rows, self._sl("mjSTATE_QVEL")] = qvel
+        self.mocap[rows] = np.asarray(mocap_pos).reshape(len(qpos), -1)
+
+    def advance(self, nsteps: int, active: np.ndarray):
+        rows = np.nonzero(active)[0]
+        for k in range(0, len(rows), self.max_rollout):
+            r = rows[k : k + self.max_rollout]
+            out, _ = self.roll.rollout(
+                self.m, self.datas, self.state[r], self.mocap[r][:, None, :], control_spec=self.ctrl_spec, nstep=nsteps
+            )
+            self.state[r] = out[:, -1]
+            self.raw_steps += len(r) * nsteps
+
+    def get(self):
+        return self.state[:, self._sl("mjSTATE_QPOS")].copy(), self.state[:, self._sl("mjSTATE_QVEL")].copy()
+
+    def close(self):
+        self.roll.close()
+
+
+def _require_mjx():
+    try:
+        import jax
+        from mujoco import mjx
+
+        jax.devices()
+    except Exception as e:  # ImportError, RuntimeError from a broken jaxlib, ...
+        raise RuntimeError(f"backend='mjx' needs a working JAX and mujoco-mjx install ({type(e).__name__}: {e})") from e
+    return jax, mjx
+
+
+def enable_jax_compilation_cache(path: str | os.PathLike) -> None:
+    """Persist compiled XLA programs under ``path`` so a later process with the same model, batch size
+    and chunk length skips MJX compilation (JAX's persistent compilation cache)."""
+    jax, _ = _require_mjx()
+    os.makedirs(path, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+_MJX_PROGRAMS: dict = {}  # (model sha1, B, nsteps, compiler options) -> (mjx.Model, compiled chunk program)
+
+
+def _model_key(model: mujoco.MjModel) -> str:
+    import hashlib
+
+    buf = np.zeros(mujoco.mj_sizeModel(model), np.uint8)
+    mujoco.mj_saveModel(model, None, buf)
+    return hashlib.sha1(buf.tobytes()).hexdigest()
+
+
+class _MjxSim:
+    """MJX batch: ``jit(vmap(chunk))`` with ``chunk = lax.scan(mjx.step, nsteps)`` over the whole batch.
+
+    Compiled programs are cached per (model, B, nsteps, compiler options) in this process, so a second
+    generator on the same object set and batch size does not compile again. ``compile_s`` is the time
+    spent tracing + compiling by this instance. ``compiler_options`` go to XLA (e.g.
+    ``{"xla_backend_optimization_level": 0}`` halves CPU compile time, for tests).
+    """
+
+    def __init__(self, model: mujoco.MjModel, B: int, compiler_options: dict | None = None):
+        jax, mjx = _require_mjx()
+        import jax.numpy as jnp
+
+        self.jax, self.jnp, self.mjx, self.B = jax, jnp, mjx, B
+        self.key = _model_key(model)
+        self.copts = dict(compiler_options or {})
+        hit = next((v for k, v in _MJX_PROGRAMS.items() if k[0] == self.key), None)
+        self.mx = hit[0] if hit is not None else mjx.put_model(model)
+        d0 = mjx.make_data(self.mx)
+        self.d = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), d0)
+        self.raw_steps = 0
+        self.compile_s = 0.0
+
+    def _program(self, nsteps: int):
+        key = (self.key, self.B, nsteps, tuple(sorted(self.copts.items())))
+        if key not in _MJX_PROGRAMS:
+            jax, jnp, mjx = self.jax, self.jnp, self.mjx
+
+            def chunk(mx, d, active):
+                def body(d, _):
+                    return mjx.step(mx, d), None
+
+                d_new, _ = jax.lax.scan(body, d, None, length=nsteps)
+                return jax.tree.map(lambda a, b: jnp.where(active, a, b), d_new, d)
+
+            t = time.perf_counter()
+            fn = jax.jit(jax.vmap(chunk, in_axes=(None, 0, 0)))
+            compiled = fn.lower(self.mx, self.d, jnp.ones(self.B, bool)).compile(compiler_options=self.copts or None)
+            self.compile_s += time.perf_counter() - t
+            _MJX_PROGRAMS[key] = (self.mx, compiled)
+        return _MJX_PROGRAMS[key][1]
+
+    def set_state(self, rows, qpos, qvel, mocap_pos):
+        jnp = self.jnp
+        r = jnp.asarray(rows)
+        d = self.d
+        self.d = d.replace(
+            qpos=d.qpos.at[r].set(jnp.asarray(qpos, d.qpos.dtype)),
+            qvel=d.qvel.at[r].set(jnp.asarray(qvel, d.qvel.dtype)),
+            mocap_pos=d.mocap_pos.at[r].set(jnp.asarray(mocap_pos, d.mocap_pos.dtype)),
+            qacc_warmstart=d.qacc_warmstart.at[r].set(0.0),
+            time=d.time.at[r].set(0.0),
+        )
+
+    def advance(self, nsteps: int, active: np.ndarray):
+        self.d = self._program(nsteps)(self.mx, self.d, self.jnp.asarray(active))
+        self.raw_steps += self.B * nsteps
+
+    def get(self):
+        qpos, qvel = self.jax.device_get((self.d.qpos, self.d.qvel))
+        return np.asarray(qpos, np.float64), np.asarray(qvel, np.float64)
+
+    def close(self):
+        pass
+
+
+# ------------------------------------------------------------------------------------------------ pipeline
+
+
+@dataclasses.dataclass
+class PileGenerator:
+    """Holds the models of one object set + params; call :meth:`run` on PileSpecs.
+
+    ``physics`` (MjModel, no visuals, one slot per class, with bin) is what both backends step;
+    ``render`` (with visuals) shares its qpos layout.
+    """
+
+    object_set: Any
+    params: PileParams = PileParams()
+
+    def __post_init__(self):
+        check_object_set(self.object_set, self.params)
+        p = self.params
+        classes = self.object_set.classes
+        self.physics, self.info = scn.build_scene(classes, bin=p.bin, options=p.options, visual=False, collision=p.collision)
+        self._render_model = None
+        self.geom = _class_geometry(self.object_set)
+        self.slot_of_class = {int(c.class_id): s for s, c in enumerate(classes)}
+        self._slot_lut = np.full(max(self.slot_of_class) + 1, -1, np.int64)
+        for cid, s in self.slot_of_class.items():
+            self._slot_lut[cid] = s
+        S = len(classes)
+        self.park_qpos = np.zeros((S, 7))
+        self.park_qpos[:, 0] = PARK_ORIGIN[0] + np.arange(S)
+        self.park_qpos[:, 1] = PARK_ORIGIN[1]
+        self.park_qpos[:, 2] = -self.geom.min_z + 1e-3
+        self.park_qpos[:, 3] = 1.0
+        self.stats: dict[str, float] = {}
+
+    @property
+    def render_model(self) -> tuple[mujoco.MjModel, scn.SceneInfo]:
+        if self._render_model is None:
+            p = self.params
+            self._render_model = scn.build_scene(self.object_set.classes, bin=p.bin, options=p.options, visual=True, collision=p.collision)
+        return self._render_model
+
+    # -- state helpers
+    def full_qpos(self, class_ids: np.ndarray, quat: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """(B, nq) qpos: pile objects (class_ids (B,N)) at (quat (B,N,4) wxyz, pos (B,N,3) m), others parked."""
+        class_ids = np.asarray(class_ids)
+        if class_ids.ndim != 2 or quat.shape != class_ids.shape + (4,) or pos.shape != class_ids.shape + (3,):
+            raise ValueError(f"expected class_ids (B,N), quat (B,N,4), pos (B,N,3); got {class_ids.shape}, {quat.shape}, {pos.shape}")
+        B, N = class_ids.shape
+        q = np.tile(self.park_qpos, (B, 1, 1))
+        slots = self._slots(class_ids)
+        bi = np.repeat(np.arange(B), N)
+        q[bi, slots.ravel(), :3] = pos.reshape(-1, 3)
+        q[bi, slots.ravel(), 3:] = quat.reshape(-1, 4) / np.linalg.norm(quat.reshape(-1, 4), axis=1, keepdims=True)
+        out = np.zeros((B, self.physics.nq))
+        for s in range(self.info.n_slots):
+            a = self.info.qpos_adr[s]
+            out[:, a : a + 7] = q[:, s]
+        return out
+
+    def _slots(self, class_ids: np.ndarray) -> np.ndarray:
+        """Model slot of each class id (same shape); ValueError naming unknown ids."""
+        c = np.asarray(class_ids, dtype=np.int64)
+        lut = self._slot_lut
+        ok = (c >= 0) & (c < len(lut))
+        slots = np.where(ok, lut[np.clip(c, 0, len(lut) - 1)], -1)
+        if np.any(slots < 0):
+            bad = sorted(set(c[slots < 0].tolist()))
+            raise ValueError(f"class id(s) {bad} not in object set {self.object_set.name!r} (ids {list(self.object_set.ids)})")
+        return slots
+
+    def object_poses(self, qpos: np.ndarray, class_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """quat (B,N,4), pos (B,N,3) of the pile objects from (B, nq) qpos."""
+        slots = self._slots(class_ids)
+        adr = self.info.qpos_adr[slots]  # (B, N)
+        idx = adr[..., None] + np.arange(7)
+        q7 = np.take_along_axis(qpos[:, None, :], idx.reshape(len(qpos), -1)[:, None, :], 2).reshape(*adr.shape, 7)
+        return q7[..., 3:], q7[..., :3]
+
+    def object_speeds(self, qvel: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
+        """(B, N) speed bound |v| + |w| r (m/s) of the pile objects."""
+        slots = self._slots(class_ids)
+        adr = self.info.dof_adr[slots]
+        idx = (adr[..., None] + np.arange(6)).reshape(len(qvel), -1)
+        v6 = np.take_along_axis(qvel, idx, 1).reshape(*adr.shape, 6)
+        r = self.geom.origin_radius[slots]
+        return np.linalg.norm(v6[..., :3], axis=-1) + np.linalg.norm(v6[..., 3:], axis=-1) * r
+
+    def centers(self, quat: np.ndarray, pos: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
+        """(B, N, 3) world position of each object's centre."""
+        c = self.geom.center[self._slots(class_ids)]
+        return pos + np.einsum("...ij,...j->...i", _quat_to_mat(quat), c)
+
+    def inside(self, centers: np.ndarray) -> np.ndarray:
+        p = self.params
+        lim = np.asarray(p.bin.half_size) + p.region_margin
+        rel = np.abs(centers[..., :2] - np.asarray(p.bin.center))
+        return np.all(rel <= lim, axis=-1) & (centers[..., 2] > -0.01) & np.all(np.isfinite(centers), -1)
+
+    # -- simulation
+    def make_sim(self, backend: str, B: int, nthread: int | None = None, compiler_options: dict | None = None):
+        """Batch simulator of B piles: ``mujoco`` (``nthread`` threads, default all cores) or ``mjx``."""
+        if backend == "mujoco":
+            return _MujocoSim(self.physics, B, nthread=nthread)
+        if backend == "mjx":
+            return _MjxSim(self.physics, B, compiler_options=compiler_options)
+        raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
+
+    def _phase(self, sim, active: np.ndarray, class_ids, max_steps: int, steps: np.ndarray):
+        p = self.params
+        active = active.copy()
+        done = 0
+        speed = np.zeros(len(active))
+        while active.any() and done < max_steps:
+            n = p.chunk_steps  # always whole chunks (one compiled MJX program); caps round up to chunks
+            sim.advance(n, active)
+            steps[active] += n
+            done += n
+            _, qvel = sim.get()
+            sp = self.object_speeds(qvel, class_ids).max(1)
+            speed = np.where(active, sp, speed)
+            active &= ~(sp < p.speed_threshold)
+        return speed
+
+    def simulate(
+        self, spec: PileSpec, backend: str = "mujoco", nthread: int | None = None, sim=None, compiler_options: dict | None = None
+    ):
+        """Drop + settle + region retries. Returns (spec_final, qpos (B,nq), dict of per-pile diagnostics).
+
+        ``sim``: a simulator from :meth:`make_sim` for ``len(spec)`` piles to reuse (else one is made)."""
+        p = self.params
+        B, N = spec.class_ids.shape
+        if N != p.objects_per_pile:
+            raise ValueError(f"spec has {N} objects per pile, params say {p.objects_per_pile}")
+        if not (np.all(np.isfinite(spec.quat)) and np.all(np.isfinite(spec.pos))):
+            raise ValueError("pile spec has NaN/inf poses")
+        own = sim is None
+        if not own and sim.B != B:
+            raise ValueError(f"simulator was made for {sim.B} piles, spec has {B}")
+        if own:
+            sim = self.make_sim(backend, B, nthread, compiler_options)
+        t0 = time.perf_counter()
+        steps = np.zeros(B, np.int64)
+        replaced = np.zeros(B, np.int32)
+        retries = np.zeros(B, np.int32)
+        need = np.ones(B, bool)
+        nv, nm = self.physics.nv, self.physics.nmocap
+        bin_in = np.zeros((B, nm, 3))
+        bin_in[:, self.info.bin_mocap_id, :2] = p.bin.center
+        bin_out = np.zeros((B, nm, 3))
+        bin_out[:, self.info.bin_mocap_id] = scn.BIN_AWAY
+        speed = np.zeros(B)
+        try:
+            for attempt in range(p.max_retries + 1):
+                rows = np.nonzero(need)[0]
+                sim.set_state(rows, self.full_qpos(spec.class_ids[rows], spec.quat[rows], spec.pos[rows]), np.zeros((len(rows), nv)), bin_in[rows])
+                self._phase(sim, need, spec.class_ids, p.drop_steps, steps)
+                qpos, qvel = sim.get()
+                sim.set_state(rows, qpos[rows], qvel[rows], bin_out[rows])
+                sp = self._phase(sim, need, spec.class_ids, p.settle_steps, steps)
+                speed = np.where(need, sp, speed)
+                qpos, _ = sim.get()
+                quat, pos = self.object_poses(qpos, spec.class_ids)
+                outside = ~self.inside(self.centers(quat, pos, spec.class_ids))
+                need = outside.any(1)
+                if not need.any() or attempt == p.max_retries:
+                    break
+                retries += need
+                replaced += outside.sum(1).astype(np.int32)
+                spec = _resample(spec, np.nonzero(need)[0], outside, attempt + 1, self.object_set, p)
+            qpos, qvel = sim.get()
+            speed = self.object_speeds(qvel, spec.class_ids).max(1)
+            self.stats = {"sim_s": time.perf_counter() - t0, "raw_steps": float(sim.raw_steps), "compile_s": float(getattr(sim, "compile_s", 0.0))}
+        finally:
+            if own:
+                sim.close()
+        return spec, qpos, {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": speed}
+
+    def penetration(self, qpos: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
+        """(B,) deepest penetration (m, >= 0) of contacts touching a pile object, bin removed."""
+        m = self.physics
+        d = mujoco.MjData(m)
+        out = np.zeros(len(qpos))
+        for b in range(len(qpos)):
+            d.qpos[:] = qpos[b]
+            d.qvel[:] = 0
+            d.mocap_pos[self.info.bin_mocap_id] = scn.BIN_AWAY
+            mujoco.mj_forward(m, d)
+            slots = set(self._slots(class_ids[b]).tolist())
+            deepest = 0.0
+            for c in d.contact[: d.ncon]:
+                s1, s2 = self.info.geom_slot[c.geom1], self.info.geom_slot[c.geom2]
+                if s1 in slots or s2 in slots:
+                    deepest = max(deepest, -float(c.dist))
+            out[b] = deepest
+        return out
+
+    def visibility(self, qpos: np.ndarray, class_ids: np.ndarray, renderer: mujoco.Renderer | None = None) -> np.ndarray:
+        """(B, N) visible / alone pixel ratio of each object seen by camera ``top`` (0 when fully hidden)."""
+        m, info = self.render_model
+        size = self.params.render_size
+        own = renderer is None
+        r = renderer or mujoco.Renderer(m, size, size)
+        d = mujoco.MjData(m)
+        out = np.zeros(class_ids.shape, np.float32)
+        try:
+            r.enable_segmentation_rendering()
+            for b in range(len(qpos)):
+                slots = self._slots(class_ids[b])
+                d.qpos[:] = qpos[b]
+                d.mocap_pos[info.bin_mocap_id] = scn.BIN_AWAY
+                mujoco.mj_forward(m, d)
+                r.update_scene(d, camera="top")
+                seg = r.render()
+                pix_slot = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, info.geom_slot[np.clip(seg[..., 0], 0, m.ngeom - 1)], -1)
+                for j, s in enumerate(slots):
+                    d.qpos[:] = qpos[b]
+                    for s2 in slots:
+                        if s2 != s:
+                            a = info.qpos_adr[s2]
+                            d.qpos[a : a + 7] = self.park_qpos[s2]
+                    mujoco.mj_forward(m, d)
+                    r.update_scene(d, camera="top")
+                    seg1 = r.render()
+                    alone = np.sum((seg1[..., 1] == mujoco.mjtObj.mjOBJ_GEOM) & (info.geom_slot[np.clip(seg1[..., 0], 0, m.ngeom - 1)] == s))
+                    vis = np.sum(pix_slot == s)
+                    out[b, j] = vis / alone if alone > 0 else 0.0
+        finally:
+            r.disable_segmentation_rendering()
+            if own:
+                r.close()
+        return out
+
+    def run(
+        self,
+        spec: PileSpec,
+        backend: str = "mujoco",
+        render: bool = True,
+        nthread: int | None = None,
+        sim=None,
+        compiler_options: dict | None = None,
+    ) -> PileResult:
+        """Simulate the piles of ``spec`` and measure them (see :meth:`simulate` for the arguments)."""
+        spec, qpos, diag = self.simulate(spec, backend=backend, nthread=nthread, sim=sim, compiler_options=compiler_options)
+        return self.measure(spec, qpos, diag, render=render)
+
+    def measure(self, spec: PileSpec, qpos: np.ndarray, diag: dict, render: bool = True) -> PileResult:
+        """PileResult from the output of :meth:`simulate` (poses, region, penetration, visibility)."""
+        quat, pos = self.object_poses(qpos, spec.class_ids)
+        ctr = self.centers(quat, pos, spec.class_ids)
+        vis = self.visibility(qpos, spec.class_ids) if render else np.full(spec.class_ids.shape, np.nan, np.float32)
+        return PileResult(
+            index=spec.index.copy(),
+            class_ids=spec.class_ids.astype(np.int32),
+            quat=quat.astype(np.float32),
+            pos=pos.astype(np.float32),
+            visibility=vis.astype(np.float32),
+            inside=self.inside(ctr),
+            stable=diag["max_speed"] < self.params.speed_threshold,
+            replaced=diag["replaced"],
+            retries=diag["retries"],
+            steps=diag["steps"].astype(np.int32),
+            max_speed=diag["max_speed"].astype(np.float32),
+            max_penetration=self.penetration(qpos, spec.class_ids).astype(np.float32),
+            height=ctr[..., 2].astype(np.float32),
+        )
+
+    def render_rgb(self, result: PileResult, rows: Sequence[int], size: int = 256) -> np.ndarray:
+        """(len(rows), size, size, 3) uint8 top-down RGB renders of settled piles (bin removed)."""
+        m, info = self.render_model
+        d = mujoco.MjData(m)
+        r = mujoco.Renderer(m, size, size)
+        imgs = []
+        try:
+            for b in rows:
+                d.qpos[:] = self.full_qpos(result.class_ids[b : b + 1], result.quat[b : b + 1].astype(np.float64), result.pos[b : b + 1].astype(np.float64))[0]
+                d.mocap_pos[info.bin_mocap_id] = scn.BIN_AWAY
+                mujoco.mj_forward(m, d)
+                r.update_scene(d, camera="top")
+                imgs.append(r.render().copy())
+        finally:
+            r.close()
+        return np.stack(imgs) if imgs else np.zeros((0, size, size, 3), np.uint8)
+
+
+def generate_piles(
+    object_set,
+    n: int,
+    seed: int,
+    params: PileParams = PileParams(),
+    backend: str = "mujoco",
+    start: int = 0,
+    render: bool = True,
+    nthread: int | None = None,
+) -> PileResult:
+    """Piles ``start..start+n-1`` of job ``seed``: sample specs, settle on ``backend``, measure."""
+    if backend not in ("mujoco", "mjx"):
+        raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
+    if backend == "mjx":
+        _require_mjx()
+    gen = PileGenerator(object_set, params)
+    return gen.run(sample_pile_specs(object_set, n, seed, params, start=start), backend=backend, render=render, nthread=nthread)

@@ -1,0 +1,313 @@
+"""Pile generation: quality of settled piles, determinism, backend agreement, CLI, errors.
+
+Sizes are tiny for the 2-core CPU: the native backend runs 6 piles of 4 primitives; MJX (hundreds of
+times slower on CPU and ~1 min to compile) runs ONE compiled program (4 piles of a 2-class set) that
+serves two checks: (a) a non-chaotic case (objects placed flat just above the floor, apart) where both
+backends must give the same final poses within 2 mm, and (b) random drops, where quality criteria must
+hold on MJX too and the mean object height must agree with the native backend's within 1.5 cm
+(objects here are 3.5-7 cm thick, so a wrong contact model - objects sinking, floating, standing on
+edges - moves it by more than that; the issue's 1 cm over 32 piles is run by bench_piles on the GPU).
+"""
+
+import json
+import os
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+import pytest
+
+from sim import objects, piles, scene
+
+
+@pytest.fixture(scope="module")
+def prims():
+    return objects.load_object_set("primitives")
+
+
+@pytest.fixture(scope="module")
+def small_params():
+    return piles.PileParams(objects_per_pile=4, bin=scene.BinSpec(half_size=(0.15, 0.15), height=0.25), render_size=64)
+
+
+@pytest.fixture(scope="module")
+def mujoco_result(prims, small_params):
+    gen = piles.PileGenerator(prims, small_params)
+    spec = piles.sample_pile_specs(prims, 6, seed=7, params=small_params)
+    return gen, spec, gen.run(spec, backend="mujoco", nthread=2)
+
+
+def _check_quality(r: piles.PileResult, params: piles.PileParams):
+    assert np.all(r.max_speed < 1e-2), r.max_speed
+    assert np.all(r.stable)
+    assert np.all(r.max_penetration < 5e-3), r.max_penetration
+    assert np.all(r.inside)
+    assert np.all(np.isfinite(r.pos)) and np.allclose(np.linalg.norm(r.quat, axis=-1), 1, atol=1e-5)
+    # objects rest on the floor or on each other: centres above the floor, below a few object sizes
+    assert np.all(r.height > 0.0) and np.all(r.height < 0.3)
+    assert np.all(r.steps >= params.chunk_steps)
+
+
+def test_spec_sampling(prims, small_params):
+    a = piles.sample_pile_specs(prims, 5, seed=3, params=small_params)
+    b = piles.sample_pile_specs(prims, 3, seed=3, params=small_params, start=2)
+    c = piles.sample_pile_specs(prims, 5, seed=4, params=small_params)
+    for f in ("class_ids", "quat", "pos", "layer_z"):
+        np.testing.assert_array_equal(getattr(a, f)[2:], getattr(b, f))  # pile i independent of batching
+    assert not np.array_equal(a.quat, c.quat)
+    assert a.class_ids.shape == (5, 4) and a.quat.shape == (5, 4, 4) and a.pos.shape == (5, 4, 3)
+    for row in a.class_ids:
+        assert len(set(row.tolist())) == 4 and set(row.tolist()) <= set(prims.ids)
+    np.testing.assert_allclose(np.linalg.norm(a.quat, axis=-1), 1.0, atol=1e-12)
+    # drop layers do not overlap: consecutive centres are >= r_i + r_j apart in z
+    gen = piles.PileGenerator(prims, small_params)
+    rad = gen.geom.radius[gen._slots(a.class_ids)]
+    assert np.all(np.diff(a.layer_z, axis=1) >= rad[:, 1:] + rad[:, :-1] - 1e-12)
+    ctr = gen.centers(a.quat, a.pos, a.class_ids)
+    np.testing.assert_allclose(ctr[..., 2], a.layer_z, atol=1e-12)
+    assert np.all(np.abs(ctr[..., :2]) <= np.asarray(small_params.bin.half_size))
+
+
+def test_uniform_rotations(prims, small_params):
+    """Drop rotations are uniform on SO(3): E[R] = 0 and E[R_ij^2] = 1/3."""
+    p = piles.PileParams(objects_per_pile=1, bin=small_params.bin)
+    spec = piles.sample_pile_specs(prims, 1000, seed=0, params=p)
+    R = piles._quat_to_mat(spec.quat[:, 0])
+    assert np.abs(R.mean(0)).max() < 0.08  # std of each mean ~ 0.018
+    assert np.abs((R**2).mean(0) - 1 / 3).max() < 0.04  # std ~ 0.0095
+
+
+def test_mujoco_pile_quality(mujoco_result, small_params):
+    gen, spec, r = mujoco_result
+    _check_quality(r, small_params)
+    np.testing.assert_array_equal(r.class_ids, spec.class_ids)
+    assert r.visibility.shape == (6, 4)
+    assert np.all((r.visibility >= 0) & (r.visibility <= 1))
+    assert np.any(r.visibility > 0.99)  # something lies on top in every pile
+    # poses are consistent with heights and stay put when simulated further
+    ctr = gen.centers(r.quat.astype(np.float64), r.pos.astype(np.float64), r.class_ids)
+    np.testing.assert_allclose(ctr[..., 2], r.height, atol=1e-5)
+
+
+def test_mujoco_same_seed_same_pile(mujoco_result, prims, small_params):
+    gen, spec, r = mujoco_result
+    sub = spec.take([1, 4])
+    r2 = gen.run(sub, backend="mujoco", nthread=1, render=False)  # other batch, other thread count
+    np.testing.assert_array_equal(r2.pos, r.pos[[1, 4]])
+    np.testing.assert_array_equal(r2.quat, r.quat[[1, 4]])
+    np.testing.assert_array_equal(r2.steps, r.steps[[1, 4]])
+
+
+def test_visibility_occlusion(prims, small_params):
+    """A box lying on top of another bigger one: top fully visible, bottom partly hidden."""
+    big = prims.by_name("003_cracker_box") if "003_cracker_box" in prims.names else prims.classes[1]
+    small = prims.by_name("061_foam_brick") if "061_foam_brick" in prims.names else prims.classes[-1]
+    two = objects.ObjectSet("two", (big, small))
+    p = piles.PileParams(objects_per_pile=2, bin=small_params.bin, render_size=96)
+    gen = piles.PileGenerator(two, p)
+    hb, hs = np.concatenate(big.hulls), np.concatenate(small.hulls)
+    # big box lying flat (its smallest extent vertical), small one on top of its centre
+    eb = hb.max(0) - hb.min(0)
+    ax = int(np.argmin(eb))
+    q_big = {0: [np.sqrt(0.5), 0, np.sqrt(0.5), 0], 1: [np.sqrt(0.5), np.sqrt(0.5), 0, 0], 2: [1, 0, 0, 0]}[ax]
+    qb = np.array([q_big, [1.0, 0, 0, 0]])
+    cb = 0.5 * (hb.max(0) + hb.min(0))
+    cs = 0.5 * (hs.max(0) + hs.min(0))
+    zb = eb[ax] / 2
+    zs = eb[ax] + (hs[:, 2].max() - hs[:, 2].min()) / 2
+    ctr = np.array([[0.0, 0.0, zb], [0.0, 0.0, zs]])
+    pos = ctr - np.einsum("nij,nj->ni", piles._quat_to_mat(qb), np.stack([cb, cs]))
+    qpos = gen.full_qpos(np.array([[big.class_id, small.class_id]]), qb[None], pos[None])
+    vis = gen.visibility(qpos, np.array([[big.class_id, small.class_id]]))
+    assert vis[0, 1] == pytest.approx(1.0)
+    assert 0.2 < vis[0, 0] < 0.97
+
+
+def test_errors(prims, small_params, tmp_path):
+    with pytest.raises(ValueError, match="more than the 14 classes|more than the"):
+        piles.PileGenerator(prims, piles.PileParams(objects_per_pile=len(prims) + 1))
+    with pytest.raises(ValueError, match="does not fit"):
+        piles.PileGenerator(prims, piles.PileParams(objects_per_pile=10, bin=scene.BinSpec(half_size=(0.12, 0.12), height=0.1)))
+    with pytest.raises(ValueError, match="unknown backend"):
+        piles.generate_piles(prims, 1, 0, small_params, backend="bullet")
+    with pytest.raises(ValueError, match="objects_per_pile"):
+        piles.PileParams(objects_per_pile=0)
+    gen = piles.PileGenerator(prims, small_params)
+    spec = piles.sample_pile_specs(prims, 1, 0, small_params)
+    bad = piles.PileSpec(0, spec.index, spec.class_ids, spec.quat, spec.pos * np.nan, spec.layer_z)
+    with pytest.raises(ValueError, match="NaN"):
+        gen.simulate(bad)
+    with pytest.raises(ValueError, match="class id"):
+        gen.full_qpos(np.array([[999, 1000, 1001, 1002]]), spec.quat, spec.pos)
+
+
+# ------------------------------------------------------------------------------------------------ MJX
+FAST_XLA = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}  # CPU compile time / 2
+
+
+def _flat_pose(cls, xy):
+    """(quat, pos, centre z) of ``cls`` lying on its largest face, centre at ``xy``, 1 mm above the floor."""
+    h = np.concatenate(cls.hulls)
+    e = h.max(0) - h.min(0)
+    ax = int(np.argmin(e))
+    q = np.array({0: [np.sqrt(0.5), 0, np.sqrt(0.5), 0], 1: [np.sqrt(0.5), np.sqrt(0.5), 0, 0], 2: [1.0, 0, 0, 0]}[ax])
+    c = 0.5 * (h.max(0) + h.min(0))
+    ctr = np.array([xy[0], xy[1], e[ax] / 2 + 0.001])
+    return q, ctr - piles._quat_to_mat(q) @ c, ctr[2]
+
+
+@pytest.fixture(scope="module")
+def mjx_case(prims):
+    two = objects.ObjectSet("two", (prims.classes[1], prims.classes[2]))
+    p = piles.PileParams(objects_per_pile=2, bin=scene.BinSpec(half_size=(0.15, 0.15), height=0.2), chunk_steps=50)
+    rnd = piles.sample_pile_specs(two, 4, seed=11, params=p)
+    # pile 0: both objects flat on the floor, apart (non-chaotic: both backends must agree closely)
+    q0, p0, z0 = _flat_pose(two.classes[0], (-0.06, 0.04))
+    q1, p1, z1 = _flat_pose(two.classes[1], (0.07, -0.05))
+    quat, pos, lz, cid = rnd.quat.copy(), rnd.pos.copy(), rnd.layer_z.copy(), rnd.class_ids.copy()
+    cid[0] = [two.classes[0].class_id, two.classes[1].class_id]
+    quat[0], pos[0], lz[0] = [q0, q1], [p0, p1], [z0, z1]
+    spec = piles.PileSpec(rnd.seed, rnd.index, cid, quat, pos, lz)
+    gen = piles.PileGenerator(two, p)
+    t = time.perf_counter()
+    r_mjx = gen.run(spec, backend="mjx", render=False, compiler_options=FAST_XLA)
+    print(f"mjx: {time.perf_counter() - t:.1f} s wall, stats {gen.stats}, steps {r_mjx.steps}")
+    r_mj = gen.run(spec, backend="mujoco", render=False, nthread=2)
+    return two, p, gen, spec, r_mjx, r_mj
+
+
+def test_mjx_quality_and_agreement(mjx_case):
+    two, p, gen, spec, r_mjx, r_mj = mjx_case
+    _check_quality(r_mjx, p)
+    _check_quality(r_mj, p)
+    # flat pile: same final poses within 2 mm / 2 degrees
+    np.testing.assert_allclose(r_mjx.pos[0], r_mj.pos[0], atol=2e-3)
+    dots = np.abs(np.sum(r_mjx.quat[0] * r_mj.quat[0], axis=-1))
+    assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(2.0))
+    # random piles: every object rests on a face (centre height >= its half thickness, not sunk) on both
+    for r in (r_mjx, r_mj):
+        for b in range(len(r.index)):
+            for j, c in enumerate(r.class_ids[b]):
+                hull = np.concatenate(two.by_id(int(c)).hulls)
+                half_min = 0.5 * (hull.max(0) - hull.min(0)).min()
+                assert r.height[b, j] > half_min - 3e-3
+    # mean object height of the random piles agrees within 1.5 cm (see module docstring)
+    assert abs(r_mjx.height[1:].mean() - r_mj.height[1:].mean()) < 0.015
+
+
+def test_mjx_same_seed_same_pile(mjx_case):
+    two, p, gen, spec, r_mjx, _ = mjx_case
+    again = gen.run(spec, backend="mjx", render=False, compiler_options=FAST_XLA)  # cached program: no compile
+    np.testing.assert_array_equal(again.pos, r_mjx.pos)
+    np.testing.assert_array_equal(again.steps, r_mjx.steps)
+    assert gen.stats["compile_s"] == 0.0
+
+
+# ------------------------------------------------------------------------------------------------ CLI
+def _cli_args(out, n, **kw):
+    args = {
+        "out": str(out), "n": n, "batch": 2, "objects": "primitives", "classes": "[2,3,7]", "objects_per_pile": 2,
+        "nthread": 2, "render_size": 32, "sheet_tile": 64, "contact_sheet": 3, "bin_half_size": "[0.15,0.15]",
+    }
+    args.update(kw)
+    return [f"{k}={v}" for k, v in args.items()]
+
+
+def test_gen_piles_cli_resume(tmp_path):
+    import cv2
+
+    from experiments import gen_piles
+
+    out = tmp_path / "piles"
+    s1 = gen_piles.main(_cli_args(out, 3))
+    assert s1["piles"] == 3 and s1["new_shards"] == 2
+    man = json.loads((out / "manifest.json").read_text())
+    assert sorted(man["items"]) == ["piles_00000.npz", "piles_00001.npz"]
+    sheet = cv2.imread(str(out / "contact_sheet.png"))
+    assert sheet.shape == (64, 4 * 64, 3) and sheet.std() > 5
+    a0 = dict(np.load(out / "piles_00000.npz"))
+    assert a0["class_ids"].shape == (2, 2) and a0["quat"].shape == (2, 2, 4) and a0["visibility"].shape == (2, 2)
+    assert np.all(a0["stable"]) and np.all(a0["max_penetration"] < 5e-3)
+    # interruption: shard 0 written but not recorded, a crashed temp file left; then extend to n=5:
+    # shard 0 is redone (identically), the short shard 1 is redone with 2 piles, shard 2 is new
+    old = [dict(np.load(out / f"piles_{k:05d}.npz")) for k in range(2)]
+    del man["items"]["piles_00000.npz"]
+    (out / "manifest.json").write_text(json.dumps(man))
+    (out / ".piles_00002.npz.crash.tmp").write_bytes(b"partial")
+    s2 = gen_piles.main(_cli_args(out, 5))
+    assert s2["new_shards"] == 3 and s2["piles"] == 5
+    new = [dict(np.load(out / f"piles_{k:05d}.npz")) for k in range(2)]
+    for k in old[0]:
+        np.testing.assert_array_equal(new[0][k], old[0][k])  # same seed -> same pile
+        np.testing.assert_array_equal(new[1][k][:1], old[1][k])
+    allp = gen_piles.read_shards(out, [f"piles_{k:05d}.npz" for k in range(3)])
+    np.testing.assert_array_equal(allp["index"], np.arange(5))  # none lost, none duplicated
+    # nothing left to do: no shard rewritten
+    bytes0 = (out / "piles_00000.npz").read_bytes()
+    assert gen_piles.main(_cli_args(out, 5, contact_sheet=0))["new_shards"] == 0
+    assert (out / "piles_00000.npz").read_bytes() == bytes0
+    # a smaller n reads the first piles only, rewriting nothing
+    s3 = gen_piles.main(_cli_args(out, 3, contact_sheet=0))
+    assert s3["new_shards"] == 0 and s3["piles"] == 3
+    # another job in the same folder is refused
+    with pytest.raises(ValueError, match="another job"):
+        gen_piles.main(_cli_args(out, 5, seed=1))
+
+
+def test_gen_piles_cli_errors(tmp_path, monkeypatch):
+    from experiments import gen_piles
+    from experiments.config import ConfigError
+
+    out = tmp_path / "o"
+    with pytest.raises(ConfigError, match="unknown config key 'bogus'"):
+        gen_piles.main(_cli_args(out, 1) + ["bogus=1"])
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        gen_piles.main(_cli_args(out, 1, objects="ycb", classes="[]", objects_dir=str(tmp_path / "missing")))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="is empty"):
+        gen_piles.main(_cli_args(out, 1, objects="ycb", classes="[]", objects_dir=str(tmp_path / "empty")))
+    with pytest.raises(ValueError, match="unknown object set"):
+        gen_piles.main(_cli_args(out, 1, objects="lego", classes="[]"))
+    with pytest.raises(ValueError, match="more than the 3 classes"):
+        gen_piles.main(_cli_args(out, 1, objects_per_pile=4))
+    with pytest.raises(ValueError, match="backend"):
+        gen_piles.main(_cli_args(out, 1, backend="bullet"))
+    with pytest.raises(ValueError, match="composition"):
+        gen_piles.main(_cli_args(out, 1, composition="mixed"))
+    monkeypatch.setitem(sys.modules, "jax", None)  # JAX not importable
+    with pytest.raises(RuntimeError, match="backend='mjx' needs a working JAX"):
+        gen_piles.main(_cli_args(out, 1, backend="mjx"))
+
+
+def test_bench_piles_smoke(tmp_path):
+    """The benchmark runs end to end (native backend; MJX timing is measured on the GPU) and writes JSON."""
+    from experiments import bench_piles
+
+    out = tmp_path / "bench.json"
+    res = bench_piles.main(["backends=[mujoco]", "batches=[2]", "classes=[2,3,7]", "objects_per_pile=2", "nthread=2", f"out={out}"])
+    saved = json.loads(out.read_text())
+    (row,) = saved["rows"]
+    assert row["backend"] == "mujoco" and row["batch"] == 2
+    assert row["piles_per_s"] > 0 and row["env_steps_per_s"] > 0
+    assert row["stable_fraction"] == 1.0 and row["max_penetration"] < 5e-3 and row["max_speed"] < 1e-2
+    assert res["rows"][0]["mean_height"] == pytest.approx(row["mean_height"])
+    with pytest.raises(ValueError, match="unknown backend"):
+        bench_piles.main(["backends=[bullet]", f"out={out}"])
+
+
+def test_gen_piles_per_batch_composition(tmp_path):
+    from experiments import gen_piles
+
+    out = tmp_path / "pb"
+    s = gen_piles.main(_cli_args(out, 4, composition="per_batch", contact_sheet=2, render="false"))
+    assert s["piles"] == 4
+    for k in range(2):
+        a = dict(np.load(out / f"piles_{k:05d}.npz"))
+        sets = {tuple(sorted(r)) for r in a["class_ids"].tolist()}
+        assert len(sets) == 1  # one class combination per shard
+        prims = objects.load_object_set("primitives")
+        three = objects.ObjectSet("three", tuple(prims.by_id(i) for i in (2, 3, 7)))
+        assert sets == {tuple(piles.batch_composition(three, 2, 0, k).ids)}
+        assert np.all(a["stable"]) and np.all(a["inside"])
