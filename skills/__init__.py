@@ -1,0 +1,18 @@
+"""Manipulation skills on the Panda with suction tools.
+
+Modules (imported lazily):
+  kinematics  -- batched forward kinematics, damped-least-squares IK with restarts, batched collision checks (JAX)
+  planning    -- OMPL RRT-Connect in joint space with MuJoCo validity checking, simplification, time parameterisation
+  pick_place  -- targeted pick-and-place from a pile: remove blocking objects, then pick and place the target
+"""
+
+import importlib
+
+_MODULES = ("kinematics", "planning", "pick_place")
+__all__ = list(_MODULES)
+
+
+def __getattr__(name):
+    if name in _MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module 'skills' has no attribute {name!r}")
