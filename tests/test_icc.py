@@ -1,0 +1,178 @@
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mf import geometry as geo
+from mf import icc, voxel
+
+A = 0.05  # box half size (m)
+D = 16
+PITCH = float(np.sqrt(3) * 2 * A / D)  # bbox diagonal / D
+PARAMS = icc.ICCParams(dim=D)
+
+
+N_PTS = 800  # every refine call in this file uses 2 objects x N_PTS points, so it compiles once
+
+
+def box_points(n=N_PTS, seed=0):
+    r = np.linspace(-A + 0.0025, A - 0.0025, 20)
+    solid = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(seed)
+    surf = rng.uniform(-A, A, (6000, 3))
+    surf[np.arange(6000), rng.integers(0, 3, 6000)] = np.sign(rng.normal(size=6000)) * A
+    return icc.object_points_sdf(solid, surf, n, seed=seed), surf
+
+
+def T_at(pos, rpy=(0.0, 0.0, 0.0)):
+    T = np.eye(4, dtype=np.float32)
+    T[:3, :3] = np.asarray(geo.euler_to_mat(jnp.asarray(rpy, jnp.float32)))
+    T[:3, 3] = pos
+    return T
+
+
+def grid_origin(center):
+    return (np.asarray(center) - PITCH * (D - 1) / 2).astype(np.float32)
+
+
+def observed_box(center, surf):
+    """Fused-like grids of a box seen from above-front: occupied visible faces, free in front, table below."""
+    origin = grid_origin(center)
+    vis = surf[(surf[:, 2] > A - 1e-9) | (surf[:, 0] > A - 1e-9)] + center
+    _, cnt = voxel.average_voxelize(jnp.asarray(vis, jnp.float32), jnp.ones((len(vis), 1)), origin, PITCH, D)
+    target = (np.asarray(cnt) > 0).astype(np.float32)
+    c = np.asarray(voxel.voxel_centers(origin, PITCH, D)) - center
+    outside = np.abs(c).max(-1) > A + PITCH
+    free = outside & ((c[..., 2] > 0) | (c[..., 0] > 0))
+    table = c[..., 2] < -A - PITCH
+    return target, ((free | table) * (1 - target)).astype(np.float32), origin
+
+
+def test_object_points_sdf():
+    (pts, sdf, mask), _ = box_points(400)
+    assert pts.shape == (400, 3) and mask.all()
+    n_surf = int(round(0.25 * 400))
+    assert np.all(sdf[-n_surf:] == 0) and np.all(sdf[:-n_surf] < 0)
+    exact = -(A - np.abs(pts[:-n_surf])).min(1)
+    assert np.abs(sdf[:-n_surf] - exact).max() < 0.004  # approximated by the surface samples
+    # make_problem splits the points once: inside = deeper than 2 voxels, surface = within half a voxel
+    g = np.zeros((1, D, D, D))
+    prob = icc.make_problem(pts[None], sdf[None], mask[None], g, g, grid_origin([0, 0, 0])[None], [PITCH])
+    pin = np.asarray(prob.inside_points[0])[np.asarray(prob.inside_mask[0])]
+    psf = np.asarray(prob.surface_points[0])[np.asarray(prob.surface_mask[0])]
+    depth_in = A - np.abs(pin).max(1)
+    depth_sf = A - np.abs(psf).max(1)
+    assert len(pin) > 30 and depth_in.min() > 2 * PITCH - 0.004  # (sdf approximated to 4 mm)
+    assert len(psf) >= n_surf and depth_sf.max() < 0.5 * PITCH + 0.004
+    capped = icc.make_problem(pts[None], sdf[None], mask[None], g, g, grid_origin([0, 0, 0])[None], [PITCH],
+                              max_inside=20)
+    assert capped.inside_points.shape == (1, 20, 3) and bool(capped.inside_mask.all())
+    pts2, _, mask2 = icc.object_points_sdf(pts[:10], pts[:10], 64)  # fewer points than requested -> padded
+    assert mask2.sum() == 20 and not mask2[20:].any() and np.all(pts2[20:] == 0)
+
+
+def test_separates_interpenetrating_boxes():
+    (pts, sdf, m), _ = box_points()
+    centers = [np.zeros(3), np.array([0.07, 0.0, 0.0])]  # 3 cm overlap
+    prob = icc.make_problem(np.stack([pts, pts]), np.stack([sdf, sdf]), np.stack([m, m]),
+                            np.zeros((2, D, D, D)), np.zeros((2, D, D, D)),
+                            np.stack([grid_origin(c) for c in centers]), np.full(2, PITCH))
+    T0 = np.stack([T_at(c) for c in centers])
+    res = icc.refine(PARAMS, prob, T0)
+    T = np.asarray(res.T_world_cad)
+    gap = T[1, 0, 3] - T[0, 0, 3]
+    assert float(res.loss_init) > 0.003
+    assert float(res.loss_final) < 0.02 * float(res.loss_init)
+    assert gap > 0.1 - PITCH, gap  # boxes of 10 cm: interpenetration resolved to the voxel resolution
+    assert T[0, 0, 3] < -0.005 and T[1, 0, 3] > 0.075  # both moved apart
+    assert int(res.n_iters) <= PARAMS.n_iters
+
+
+def one_box_problem(c, surf, pts, sdf, m):
+    """The observed box plus an inactive padding slot (2 objects, like every problem in this file)."""
+    target, no_entry, origin = observed_box(c, surf)
+    z = np.zeros_like(target)
+    return icc.make_problem(np.stack([pts, pts]), np.stack([sdf, sdf]), np.stack([m, m]), np.stack([target, z]),
+                            np.stack([no_entry, z]), np.stack([origin, origin]), np.full(2, PITCH),
+                            active=[True, False])
+
+
+def test_loss_gradient_finite_difference():
+    (pts, sdf, m), surf = box_points(150)
+    c = np.array([0.0, 0.0, 0.05])
+    target, no_entry, origin = observed_box(c, surf)
+    c2 = c + np.array([0.085, 0.01, 0.0])
+    t2, ne2, o2 = observed_box(c2, surf)
+    with jax.enable_x64(True):
+        f64 = lambda x: jnp.asarray(x, jnp.float64)
+        prob32 = icc.make_problem(np.stack([pts, pts]), np.stack([sdf, sdf]), np.stack([m, m]),
+                                  np.stack([target, t2]), np.stack([no_entry, ne2]), np.stack([origin, o2]),
+                                  [PITCH, PITCH])
+        prob = jax.tree_util.tree_map(lambda x: f64(x) if x.dtype == jnp.float32 else x, prob32)
+        q = f64(np.array([[0.99, 0.05, -0.08, 0.1], [0.98, -0.1, 0.1, 0.05]]))
+        t = f64(np.stack([c + [0.004, -0.003, 0.006], c2 + [-0.01, 0.002, -0.004]]))
+        vg = jax.jit(jax.value_and_grad(lambda q, t: icc.icc_loss(PARAMS, prob, q, t), argnums=(0, 1)))
+        loss = lambda q, t: vg(q, t)[0]
+        gq, gt = vg(q, t)[1]
+        assert np.abs(np.asarray(gt)).max() > 1.0
+        for arr, g, eps in ((t, gt, 1e-6), (q, gq, 1e-6)):
+            fd = np.zeros(arr.shape)
+            for idx in itertools.product(*map(range, arr.shape)):
+                d = jnp.zeros(arr.shape, jnp.float64).at[idx].set(eps)
+                lp = loss(q + d, t) if arr is q else loss(q, t + d)
+                lm = loss(q - d, t) if arr is q else loss(q, t - d)
+                fd[idx] = (lp - lm) / (2 * eps)
+            np.testing.assert_allclose(np.asarray(g), fd, rtol=2e-3, atol=2e-3 * np.abs(fd).max())
+
+
+def test_does_not_move_correct_object_pulls_back_displaced_one_batch_matches_single():
+    """Two scenes in one vmapped call: the observed box starting at its true pose (contact-free: must stay) and
+    starting displaced by ~1.7 cm (must be pulled back); each scene has an inactive padding object overlapping
+    the box, which must be ignored; the batch must agree with a single-scene call."""
+    (pts, sdf, m), surf = box_points()
+    c = np.array([0.3, -0.1, 0.05])
+    prob = one_box_problem(c, surf, pts, sdf, m)
+    T_pad = T_at(c)
+    T1 = T_at(c + np.array([0.012, -0.01, 0.008]))
+    Ts = np.stack([np.stack([T_at(c), T_pad]), np.stack([T1, T_pad])])
+    probs = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), prob)
+    batch = icc.refine_batch(PARAMS, probs, Ts)
+    T = np.asarray(batch.T_world_cad)
+    add = np.linalg.norm(pts @ T[0, 0, :3, :3].T + T[0, 0, :3, 3] - (pts + c), axis=1).mean()
+    assert add < 0.5 * PITCH, add  # stays within half a voxel (ADD over the model points)
+    assert float(geo.rotation_angle(jnp.asarray(T[0, 0, :3, :3]))) < np.radians(4.0)
+    err0 = np.linalg.norm(T1[:3, 3] - c)
+    err1 = np.linalg.norm(T[1, 0, :3, 3] - c)
+    assert err1 < 0.5 * err0, (err0, err1)
+    assert float(batch.loss_final[1]) < float(batch.loss_init[1])
+    np.testing.assert_array_equal(T[:, 1], np.stack([T_pad, T_pad]))  # inactive objects are returned unchanged
+    # single-scene call, padding object elsewhere: same result
+    single = icc.refine(PARAMS, prob, np.stack([T1, T_at([1.0, 1.0, 1.0])]))
+    np.testing.assert_allclose(np.asarray(single.T_world_cad[0]), T[1, 0], atol=2e-5)
+    assert int(single.n_iters) == int(batch.n_iters[1])
+
+
+def test_bad_input_raises():
+    (pts, sdf, m), surf = box_points()
+    g = np.zeros((1, D, D, D))
+    prob = icc.make_problem(pts[None], sdf[None], m[None], g, g, grid_origin([0, 0, 0])[None], [PITCH])
+    bad = T_at([0, 0, 0])[None].copy()
+    bad[0, 0, 3] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        icc.refine(PARAMS, prob, bad)
+    with pytest.raises(ValueError, match="T_world_cad_init"):
+        icc.refine(PARAMS, prob, np.stack([T_at([0, 0, 0])] * 2))
+    with pytest.raises(ValueError, match="orthonormal"):
+        icc.refine(PARAMS, prob, 2 * np.eye(4, dtype=np.float32)[None])
+    with pytest.raises(ValueError, match="no valid points"):
+        icc.make_problem(pts[None], sdf[None], np.zeros_like(m)[None], g, g, grid_origin([0, 0, 0])[None], [PITCH])
+    with pytest.raises(ValueError, match="zero points"):
+        icc.make_problem(np.zeros((1, 0, 3)), np.zeros((1, 0)), np.zeros((1, 0), bool), g, g, np.zeros((1, 3)), [PITCH])
+    with pytest.raises(ValueError, match="grid_no_entry"):
+        icc.make_problem(pts[None], sdf[None], m[None], g, g[:, :8], grid_origin([0, 0, 0])[None], [PITCH])
+    with pytest.raises(ValueError, match="ICCParams.dim"):
+        icc.refine(icc.ICCParams(dim=32), prob, T_at([0, 0, 0])[None])
+    with pytest.raises(ValueError, match="zero solid"):
+        icc.object_points_sdf(np.zeros((0, 3)), surf, 10)
