@@ -1,0 +1,334 @@
+"""Evaluate trained pose networks on the val split (MoreFusion thesis Tables 3.2 / 3.3 and refinement).
+
+    python -m experiments.eval_posenet out=RUN dataset=DATASET      (configs/eval_posenet.yaml)
+
+* Table 3.2: every variant (morefusion, morefusion-occ, densefusion) at ``main_level`` occupancy: ADD(-S) AUC and
+  ADD-S AUC (0-10 cm, YCB-Video VOCap, class-averaged) for all visible objects and for visibility < ``vis_threshold``.
+* Table 3.3: morefusion with each occupancy input (``levels``: none, single-view / fused multi-view, +target / +bg).
+* Refinement: ``refine_variant`` predictions refined with ICP (mf.icp), ICC (mf.icc), ICC+ICP.
+Writes ``<out>/eval/``: ``table.md``, ``results.json``, ``accuracy_vs_threshold.png`` (accuracy vs ADD-S threshold
+curves), ``overlays.png`` (predicted model points on the RGB: green = prediction, red = ground truth) and
+``predictions.npz``. Parameters come from ``<out>/params/<variant>.json`` (written by experiments.train_posenet).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+import time
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.config import load_config
+from mf import posenet as pn
+from mf import train as tr
+from sim import io as sio
+
+
+def load_variant(params_dir: pathlib.Path, variant: str):
+    path = params_dir / f"{variant}.json"
+    if not path.exists():
+        raise ValueError(f"no parameters for variant {variant!r} at {path} (train it with experiments.train_posenet)")
+    model_cfg = pn.PoseNetConfig.from_dict(json.loads(path.read_text())["model"])
+    if model_cfg.variant != variant:
+        raise ValueError(f"{path} holds a {model_cfg.variant!r} network, not {variant!r}")
+    return model_cfg, tr.load_params(model_cfg, params_dir, prefix=variant)
+
+
+def _padded_batches(n: int, B: int):
+    for s in range(0, n, B):
+        idx = np.arange(s, min(s + B, n))
+        yield idx, np.concatenate([idx, np.full(B - len(idx), idx[0])])
+
+
+def predict_all(model_cfg, params, arrays, level: str, B: int):
+    """Most-confident-point poses of all instances -> (T_cam_obj (N, 4, 4), confidence (N,))."""
+    n = len(arrays["rgb"])
+    T = np.zeros((n, 4, 4), np.float32)
+    conf = np.zeros((n,), np.float32)
+    for idx, pidx in _padded_batches(n, B):
+        b = jax.tree_util.tree_map(jnp.asarray, tr.batch_from_arrays(arrays, pidx, level))
+        t, c = tr.predict(model_cfg, params, b)
+        T[idx], conf[idx] = np.asarray(t)[: len(idx)], np.asarray(c)[: len(idx)]
+    return T, conf
+
+
+@jax.jit
+def _errors(T_pred, T_gt, points):
+    from mf import metrics
+
+    return metrics.add(T_pred, T_gt, points), metrics.add_s(T_pred, T_gt, points)
+
+
+def pose_errors(T_pred, arrays, model_points, symmetric, B: int = 64):
+    """ADD, ADD-S and ADD(-S) (ADD-S for symmetric classes) of every instance, metres."""
+    n = len(T_pred)
+    e_add = np.zeros(n)
+    e_s = np.zeros(n)
+    for idx, pidx in _padded_batches(n, B):
+        ci = arrays["class_index"][pidx]
+        a, s = _errors(jnp.asarray(T_pred[pidx]), jnp.asarray(arrays["T_cam_obj"][pidx]), jnp.asarray(model_points[ci]))
+        e_add[idx], e_s[idx] = np.asarray(a)[: len(idx)], np.asarray(s)[: len(idx)]
+    sym = np.asarray(symmetric)[arrays["class_index"]]
+    return {"add": e_add, "add_s": e_s, "add_or_adds": np.where(sym, e_s, e_add)}
+
+
+def auc_summary(errors: dict, class_ids: np.ndarray, visibility: np.ndarray, vis_threshold: float) -> dict:
+    from mf import metrics
+
+    out = {}
+    for subset, m in (("all", np.ones(len(class_ids), bool)), ("occluded", visibility < vis_threshold)):
+        out[f"n_{subset}"] = int(m.sum())
+        for k in ("add_or_adds", "add_s"):
+            out[f"{k}_auc_{subset}"] = (metrics.class_averaged_auc(errors[k][m], class_ids[m])[0] if m.any()
+                                        else float("nan"))
+        out[f"adds_lt_2cm_{subset}"] = metrics.accuracy_at(errors["add_s"][m], 0.02) if m.any() else float("nan")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- refinement
+
+
+def refine_icp(T_init, arrays, oset, model_cfg, cfg, B: int = 16):
+    from mf import icp
+
+    n = len(T_init)
+    M, S = cfg.icp.n_model_points, cfg.icp.n_scene_points
+    model = {}
+    for ci, cid in enumerate(model_cfg.class_ids):
+        model[ci] = icp.prepare_points(oset.by_id(cid).surface_points, M, voxel_size=None, seed=ci)
+    out = np.array(T_init, np.float32)
+    for idx, pidx in _padded_batches(n, B):
+        mp = np.stack([model[int(arrays["class_index"][i])][0] for i in pidx])
+        mm = np.stack([model[int(arrays["class_index"][i])][1] for i in pidx])
+        sp, sm = zip(*[icp.prepare_points(arrays["points"][i], S, voxel_size=0.005, seed=int(i)) for i in pidx])
+        T, _ = icp.icp_batched(jnp.asarray(T_init[pidx]), jnp.asarray(mp), jnp.asarray(mm), jnp.asarray(np.stack(sp)),
+                               jnp.asarray(np.stack(sm)), max_iters=cfg.icp.max_iters,
+                               max_corr_dist=cfg.icp.max_corr_dist)
+        out[idx] = np.asarray(T)[: len(idx)]
+    return out
+
+
+def refine_icc(T_init, arrays, oset, model_cfg, cfg, level: str):
+    """Joint ICC refinement of the objects of each frame (camera frame as the ICC world frame)."""
+    from mf import icc
+
+    if f"target_{level}" not in arrays or level == "none":
+        raise ValueError(f"ICC needs fused target/no-entry grids; level {level!r} has none")
+    D = model_cfg.grid_size
+    params = icc.ICCParams(dim=D, n_iters=cfg.icc.n_iters)
+    pts = {}
+    for ci, cid in enumerate(model_cfg.class_ids):
+        oc = oset.by_id(cid)
+        pts[ci] = icc.object_points_sdf(oc.solid_points, oc.surface_points, cfg.icc.n_points, seed=ci)
+    out = np.array(T_init, np.float32)
+    frame_key = arrays["scene"].astype(np.int64) * 100000 + arrays["frame"]
+    Nmax = cfg.max_objects
+    for key in np.unique(frame_key):
+        idx = np.flatnonzero(frame_key == key)[:Nmax]
+        n = len(idx)
+        pad = np.concatenate([idx, np.full(Nmax - n, idx[0])])
+        ci = arrays["class_index"][pad]
+        prob = icc.make_problem(
+            np.stack([pts[int(c)][0] for c in ci]), np.stack([pts[int(c)][1] for c in ci]),
+            np.stack([pts[int(c)][2] for c in ci]), arrays[f"target_{level}"][pad].astype(np.float32),
+            arrays[f"grid_{level}"][pad].astype(np.float32), arrays["origin"][pad], arrays["pitch"][pad],
+            active=np.arange(Nmax) < n, max_inside=cfg.icc.max_inside, max_surface=cfg.icc.max_surface,
+        )
+        res = icc.refine(params, prob, jnp.asarray(T_init[pad]))
+        out[idx] = np.asarray(res.T_world_cad)[:n]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------- outputs
+
+
+COLORS = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189), (140, 86, 75),
+          (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
+
+
+def plot_curves(curves: dict[str, np.ndarray], path, max_threshold: float = 0.1, title: str = "") -> None:
+    """Accuracy vs threshold (0..max_threshold m) line plot with cv2 (RGB PNG)."""
+    W, H, L, R, T, Bm = 800, 520, 70, 230, 40, 60
+    img = np.full((H, W, 3), 255, np.uint8)
+    x0, x1, y0, y1 = L, W - R, H - Bm, T
+    cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)
+    for i in range(11):
+        x = int(x0 + (x1 - x0) * i / 10)
+        y = int(y0 + (y1 - y0) * i / 10)
+        cv2.line(img, (x, y0), (x, y0 + 5), (0, 0, 0), 1)
+        cv2.putText(img, f"{i * max_threshold * 10:.0f}", (x - 6, y0 + 22), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        cv2.line(img, (x0 - 5, y), (x0, y), (0, 0, 0), 1)
+        cv2.putText(img, f"{i / 10:.1f}", (x0 - 40, y + 5), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+        cv2.line(img, (x0, y), (x1, y), (225, 225, 225), 1)
+    cv2.putText(img, "threshold (cm)", ((x0 + x1) // 2 - 60, H - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1)
+    cv2.putText(img, "accuracy", (5, T - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1)
+    cv2.putText(img, title, (x0, T - 15), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1)
+    th = np.linspace(0, max_threshold, 201)
+    for k, (name, e) in enumerate(curves.items()):
+        acc = (np.asarray(e)[None, :] <= th[:, None]).mean(1)
+        p = np.stack([x0 + (x1 - x0) * th / max_threshold, y0 + (y1 - y0) * acc], 1).round().astype(np.int32)
+        c = COLORS[k % len(COLORS)]
+        cv2.polylines(img, [p], False, c, 2, cv2.LINE_AA)
+        cv2.line(img, (x1 + 15, T + 20 + 24 * k), (x1 + 45, T + 20 + 24 * k), c, 3)
+        cv2.putText(img, name[:24], (x1 + 50, T + 25 + 24 * k), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1)
+    import imageio.v3 as iio
+
+    iio.imwrite(path, img)
+
+
+def overlays(frames, arrays, T_pred, oset, model_cfg, n_frames: int, path) -> int:
+    """PNG grid of val frames with each object's model points at the predicted (green) and true (red) pose."""
+    import imageio.v3 as iio
+
+    key = arrays["scene"].astype(np.int64) * 100000 + arrays["frame"]
+    tiles = []
+    for k in np.unique(key)[:n_frames]:
+        idx = np.flatnonzero(key == k)
+        fr = frames[int(arrays["frame"][idx[0]])]
+        img = fr["rgb"].copy()
+        K = fr["intrinsic_matrix"]
+        for i in idx:
+            pts = np.asarray(oset.by_id(model_cfg.class_ids[int(arrays["class_index"][i])]).surface_points)[::8]
+            for T, col in ((arrays["T_cam_obj"][i], (255, 0, 0)), (T_pred[i], (0, 255, 0))):
+                p = pts @ T[:3, :3].T + T[:3, 3]
+                ok = p[:, 2] > 1e-3
+                uv = (p[ok, :2] / p[ok, 2:3]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+                for u, v in uv.round().astype(int):
+                    if 0 <= u < img.shape[1] and 0 <= v < img.shape[0]:
+                        cv2.circle(img, (int(u), int(v)), 1, col, -1)
+        tiles.append(img)
+    if not tiles:
+        return 0
+    while len(tiles) % 2:
+        tiles.append(np.zeros_like(tiles[0]))
+    rows = [np.concatenate(tiles[i : i + 2], 1) for i in range(0, len(tiles), 2)]
+    iio.imwrite(path, np.concatenate(rows, 0))
+    return len(tiles)
+
+
+def _fmt(v):
+    return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else (
+        f"{100 * v:.1f}" if isinstance(v, float) else str(v))
+
+
+def markdown(results: dict, vis_threshold: float) -> str:
+    cols = [("add_or_adds_auc_all", "ADD(-S) AUC"), ("add_s_auc_all", "ADD-S AUC"),
+            ("add_or_adds_auc_occluded", f"ADD(-S) AUC vis<{vis_threshold}"),
+            ("add_s_auc_occluded", f"ADD-S AUC vis<{vis_threshold}"), ("adds_lt_2cm_all", "ADD-S<2cm"),
+            ("n_all", "n"), ("n_occluded", f"n vis<{vis_threshold}")]
+
+    def table(title, rows):
+        head = "| " + " | ".join(["", *[c[1] for c in cols]]) + " |"
+        lines = [f"### {title}", "", head, "|" + "---|" * (len(cols) + 1)]
+        lines += ["| " + " | ".join([name, *[_fmt(r.get(c[0])) for c in cols]]) + " |" for name, r in rows]
+        return "\n".join(lines) + "\n"
+
+    parts = [f"device: {results['device']}; {results['n_instances']} val instances of {results['n_frames']} frames; "
+             "AUC x100 (class-averaged, 0-10 cm)\n"]
+    parts.append(table(f"Variants (Table 3.2), occupancy {results['main_level']}", list(results["variants"].items())))
+    if results["levels"]:
+        parts.append(table("MoreFusion occupancy inputs (Table 3.3)", list(results["levels"].items())))
+    if results["refinement"]:
+        parts.append(table(f"Refinement of {results['refine_variant']}", list(results["refinement"].items())))
+    return "\n".join(parts)
+
+
+def main(argv=None):
+    cfg = load_config("eval_posenet", sys.argv[1:] if argv is None else argv)
+    tr.enable_compile_cache(cfg.compile_cache)
+    from mf import data as mdata
+    from sim.objects import load_object_set
+
+    out = pathlib.Path(cfg.out)
+    params_dir = pathlib.Path(cfg.params_dir) if cfg.params_dir else out / "params"
+    ev = out / "eval"
+    ev.mkdir(parents=True, exist_ok=True)
+    for lv in [*cfg.levels, cfg.main_level]:
+        if lv not in tr.OCCUPANCY_LEVELS:
+            raise ValueError(f"unknown occupancy level {lv!r}; expected one of {tr.OCCUPANCY_LEVELS}")
+    for r in cfg.refine:
+        if r not in ("none", "icp", "icc", "icc+icp"):
+            raise ValueError(f"unknown refinement {r!r}; expected none, icp, icc, icc+icp")
+    t0 = time.time()
+    oset = load_object_set(cfg.objects, cfg.objects_dir)
+    nets = {v: load_variant(params_dir, v) for v in cfg.variants}
+    ref_cfg = next(iter(nets.values()))[0]
+    for v, (mc, _) in nets.items():
+        if (mc.image_size, mc.grid_size, mc.class_ids) != (ref_cfg.image_size, ref_cfg.grid_size, ref_cfg.class_ids):
+            raise ValueError(f"variant {v} was trained with another crop / grid size / class set than "
+                             f"{ref_cfg.variant}; evaluate them separately")
+    model_points, diagonals = tr.class_tables(ref_cfg, oset, cfg.n_model_points, seed=cfg.seed)
+    frames = mdata.FrameDataset(cfg.dataset, cfg.split)
+    levels = tuple(dict.fromkeys(["none", cfg.main_level, *(cfg.levels if "morefusion" in nets else [])]))
+    scfg = mdata.SampleConfig(crop_size=ref_cfg.image_size, n_points=cfg.n_points,
+                              min_visible_pixels=cfg.min_visible_pixels)
+    arrays = tr.build_instance_arrays(frames, ref_cfg, scfg, diagonals, levels, max_frames=cfg.max_frames,
+                                      seed=cfg.seed, progress=cfg.progress, max_objects=cfg.max_objects,
+                                      with_target=True)
+    n = len(arrays["rgb"])
+    print(f"[eval] {n} instances from {len(frames)} {cfg.split} frames in {time.time() - t0:.1f} s", flush=True)
+    cid = np.asarray(ref_cfg.class_ids)[arrays["class_index"]]
+    vis = arrays["visibility"]
+    results = {"device": str(jax.devices()[0].device_kind), "n_instances": n,
+               "n_frames": int(len(np.unique(arrays["scene"] * 100000 + arrays["frame"]))),
+               "main_level": cfg.main_level, "variants": {}, "levels": {}, "refinement": {},
+               "refine_variant": cfg.refine_variant, "timing_s": {}}
+    curves, preds = {}, {}
+    for v, (mc, params) in nets.items():
+        t = time.time()
+        lvls = levels if v == "morefusion" else (cfg.main_level,)
+        for lv in lvls:
+            T, conf = predict_all(mc, params, arrays, lv, cfg.batch_size)
+            e = pose_errors(T, arrays, model_points, mc.symmetric)
+            s = auc_summary(e, cid, vis, cfg.vis_threshold)
+            preds[f"{v}/{lv}"] = T
+            if lv == cfg.main_level:
+                results["variants"][v] = s
+                curves[v] = e["add_s"]
+            if v == "morefusion" and lv in cfg.levels:
+                results["levels"][lv] = s
+        results["timing_s"][f"predict_{v}"] = round(time.time() - t, 2)
+    rv = cfg.refine_variant
+    if cfg.refine and rv in nets:
+        mc, _ = nets[rv]
+        T0 = preds[f"{rv}/{cfg.main_level}"]
+        done = {"none": T0}
+        for r in cfg.refine:
+            t = time.time()
+            if r == "icp":
+                done[r] = refine_icp(T0, arrays, oset, mc, cfg)
+            elif r == "icc":
+                done[r] = refine_icc(T0, arrays, oset, mc, cfg, cfg.main_level)
+            elif r == "icc+icp":
+                T_icc = done["icc"] if "icc" in done and "icc" in cfg.refine else refine_icc(
+                    T0, arrays, oset, mc, cfg, cfg.main_level)
+                done[r] = refine_icp(T_icc, arrays, oset, mc, cfg)
+            e = pose_errors(done[r], arrays, model_points, mc.symmetric)
+            results["refinement"][r] = auc_summary(e, cid, vis, cfg.vis_threshold)
+            results["timing_s"][f"refine_{r}"] = round(time.time() - t, 2)
+            if r != "none":
+                curves[f"{rv}+{r}"] = e["add_s"]
+                preds[f"{rv}/{cfg.main_level}/{r}"] = done[r]
+    plot_curves(curves, ev / "accuracy_vs_threshold.png", title="ADD-S accuracy vs threshold")
+    key0 = f"{rv}/{cfg.main_level}" if f"{rv}/{cfg.main_level}" in preds else next(iter(preds))
+    n_tiles = overlays(frames, arrays, preds[key0], oset, ref_cfg, cfg.overlays, ev / "overlays.png")
+    sio.atomic_save_npz(ev / "predictions.npz", **{k.replace("/", "__"): v for k, v in preds.items()},
+                        T_gt=arrays["T_cam_obj"], class_id=cid, visibility=vis, scene=arrays["scene"],
+                        frame=arrays["frame"])
+    results["overlay_frames"] = n_tiles
+    results["timing_s"]["total"] = round(time.time() - t0, 2)
+    sio.atomic_write_json(ev / "results.json", results)
+    md = markdown(results, cfg.vis_threshold)
+    sio.atomic_write_bytes(ev / "table.md", md.encode())
+    print(md)
+    print(f"[eval] wrote {ev}/table.md, results.json, accuracy_vs_threshold.png, overlays.png", flush=True)
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,305 @@
+"""Train the MoreFusion pose network variants (morefusion, morefusion-occ, densefusion) in one command:
+dataset (experiments.gen_dataset, resumable) -> instance samples + single-view occupancy (mf.fusion) -> time-budgeted
+training of each variant (jit train step, orbax checkpoints, jsonl metrics, resumable) -> bf16 parameter export ->
+evaluation (experiments.eval_posenet).
+
+    python -m experiments.train_posenet                       # tiny CPU run (configs/train_posenet.yaml)
+
+GPU (one H100, one <= 10 min command; dataset generated inside the lease; see the lead's report for numbers):
+
+    python -m experiments.train_posenet out=out/posenet_gpu dataset=out/posenet_gpu/dataset gen.scenes=120 \
+        gen.frames=5 gen.workers=16 gen.width=640 gen.height=480 model.image_size=128 model.grid_size=32 \
+        model.width_mult=0.5 model.trunk_blocks=[2,2,2,2] model.compute_dtype=bfloat16 data.n_points=500 \
+        data.n_model_points=300 train.batch_size=32 train.lr=0.0003 train.max_steps=100000 train.max_minutes=4.5
+
+Outputs (under ``out``): ``<variant>/metrics.jsonl`` (one line per logged step), ``<variant>/ckpt/`` (orbax),
+``params/<variant>.json`` + ``params/<variant>_NN.bin`` (bf16 parameters, parts <= export.max_part_mib),
+``train_summary.json`` + ``train_summary.md`` (steps, time per step, images/s, losses), ``eval/`` (eval_posenet).
+A rerun with the same ``out`` resumes every variant from its latest checkpoint (``train.max_steps`` is the total).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import pathlib
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from experiments.config import load_config
+from mf import posenet as pn
+from mf import train as tr
+from sim import io as sio
+
+
+def ensure_dataset(cfg) -> pathlib.Path:
+    """Generate (or resume) the dataset with experiments.gen_dataset when ``gen.enabled``."""
+    root = pathlib.Path(cfg.dataset)
+    if cfg.gen.enabled:
+        from experiments import gen_dataset
+
+        args = [f"out={root}", f"scenes={cfg.gen.scenes}", f"frames={cfg.gen.frames}", f"workers={cfg.gen.workers}",
+                f"width={cfg.gen.width}", f"height={cfg.gen.height}", f"objects={cfg.objects}",
+                f"objects_per_pile=[{cfg.gen.objects_per_pile[0]},{cfg.gen.objects_per_pile[1]}]",
+                f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}", *cfg.gen.args]
+        if cfg.objects_dir is not None:
+            args.append(f"objects_dir={cfg.objects_dir}")
+        gen_dataset.main(args)
+    if not (root / "manifest.json").exists():
+        raise ValueError(f"dataset {root} has no manifest.json; set gen.enabled=true or point dataset= at one")
+    return root
+
+
+def model_kwargs(cfg) -> dict:
+    m = cfg.model
+    return dict(image_size=m.image_size, grid_size=m.grid_size, width_mult=m.width_mult,
+                trunk_blocks=tuple(m.trunk_blocks), compute_dtype=m.compute_dtype)
+
+
+def sample_config(cfg, model_cfg: pn.PoseNetConfig):
+    from mf import data as mdata
+
+    return mdata.SampleConfig(crop_size=model_cfg.image_size, n_points=cfg.data.n_points,
+                              min_visible_pixels=cfg.data.min_visible_pixels)
+
+
+def instance_arrays(cfg, root, split, model_cfg, diagonals, levels, out_dir, max_frames=0, progress=True,
+                    with_target=False):
+    """Instance arrays of a split, cached in ``out_dir/cache`` (keyed by everything that changes them)."""
+    from mf import data as mdata
+
+    frames = mdata.FrameDataset(root, split)
+    scfg = sample_config(cfg, model_cfg)
+    meta = {"dataset": str(pathlib.Path(root).resolve()), "n_frames": len(frames), "split": split,
+            "sample": dataclasses.asdict(scfg), "grid": model_cfg.grid_size, "classes": list(model_cfg.class_ids),
+            "levels": list(levels), "max_frames": max_frames, "seed": cfg.seed, "max_objects": cfg.data.max_objects,
+            "with_target": with_target}
+    key = hashlib.sha1(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:12]
+    path = pathlib.Path(out_dir) / "cache" / f"{split}_{key}.npz"
+    arrays = tr.load_arrays(path, meta)
+    if arrays is None:
+        t = time.time()
+        arrays = tr.build_instance_arrays(frames, model_cfg, scfg, diagonals, tuple(levels), max_frames=max_frames,
+                                          seed=cfg.seed, progress=progress, max_objects=cfg.data.max_objects,
+                                          with_target=with_target)
+        tr.save_arrays(path, arrays, meta)
+        print(f"[data] {split}: {len(arrays['rgb'])} instances from {len(frames)} frames in {time.time() - t:.1f} s "
+              f"-> {path}", flush=True)
+    return arrays
+
+
+def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s: float | None, out: pathlib.Path):
+    """Train (or resume) one variant; returns its summary dict."""
+    from mf import data as mdata
+
+    model_cfg = tr.network_config_for(object_set, variant, **model_kwargs(cfg))
+    opt_cfg = tr.OptimConfig(lr=cfg.train.lr, grad_clip=cfg.train.grad_clip, warmup_steps=cfg.train.warmup_steps)
+    aug_cfg = tr.AugmentConfig(**cfg.augment.to_dict())
+    loss_cfg = tr.LossSettings()
+    run = out / variant
+    B = cfg.train.batch_size
+    N = len(arrays["rgb"])
+    if N < B:
+        raise ValueError(f"{N} training instances < batch_size {B}; generate more scenes (gen.scenes)")
+    mesh = tr.make_mesh()
+    n_dev = mesh.devices.size
+    if B % n_dev:
+        raise ValueError(f"train.batch_size {B} is not divisible by the {n_dev} local devices")
+    level = cfg.data.occupancy
+
+    example = jax.tree_util.tree_map(jnp.asarray, tr.batch_from_arrays(arrays, np.arange(B), level))
+    pn.check_batch_values(model_cfg, tr.batch_from_arrays(arrays, np.arange(N), level))  # NaN / range check once
+    init = None
+    if cfg.train.init_params is not None:
+        init = tr.load_params(model_cfg, cfg.train.init_params, prefix=variant)
+    state = tr.init_train_state(model_cfg, opt_cfg, jax.random.key(cfg.seed), example, params=init)
+    ck = tr.Checkpointer(run / "ckpt", model_cfg)
+    restored = ck.restore(state)
+    if restored is not None:
+        state = restored[0]
+        print(f"[{variant}] resumed from step {int(state.step)}", flush=True)
+    if n_dev > 1:
+        state = tr.replicate(state, mesh)
+    mp = tr.replicate(jnp.asarray(model_points), mesh) if n_dev > 1 else jnp.asarray(model_points)
+    step0 = int(state.step)
+    steps_per_epoch = max(1, N // B)
+    warmup = int(round(cfg.train.adds_warmup_epochs * steps_per_epoch))
+    max_steps = cfg.train.max_steps
+    summary = {"variant": variant, "n_train": N, "batch_size": B, "devices": n_dev, "start_step": step0,
+               "n_params": pn.count_params(state.params), "steps_per_epoch": steps_per_epoch}
+    if step0 >= max_steps:
+        print(f"[{variant}] already at step {step0} >= max_steps {max_steps}", flush=True)
+        ck.close()
+        return {**summary, "end_step": step0, "skipped": True}
+
+    def to_device(b):
+        pb = tr.batch_from_arrays(b, slice(None), level)
+        return tr.shard_batch(pb, mesh) if n_dev > 1 else jax.device_put(pb)
+
+    def get(i, rng):
+        return {k: arrays[k][i] for k in ("rgb", "pix", "points", "class_index", "origin", "pitch", "T_cam_obj",
+                                            f"grid_{level}")}
+
+    loader = mdata.Loader(N, get, B, seed=cfg.seed + step0, epochs=None, num_threads=cfg.data.threads,
+                          prefetch=8, transform=to_device)
+    logger = tr.JsonlLogger(run / "metrics.jsonl", flush_every=10)
+    base_key = jax.random.key(cfg.seed + 1)
+    t_start = time.time()
+    deadline = None if budget_s is None else t_start + budget_s
+    last_ck = t_start
+    step = step0
+    t_compile = None
+    t_steady, n_steady = 0.0, 0
+    losses = []
+    try:
+        from tqdm import tqdm
+
+        bar = tqdm(total=max_steps - step0, desc=variant, disable=not cfg.progress)
+        t_prev = time.time()
+        for batch in loader:
+            adds = jnp.asarray(step >= warmup)
+            state, m = tr.train_step(state, batch, jax.random.fold_in(base_key, step), mp, adds,
+                                     model_cfg=model_cfg, opt_cfg=opt_cfg, aug_cfg=aug_cfg, loss_cfg=loss_cfg)
+            step += 1
+            if step == step0 + 1 or step % cfg.train.log_every == 0:
+                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                if not m["grads_finite"] or not np.isfinite(m["loss"]):
+                    raise FloatingPointError(f"[{variant}] non-finite loss/gradients at step {step}: {m}")
+                now = time.time()
+                if t_compile is None:
+                    t_compile = now - t_start
+                else:
+                    t_steady += now - t_prev
+                    n_steady += cfg.train.log_every
+                t_prev = now
+                logger.log(step=step, epoch=step / steps_per_epoch, adds=bool(step - 1 >= warmup), **m)
+                losses.append(m["loss"])
+                bar.set_postfix(loss=f"{m['loss']:.4f}", dist=f"{m['dist_selected']:.3f}")
+            bar.update(1)
+            now = time.time()
+            if step >= max_steps or (deadline is not None and now >= deadline):
+                break
+            if now - last_ck >= 60.0 * cfg.train.ckpt_minutes:
+                ck.save(state, extra={"epoch": step / steps_per_epoch})
+                last_ck = now
+        bar.close()
+    finally:
+        loader.close()
+        logger.close()
+    jax.block_until_ready(state.params)
+    wall = time.time() - t_start
+    ck.save(state, extra={"epoch": step / steps_per_epoch})
+    ck.close()
+    step_s = t_steady / n_steady if n_steady else None
+    summary.update({
+        "end_step": step, "steps": step - step0, "wall_s": round(wall, 2),
+        "compile_and_first_step_s": round(t_compile, 2) if t_compile else None,
+        "step_s": round(step_s, 5) if step_s else None,
+        "images_per_s": round(B / step_s, 1) if step_s else None,
+        "loss_first": losses[0] if losses else None, "loss_last": losses[-1] if losses else None,
+        "loss_last10": float(np.mean(losses[-10:])) if losses else None, "epochs": round(step / steps_per_epoch, 3),
+    })
+    if cfg.export.enabled:
+        paths = tr.export_params(state.params, model_cfg, out / "params", prefix=variant,
+                                 max_part_mib=cfg.export.max_part_mib, extra={"step": step})
+        summary["params_files"] = [str(p) for p in paths]
+        summary["params_mib"] = round(sum(p.stat().st_size for p in paths) / 2**20, 2)
+    return summary
+
+
+def pack_dir(src: pathlib.Path, dst: pathlib.Path, name: str, max_part_mib: float) -> list[pathlib.Path]:
+    """Tar ``src`` (as folder ``src.name``) and split the tar into parts ``name.partNN`` of <= max_part_mib MiB, so
+    that few files carry everything off a lease; ``cat name.part* > name && tar xf name`` restores it."""
+    import io
+    import tarfile
+
+    buf = io.BytesIO()
+    with tarfile.open(fileobj=buf, mode="w") as tf:
+        tf.add(src, arcname=src.name)
+    data = buf.getvalue()
+    limit = int(max_part_mib * 2**20)
+    for old in dst.glob(f"{name}.part*"):
+        old.unlink()
+    paths = []
+    for i in range(max(1, -(-len(data) // limit))):
+        p = dst / f"{name}.part{i:02d}"
+        sio.atomic_write_bytes(p, data[i * limit : (i + 1) * limit])
+        paths.append(p)
+    return paths
+
+
+def format_summary(rows) -> str:
+    keys = ["variant", "n_params", "n_train", "batch_size", "start_step", "end_step", "epochs", "wall_s",
+            "compile_and_first_step_s", "step_s", "images_per_s", "loss_first", "loss_last10", "params_mib"]
+    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else ("" if v is None else str(v))
+    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+    lines += ["| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    cfg = load_config("train_posenet", sys.argv[1:] if argv is None else argv)
+    tr.enable_compile_cache(cfg.compile_cache)
+    from sim.objects import load_object_set
+
+    for v in cfg.variants:
+        if v not in pn.VARIANTS:
+            raise ValueError(f"unknown variant {v!r}; expected some of {pn.VARIANTS}")
+    if cfg.data.occupancy not in tr.OCCUPANCY_LEVELS:
+        raise ValueError(f"data.occupancy must be one of {tr.OCCUPANCY_LEVELS}, got {cfg.data.occupancy!r}")
+    out = pathlib.Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    root = ensure_dataset(cfg)
+    t_gen = time.time() - t0
+    oset = load_object_set(cfg.objects, cfg.objects_dir)
+    ref_cfg = tr.network_config_for(oset, cfg.variants[0], **model_kwargs(cfg))
+    model_points, diagonals = tr.class_tables(ref_cfg, oset, cfg.data.n_model_points, seed=cfg.seed)
+    t1 = time.time()
+    arrays = instance_arrays(cfg, root, "train", ref_cfg, diagonals, (cfg.data.occupancy,), out,
+                             max_frames=cfg.data.max_frames, progress=cfg.progress)
+    t_data = time.time() - t1
+    budget = None
+    if cfg.train.max_minutes > 0:
+        remaining = 60.0 * cfg.train.max_minutes
+    rows = []
+    for i, v in enumerate(cfg.variants):
+        if cfg.train.max_minutes > 0:
+            spent = sum(r.get("wall_s", 0.0) for r in rows)
+            budget = max(10.0, (60.0 * cfg.train.max_minutes - spent) / (len(cfg.variants) - i))
+        rows.append(train_variant(cfg, v, arrays, model_points, oset, budget, out))
+    if cfg.export.enabled and cfg.export.pack:
+        parts = pack_dir(out / "params", out / "carry", "params.tar", cfg.export.max_part_mib)
+        print(f"[export] params of all variants packed into {len(parts)} part(s) under {out / 'carry'} "
+              f"(restore: cat {out}/carry/params.tar.part* > params.tar && tar xf params.tar)", flush=True)
+    summary = {"dataset": str(root), "gen_s": round(t_gen, 2), "data_s": round(t_data, 2),
+               "device": str(jax.devices()[0].device_kind), "n_devices": jax.device_count(), "variants": rows,
+               "config": cfg.to_dict()}
+    sio.atomic_write_json(out / "train_summary.json", summary)
+    table = format_summary(rows)
+    sio.atomic_write_bytes(out / "train_summary.md", (f"device: {summary['device']} x{summary['n_devices']}\n\n"
+                                                      f"{table}\n").encode())
+    print(table)
+    print(f"gen {t_gen:.1f} s, samples {t_data:.1f} s; summary -> {out / 'train_summary.json'}", flush=True)
+    if cfg.eval.enabled:
+        from experiments import eval_posenet
+
+        eval_args = [f"out={out}", f"dataset={root}", f"objects={cfg.objects}", f"seed={cfg.seed}",
+                     f"variants=[{','.join(cfg.variants)}]", f"progress={str(cfg.progress).lower()}",
+                     f"n_points={cfg.data.n_points}", f"min_visible_pixels={cfg.data.min_visible_pixels}",
+                     f"max_objects={cfg.data.max_objects}", *cfg.eval.args]
+        if cfg.objects_dir is not None:
+            eval_args.append(f"objects_dir={cfg.objects_dir}")
+        if cfg.compile_cache:
+            eval_args.append(f"compile_cache={cfg.compile_cache}")
+        eval_posenet.main(eval_args)
+    return summary
+
+
+if __name__ == "__main__":
+    main()
