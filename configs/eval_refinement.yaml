@@ -18,7 +18,7 @@ noise_rot_deg: 15.0               # std of the rotation angle (random axis)
 noise_trans: 0.015                # m, std per axis
 # fusion (mf.fusion)
 dim: 32
-max_objects: 16
+max_objects: 40                   # fusion slots; tracking opens a slot when a mask matches no rendered grid (IoU < 0.4): 16 overflowed at 6-10 objects x 15 views
 bg_dim: 64
 bg_extent: 1.0                    # m, side of the background grid
 free_space: raymarch              # raymarch | projective
