@@ -320,15 +320,14 @@ def main(argv=None) -> dict:
 
     cfg = load_config("bench_drops", sys.argv[1:] if argv is None else argv)
     if cfg.xla_flags:
-        os.environ["XLA_FLAGS"] = cfg.xla_flags
-    import jax
-
-    if cfg.compile_cache:  # persistent XLA cache: a rerun of the same scene size skips compilation
-        jax.config.update("jax_compilation_cache_dir", str(cfg.compile_cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        os.environ["XLA_FLAGS"] = cfg.xla_flags  # before JAX starts (imported by sim below)
     from tqdm import tqdm
 
     from sim import drops, objects
+    from sim.piles import enable_jax_compilation_cache
+
+    if cfg.compile_cache:  # persistent XLA cache: a rerun of the same scene size skips compilation
+        enable_jax_compilation_cache(cfg.compile_cache)
     from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json
 
     levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)
