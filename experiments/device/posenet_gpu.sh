@@ -1,0 +1,38 @@
+# Pose network on one GPU device call (<= 10 min): the full 1200 x 15 primitives dataset (timed, issue "Rendering and
+# dataset"), train instance cache, three variants trained concurrently (one process each, sharing the GPU), then the
+# evaluation. A rerun on the same warm machine reuses the dataset / cache and resumes each variant's checkpoint.
+#   TRAIN_MIN (default 3.5) minutes of training per variant, EVAL_FRAMES (default 150) val frames, FRAMES (3000).
+[ -n "$NO_SETUP" ] || source experiments/device/setup.sh
+R=${R:-/tmp/pn}; DS=${DS:-/tmp/ds_prim}; mkdir -p $R; T0=$(date +%s)
+TRAIN_MIN=${TRAIN_MIN:-3.5}; EVAL_FRAMES=${EVAL_FRAMES:-150}; FRAMES=${FRAMES:-3000}
+M=${MODEL:-"model.image_size=128 model.grid_size=32 model.width_mult=0.5 model.trunk_blocks=[2,2,2,2] model.compute_dtype=bfloat16"}
+D="data.n_points=500 data.n_model_points=300 data.max_frames=$FRAMES data.threads=4 data.max_objects=40"
+pack() { tar czf $OUT/$1.tgz -C $R $(cd $R && ls -d $2 2>/dev/null) 2>/dev/null; }
+if [ ! -f $DS/generate_summary.json ]; then
+  S=$(date +%s); timeout ${GEN_S:-300} python3 -m experiments.gen_dataset out=$DS scenes=${SCENES:-1200} frames=15 workers=${WORKERS:-16} \
+    progress=false > $R/dataset.log 2>&1; echo "dataset rc=$? wall=$(( $(date +%s) - S ))s"; tail -22 $R/dataset.log
+  cp $DS/generate_summary.json $R/ 2>/dev/null; du -sh $DS | tee -a $R/dataset.log; pack dataset "dataset.log generate_summary.json"
+fi
+[ -f $DS/generate_summary.json ] || { echo "no dataset"; exit 1; }
+# train instance cache once (max_steps=0 trains nothing), shared by the three variant runs
+S=$(date +%s); python3 -m experiments.train_posenet out=$R/cache_run dataset=$DS gen.enabled=false $M $D \
+  train.max_steps=0 eval.enabled=false export.enabled=false progress=false compile_cache=/tmp/jc > $R/cache.log 2>&1
+echo "cache rc=$? $(( $(date +%s) - S ))s"; grep "\[data\]" $R/cache.log; tail -3 $R/cache.log
+for v in morefusion morefusion-occ densefusion; do
+  mkdir -p $R/run_$v; ln -sfn $R/cache_run/cache $R/run_$v/cache
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.28 python3 -m experiments.train_posenet out=$R/run_$v dataset=$DS gen.enabled=false \
+    variants=[$v] $M $D train.batch_size=${BATCH:-32} train.lr=0.0003 train.max_steps=1000000 train.max_minutes=$TRAIN_MIN \
+    train.log_every=10 eval.enabled=false export.pack=false progress=false compile_cache=/tmp/jc > $R/train_$v.log 2>&1 &
+done
+wait; echo "train done $(( $(date +%s) - T0 ))s"
+mkdir -p $R/all/params; for v in morefusion morefusion-occ densefusion; do tail -4 $R/train_$v.log
+  cp $R/run_$v/params/* $R/all/params/; cp $R/run_$v/train_summary.md $R/summary_$v.md; cp $R/run_$v/$v/metrics.jsonl $R/metrics_$v.jsonl; done
+pack train "train_*.log summary_*.md metrics_*.jsonl cache.log"
+tar cf - -C $R/all params | split -b 15m - $OUT/params.tar.part
+L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); echo "eval budget ${L}s"
+timeout $(( L > 200 ? L - 50 : L )) python3 -m experiments.eval_posenet out=$R/all dataset=$DS max_frames=$EVAL_FRAMES n_points=500 \
+  progress=false compile_cache=/tmp/jc > $R/eval.log 2>&1; echo "eval rc=$?"; tail -40 $R/eval.log
+cp -r $R/all/eval $R/eval_out 2>/dev/null; pack eval "eval.log eval_out"
+L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); echo "mfcore budget ${L}s"
+if [ $L -gt 40 ]; then timeout $L python3 -m experiments.bench_mfcore n_objects=10 width=640 height=480 n_points=1000 \
+  icc_batch=[1,8] repeats=20 out=$R/mfcore > $R/mfcore.log 2>&1; echo "mfcore rc=$?"; tail -20 $R/mfcore.log; pack mfcore "mfcore.log mfcore"; fi
