@@ -11,7 +11,9 @@ Workloads (all after compilation; median / min of ``repeats`` timed calls, each 
 * ``render``: ``mf.fusion.render_slot_labels`` (instance tracking masks at ``render_stride``).
 * ``icc``: ``mf.icc.refine`` of ``n_objects`` objects x ``icc_iters`` iterations with ``n_points`` solid points
   each (real object point sets of ``objects``; early stopping off so every run does exactly icc_iters), and
-  ``refine_batch`` over ``icc_batch`` scenes (per-scene time reported).
+  ``refine_batch`` over ``icc_batch`` scenes (per-scene time reported). The 1-scene row also gives
+  ``ops_per_iter``: kernel-like HLO instructions of the compiled while-loop body per ICC iteration (see
+  :func:`loop_ops`); with such tiny work a GPU's time follows it.
 
 Targets of the issue, on one H100: ICC 10 objects x 30 iterations < 30 ms; fusing one 640 x 480 frame into
 10 object grids < 5 ms. Prints a table and writes ``out``/bench_mfcore.json (+ table.md).
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import pathlib
 import platform
+import re
 import sys
 import time
 
@@ -150,15 +153,54 @@ def icc_problem(cfg, seed: int = 0):
     return prob, np.stack(T_init)
 
 
+_HLO_FREE = {"parameter", "get-tuple-element", "tuple", "bitcast", "constant"}
+
+
+def loop_ops(hlo_text: str) -> dict:
+    """Kernel-like instructions (fusions, scatters, dots, copies, ...; not parameters, tuples, bitcasts, constants)
+    of an optimized HLO module's entry and of its while-loop bodies (nested calls counted inside), from
+    ``jax.jit(f).lower(...).compile().as_text()``. On a GPU, with tiny work, time follows the loop body's count."""
+    comps, cur = {}, None
+    for line in hlo_text.splitlines():
+        m = re.match(r"^(ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if m:
+            cur = comps.setdefault(m.group(2), [])
+            comps["ENTRY"] = m.group(2) if m.group(1) else comps.get("ENTRY")
+        elif line.startswith("}"):
+            cur = None
+        elif cur is not None:
+            mm = re.match(r"\s*(?:ROOT )?%?[\w.\-]+ = .*?\s([a-z][a-z0-9\-]*)\((.*)$", line)
+            if mm:
+                cur.append((mm.group(1), mm.group(2)))
+    bodies = []
+
+    def count(name):
+        n = 0
+        for op, rest in comps.get(name, []):
+            if op == "while":
+                bodies.append(count(re.search(r"body=%?([\w.\-]+)", rest).group(1)))
+            elif op == "call":
+                n += count(re.search(r"to_apply=%?([\w.\-]+)", rest).group(1))
+            elif op not in _HLO_FREE:
+                n += 1
+        return n
+
+    entry = count(comps["ENTRY"])
+    return {"entry_ops": entry, "loop_body_ops": bodies}
+
+
 def bench_icc(cfg) -> list[dict]:
     prob, T0 = icc_problem(cfg)
     p = icc.ICCParams(dim=cfg.dim, n_iters=cfg.icc_iters, patience=0)
     rows = []
     r = _timeit(lambda: icc.refine(p, prob, T0), cfg.repeats)
     res = icc.refine(p, prob, T0)
+    ops = loop_ops(icc._refine_jit.lower(p, prob, jnp.asarray(T0, jnp.float32)).compile().as_text())
+    per_trip = min(getattr(p, "unroll", 1), max(p.n_iters, 1))  # iterations per while-loop trip
     rows.append({"workload": "icc", "variant": "1 scene", "objects": cfg.n_objects, "dim": cfg.dim,
                  "image": "-", "iters": int(res.n_iters), "points": cfg.n_points, **r,
-                 "loss_init": float(res.loss_init), "loss_final": float(res.loss_final)})
+                 "loss_init": float(res.loss_init), "loss_final": float(res.loss_final),
+                 "ops_per_iter": round(sum(ops["loop_body_ops"]) / per_trip, 1), "iters_per_loop_trip": per_trip})
     for b in cfg.icc_batch:
         if b <= 1:
             continue

@@ -23,16 +23,27 @@ Design choices (our reading of the thesis): the point set of an object mixes sur
 samples (sdf approximated by the distance to the surface samples), so the "surface" grid peaks on the true surface
 where fusion puts the observed voxels; "inside" uses points deeper than delta_t, so the inside grid ends at the
 surface. Both normalisations follow MoreFusion's reference implementation (sums over all objects of the scene).
+
+Implementation (the loss is exactly the one above, as ``mf.voxel.occupancy_voxelize`` grids would give it; the test
+``test_loss_and_gradient_match_plain_voxel_grids`` checks value and gradient): one iteration is a short, fixed
+sequence of kernels, whatever the number of objects. All grids of all targets (channels inside / other / surface,
+a (N, 3, D+6, D+6, D+6) buffer padded so that every 4^3 stencil window that touches a grid lies inside it) come from
+ONE scatter-max with one 4^3 window per (target, source point); windows of points that touch no voxel of a grid
+are skipped by the scatter (out-of-bounds start), so no entry is written to a dump voxel (atomics on one address
+serialise on a GPU). The stencil is computed separably per axis. The gradient is one window gather of
+(grid, cotangent) per point (exact subgradient of the max). Both point sets are posed by one float32 matmul; Adam
+runs on q and t as one (N, 7) array; ``unroll`` iterations run per while-loop trip (after an early stop the
+remaining ones are masked).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 import scipy.spatial
 
 from mf import geometry as geo
@@ -62,9 +73,10 @@ class ICCParams:
     lr_trans: float = 0.001
     tol: float = 1e-4  # early stop: |loss_t - loss_{t-1}| < tol ...
     patience: int = 3  # ... for this many consecutive iterations (0 disables early stopping)
+    unroll: int = 5  # iterations per while-loop trip (an early stop wastes at most unroll - 1 masked iterations)
 
     def __post_init__(self):
-        if self.dim < 2 or self.n_iters < 0 or self.threshold <= 0 or self.patience < 0:
+        if self.dim < 2 or self.n_iters < 0 or self.unroll < 1 or self.threshold <= 0 or self.patience < 0:
             raise ValueError(f"ICCParams: invalid settings {self}")
 
 
@@ -213,9 +225,147 @@ def _check_problem(params: ICCParams, prob: ICCProblem) -> None:
     check_shape("origins", prob.origins, (n, 3))
 
 
-def _poses(q, t):
-    R = geo.quat_to_mat(q)  # normalises q
-    return R, t
+def _offsets(threshold: float) -> np.ndarray:
+    """Per-axis offsets o from ``floor(c)`` of the voxels that can lie closer than ``threshold`` voxels to a point
+    with continuous index c (|o - f| < threshold for f in [0, 1)): -1..2 for threshold 2, a K^3 = 64 stencil."""
+    return np.arange(int(np.floor(-threshold)) + 1, int(np.ceil(threshold)) + 1, dtype=np.int32)
+
+
+def _ordered_int(x):
+    # non-negative IEEE floats order like their bit patterns: an integer scatter-max is a float max
+    return jax.lax.bitcast_convert_type(x, jnp.int32 if x.dtype == jnp.float32 else jnp.int64)
+
+
+_N_CHAN = 3  # per target grid: 0 = own deep points ("inside"), 1 = other objects' deep points, 2 = own surface points
+
+
+def _splat_entries(c, valid, dim, threshold):
+    """Stencil of each source point c (T, S, 3) (continuous voxel index in target t's grid), computed separably per
+    axis (K offsets): d = ijk - c per axis (3, T, S, K), distance (T, S, K, K, K) in voxels, value (0 where not
+    closer than the threshold or invalid) and the stencil's first voxel (T, S, 3) in the grid padded by K - 1 voxels
+    on each side (the padded grid holds every window that can touch the grid)."""
+    off = _offsets(threshold)
+    base = jnp.floor(c)
+    d = [base[..., k, None] + jnp.asarray(off, c.dtype) - c[..., k, None] for k in range(3)]  # 3 x (T, S, K)
+    x_, y_, z_ = (slice(None), None, None), (None, slice(None), None), (None, None, slice(None))
+    e = lambda a, s: a[(Ellipsis,) + s]  # (T, S, K) -> broadcast along its axis of the (T, S, K, K, K) stencil
+    dist = jnp.sqrt(e(d[0] * d[0], x_) + e(d[1] * d[1], y_) + e(d[2] * d[2], z_))
+    val = jnp.where(valid[..., None, None, None] & (dist < threshold), 1.0 - dist / threshold, 0.0)
+    start = base.astype(jnp.int32) + int(off[-1])  # floor(c) + off[0] + (K - 1)
+    return jnp.stack(d), dist, val, start
+
+
+def _window_index(start, chan, dim, k):
+    """(T, S, 5) scatter / gather start indices (target, channel, x, y, z) of the K^3 windows into the padded
+    (T, _N_CHAN, P, P, P) buffer, P = dim + 2 (K - 1); windows not inside it (points that touch no voxel of the
+    grid) start at P, out of bounds: the scatter skips them, the gather fills them with zeros."""
+    p = dim + 2 * (k - 1)
+    inside = jnp.all((start >= 0) & (start <= p - k), -1, keepdims=True)
+    t = jnp.broadcast_to(jnp.arange(start.shape[0], dtype=jnp.int32)[:, None, None], chan.shape + (1,))
+    return jnp.concatenate([t, chan[..., None], jnp.where(inside, start, p)], -1)
+
+
+_SCATTER_DN = jax.lax.ScatterDimensionNumbers(update_window_dims=(2, 3, 4), inserted_window_dims=(0, 1),
+                                              scatter_dims_to_operand_dims=(0, 1, 2, 3, 4))
+_GATHER_DN = jax.lax.GatherDimensionNumbers(offset_dims=(2, 3, 4, 5), collapsed_slice_dims=(0, 1),
+                                            start_index_map=(0, 1, 2, 3, 4))
+
+
+def _splat_forward(c, chan, valid, dim, threshold):
+    _, _, val, start = _splat_entries(c, valid, dim, threshold)
+    k = val.shape[-1]
+    p = dim + 2 * (k - 1)
+    bits = _ordered_int(val)
+    buf = jax.lax.scatter_max(jnp.zeros((c.shape[0], _N_CHAN, p, p, p), bits.dtype),
+                              _window_index(start, chan, dim, k), bits, _SCATTER_DN,
+                              mode=jax.lax.GatherScatterMode.FILL_OR_DROP)
+    buf = jax.lax.bitcast_convert_type(buf, val.dtype)
+    return buf, val, start
+
+
+def _unpad(buf, dim):
+    lo = (buf.shape[-1] - dim) // 2
+    return buf[..., lo : lo + dim, lo : lo + dim, lo : lo + dim]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _splat(c, chan, valid, dim, threshold):
+    """Occupancy grids (thesis eqs. 3.6-3.9, as ``mf.voxel.occupancy_voxelize``) of all targets and channels in ONE
+    scatter-max of one K^3 window per point: c (T, S, 3) continuous voxel indices, chan (T, S) int32, valid (T, S)
+    bool -> (T, _N_CHAN, dim, dim, dim); voxel value 1 - min(delta_t, min distance to the channel's points) /
+    delta_t."""
+    return _unpad(_splat_forward(c, chan, valid, dim, threshold)[0], dim)
+
+
+def _splat_fwd(c, chan, valid, dim, threshold):
+    buf, val, start = _splat_forward(c, chan, valid, dim, threshold)
+    # save the scattered values: the winner test must compare the exact bits that were scattered
+    return _unpad(buf, dim), (buf, val, start, c, chan, valid)
+
+
+def _splat_bwd(dim, threshold, saved, g):
+    """Exact gradient of the max: each voxel's cotangent goes to the stencil entries that attain its value (exact
+    ties, a measure-zero event, each receive it); one window gather of (grid, cotangent) per point."""
+    buf, val, start, c, chan, valid = saved
+    d, dist, _, _ = _splat_entries(c, valid, dim, threshold)
+    k = val.shape[-1]
+    lo = (buf.shape[-1] - dim) // 2
+    g = jnp.pad(g.astype(buf.dtype), [(0, 0), (0, 0)] + [(lo, lo)] * 3)
+    both = jnp.stack([buf, g], -1)
+    at = jax.lax.gather(both, _window_index(start, chan, dim, k), _GATHER_DN, slice_sizes=(1, 1, k, k, k, 2),
+                        mode=jax.lax.GatherScatterMode.FILL_OR_DROP, fill_value=0)  # (T, S, K, K, K, 2)
+    coef = jnp.where((val > 0) & (at[..., 0] == val), at[..., 1], 0.0)
+    # d val / d c = (ijk - c) / (dist * threshold) within the threshold; separable sums over the stencil
+    w = coef / (jnp.where(dist > 0, dist, 1.0) * threshold)
+    grad_c = jnp.stack([jnp.sum(d[0] * jnp.sum(w, (-2, -1)), -1), jnp.sum(d[1] * jnp.sum(w, (-3, -1)), -1),
+                        jnp.sum(d[2] * jnp.sum(w, (-3, -2)), -1)], -1)
+    return grad_c.astype(c.dtype), None, None
+
+
+_splat.defvjp(_splat_fwd, _splat_bwd)
+
+
+def _target_sums(params, prob, p_in, p_sf, m_in, m_sf, lo: int, hi: int):
+    """Penalty / reward numerators and denominators (4, T) of the targets lo..hi-1 (static)."""
+    D, thr = params.dim, params.threshold
+    n, pi = p_in.shape[:2]
+    ps = p_sf.shape[1]
+    nt = hi - lo
+    o = prob.origins[lo:hi, None, :]
+    s = prob.pitches[lo:hi, None, None]
+    # sources of target t: the deep points of every object (own -> channel 0, others -> channel 1), then its own
+    # surface points (channel 2)
+    c = jnp.concatenate([(p_in.reshape(1, n * pi, 3) - o) / s, (p_sf[lo:hi] - o) / s], axis=1)  # (T, n*pi + ps, 3)
+    own = np.repeat(np.arange(n), pi)[None, :] == np.arange(lo, hi)[:, None]
+    chan = jnp.asarray(np.concatenate([np.where(own, 0, 1), np.full((nt, ps), 2)], 1).astype(np.int32))
+    act = prob.active[lo:hi]
+    valid = jnp.concatenate([jnp.broadcast_to(m_in.reshape(1, n * pi), (nt, n * pi)), m_sf[lo:hi]], 1) & act[:, None]
+    g = _splat(c, chan, valid, D, thr).reshape(nt, _N_CHAN, D**3)
+    inside, other, surface = g[:, 0], g[:, 1], g[:, 2]
+    no_entry = jnp.maximum(prob.grid_no_entry[lo:hi].reshape(nt, -1), other)
+    target = prob.grid_target[lo:hi].reshape(nt, -1) * act[:, None]
+    return jnp.sum(jnp.stack([inside * no_entry, inside, surface * target, target]), -1)
+
+
+_TARGET_CHUNK = 16  # more objects than this: targets in chunks (memory grows with N^2 points x stencil)
+
+
+def _loss(params: ICCParams, prob: ICCProblem, quat, trans):
+    # pose both point sets with one matmul (one more for the pose gradient); full float32 precision: a GPU's
+    # default (TF32, 10-bit mantissa) would move the points by ~0.1 mm, a visible fraction of a voxel
+    R = geo.quat_to_mat(quat)  # normalises q
+    pts = jnp.concatenate([prob.inside_points, prob.surface_points], 1)  # loop-invariant
+    p_world = jnp.einsum("nij,npj->npi", R, pts, precision=jax.lax.Precision.HIGHEST) + trans[:, None, :]
+    pi = prob.inside_points.shape[1]
+    p_in, p_sf = p_world[:, :pi], p_world[:, pi:]  # (N, Pi, 3), (N, Ps, 3) world
+    m_in = prob.inside_mask & prob.active[:, None]
+    m_sf = prob.surface_mask & prob.active[:, None]
+    n = p_in.shape[0]
+    k = -(-n // _TARGET_CHUNK)
+    bounds = np.linspace(0, n, k + 1).round().astype(int)
+    sums = sum(jnp.sum(_target_sums(params, prob, p_in, p_sf, m_in, m_sf, int(a), int(b)), -1)
+               for a, b in zip(bounds[:-1], bounds[1:]))  # (4,)
+    return sums[0] / (sums[1] + 1e-9) - sums[2] / (sums[3] + 1e-9)
 
 
 def icc_loss(params: ICCParams, prob: ICCProblem, quat: jax.Array, trans: jax.Array) -> jax.Array:
@@ -226,72 +376,50 @@ def icc_loss(params: ICCParams, prob: ICCProblem, quat: jax.Array, trans: jax.Ar
     return _loss(params, prob, quat, trans)
 
 
-def _loss(params: ICCParams, prob: ICCProblem, quat, trans):
-    D, thr = params.dim, params.threshold
-    n, pi = prob.inside_points.shape[:2]
-    R, t = _poses(quat, trans)
-    pose = lambda p: jnp.einsum("nij,npj->npi", R, p) + t[:, None, :]
-    p_in = pose(prob.inside_points)  # (N, Pi, 3) world
-    p_sf = pose(prob.surface_points)  # (N, Ps, 3)
-    m_in = prob.inside_mask & prob.active[:, None]
-    m_sf = prob.surface_mask & prob.active[:, None]
-    all_in = p_in.reshape(-1, 3)
-    obj_of = jnp.repeat(jnp.arange(n), pi)
-
-    def per_target(i):
-        o, s = prob.origins[i], prob.pitches[i]
-        inside = voxel._occupancy_impl(p_in[i], o, s, D, thr, m_in[i])
-        surface = voxel._occupancy_impl(p_sf[i], o, s, D, thr, m_sf[i])
-        other = voxel._occupancy_impl(all_in, o, s, D, thr, m_in.reshape(-1) & (obj_of != i))
-        no_entry = jnp.maximum(prob.grid_no_entry[i], other)
-        a = prob.active[i]
-        return (
-            jnp.where(a, jnp.sum(inside * no_entry), 0.0),
-            jnp.where(a, jnp.sum(inside), 0.0),
-            jnp.where(a, jnp.sum(surface * prob.grid_target[i]), 0.0),
-            jnp.where(a, jnp.sum(prob.grid_target[i]), 0.0),
-        )
-
-    idx = jnp.arange(n)
-    pen_num, pen_den, rew_num, rew_den = jax.lax.map(per_target, idx) if n > 16 else jax.vmap(per_target)(idx)
-    penalty = jnp.sum(pen_num) / (jnp.sum(pen_den) + 1e-9)
-    reward = jnp.sum(rew_num) / (jnp.sum(rew_den) + 1e-9)
-    return penalty - reward
+_B1, _B2, _EPS = 0.9, 0.999, 1e-8  # Adam (optax.adam defaults)
 
 
 def _refine_impl(params: ICCParams, prob: ICCProblem, T_init):
     q0, t0 = geo.se3_to_quat_pos(T_init)
-    opt_q = optax.adam(params.lr_quat)
-    opt_t = optax.adam(params.lr_trans)
-    loss_grad = jax.value_and_grad(lambda q, t: _loss(params, prob, q, t), argnums=(0, 1))
-    losses0 = jnp.full((max(params.n_iters, 1),), jnp.nan, jnp.float32)
+    x0 = jnp.concatenate([q0, t0], -1)  # (N, 7): Adam on q and t at once, one learning rate per column
+    lr = jnp.asarray([params.lr_quat] * 4 + [params.lr_trans] * 3, x0.dtype)
+    loss_grad = jax.value_and_grad(lambda x: _loss(params, prob, x[:, :4], x[:, 4:]))
+    act = prob.active[:, None]
+    n_iters = params.n_iters
+    iters = jnp.arange(max(n_iters, 1))
 
-    def cond(c):
-        it, flat = c[0], c[1]
-        go = it < params.n_iters
-        if params.patience > 0:
-            go = go & (flat < params.patience)
-        return go
+    def go_on(it, flat):
+        go = it < n_iters
+        return go & (flat < params.patience) if params.patience > 0 else go
+
+    def step(c):
+        it, flat, prev, x, m, v, losses = c
+        loss, g = loss_grad(x)
+        g = jnp.where(act, g, 0.0)
+        m2 = _B1 * m + (1 - _B1) * g
+        v2 = _B2 * v + (1 - _B2) * g * g
+        k = (it + 1).astype(x.dtype)
+        upd = (m2 / (1 - _B1**k)) / (jnp.sqrt(v2 / (1 - _B2**k)) + _EPS)
+        flat2 = jnp.where(jnp.abs(loss - prev) < params.tol, flat + 1, 0)
+        new = (it + 1, flat2, loss, x - lr * upd, m2, v2, jnp.where(iters == it, loss, losses))
+        go = go_on(it, flat)  # an early stop freezes the state: the remaining unrolled steps do nothing
+        return tuple(jax.tree_util.tree_map(lambda a, b: jnp.where(go, a, b), new, c))
 
     def body(c):
-        it, flat, prev, q, t, sq, st, losses = c
-        loss, (gq, gt) = loss_grad(q, t)
-        act = prob.active[:, None]
-        gq, gt = jnp.where(act, gq, 0.0), jnp.where(act, gt, 0.0)
-        uq, sq = opt_q.update(gq, sq, q)
-        ut, st = opt_t.update(gt, st, t)
-        q, t = optax.apply_updates(q, uq), optax.apply_updates(t, ut)
-        flat = jnp.where(jnp.abs(loss - prev) < params.tol, flat + 1, 0)
-        return it + 1, flat, loss, q, t, sq, st, losses.at[it].set(loss)
+        for _ in range(min(params.unroll, max(n_iters, 1))):  # fewer loop trips (a GPU syncs on every trip)
+            c = step(c)
+        return c
 
-    init = (jnp.int32(0), jnp.int32(0), jnp.float32(jnp.inf), q0, t0, opt_q.init(q0), opt_t.init(t0), losses0)
-    it, _, _, q, t, _, _, losses = jax.lax.while_loop(cond, body, init)
+    z = jnp.zeros_like(x0)
+    init = (jnp.int32(0), jnp.int32(0), jnp.asarray(jnp.inf, x0.dtype), x0, z, z,
+            jnp.full((max(n_iters, 1),), jnp.nan, x0.dtype))
+    it, _, _, x, _, _, losses = jax.lax.while_loop(lambda c: go_on(c[0], c[1]), body, init)
+    q, t = x[:, :4], x[:, 4:]
     loss_final = _loss(params, prob, q, t)
-    q = geo.quat_normalize(q)
-    T = geo.se3_from_quat_pos(q, t)
+    loss_init = losses[0] if n_iters > 0 else loss_final  # the first iteration evaluates the initial poses
+    T = geo.se3_from_quat_pos(geo.quat_normalize(q), t)
     T = jnp.where(prob.active[:, None, None], T, T_init)
-    return ICCResult(T_world_cad=T, loss_init=_loss(params, prob, q0, t0), loss_final=loss_final, n_iters=it,
-                     losses=losses[: params.n_iters])
+    return ICCResult(T_world_cad=T, loss_init=loss_init, loss_final=loss_final, n_iters=it, losses=losses[:n_iters])
 
 
 _refine_jit = jax.jit(_refine_impl, static_argnums=0)

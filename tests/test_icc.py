@@ -1,3 +1,4 @@
+import dataclasses
 import itertools
 
 import jax
@@ -125,6 +126,73 @@ def test_loss_gradient_finite_difference():
                 lm = loss(q - d, t) if arr is q else loss(q, t - d)
                 fd[idx] = (lp - lm) / (2 * eps)
             np.testing.assert_allclose(np.asarray(g), fd, rtol=2e-3, atol=2e-3 * np.abs(fd).max())
+
+
+def reference_loss(prob, q, t):
+    """The ICC loss written plainly with mf.voxel.occupancy_voxelize, one grid at a time (thesis eqs. 3.10-3.14)."""
+    R = geo.quat_to_mat(q)
+    pose = lambda p: jnp.einsum("nij,npj->npi", R, p) + t[:, None, :]
+    p_in, p_sf = pose(prob.inside_points), pose(prob.surface_points)
+    act = prob.active
+    m_in, m_sf = prob.inside_mask & act[:, None], prob.surface_mask & act[:, None]
+    n = len(act)
+    pen_num = pen_den = rew_num = rew_den = 0.0
+    for i in range(n):
+        occ = lambda pts, m: voxel.occupancy_voxelize(pts, prob.origins[i], prob.pitches[i], D, 2.0, m)
+        others = np.array([j for j in range(n) if j != i])
+        other = occ(p_in[others].reshape(-1, 3), m_in[others].reshape(-1))
+        inside, surface = occ(p_in[i], m_in[i]), occ(p_sf[i], m_sf[i])
+        a = act[i]
+        pen_num += jnp.where(a, jnp.sum(inside * jnp.maximum(prob.grid_no_entry[i], other)), 0.0)
+        pen_den += jnp.where(a, jnp.sum(inside), 0.0)
+        rew_num += jnp.where(a, jnp.sum(surface * prob.grid_target[i]), 0.0)
+        rew_den += jnp.where(a, jnp.sum(prob.grid_target[i]), 0.0)
+    return pen_num / (pen_den + 1e-9) - rew_num / (rew_den + 1e-9)
+
+
+def test_loss_and_gradient_match_plain_voxel_grids():
+    """The fused implementation (all targets and channels in one scatter) computes exactly the thesis loss of
+    per-grid occupancy voxelizations: three interpenetrating observed boxes (different grid pitches) and an
+    inactive object lying among them."""
+    (pts, sdf, m), surf = box_points(300)
+    centers = [np.array([0.0, 0.0, 0.05]), np.array([0.06, 0.02, 0.05]), np.array([0.02, 0.07, 0.06]),
+               np.array([0.03, 0.03, 0.05])]
+    obs = [observed_box(c, surf) for c in centers]
+    pitch = np.array([PITCH, 1.1 * PITCH, 0.9 * PITCH, PITCH], np.float32)
+    prob = icc.make_problem(np.stack([pts] * 4), np.stack([sdf] * 4), np.stack([m] * 4), np.stack([o[0] for o in obs]),
+                            np.stack([o[1] for o in obs]), np.stack([o[2] for o in obs]), pitch,
+                            active=[True, True, True, False])
+    vg_got = jax.jit(jax.value_and_grad(lambda q, t: icc.icc_loss(PARAMS, prob, q, t), argnums=(0, 1)))
+    vg_want = jax.jit(jax.value_and_grad(lambda q, t: reference_loss(prob, q, t), argnums=(0, 1)))
+    rng = np.random.default_rng(3)
+    for _ in range(2):
+        q = jnp.asarray(np.array([1.0, 0, 0, 0]) + 0.1 * rng.normal(size=(4, 4)), jnp.float32)
+        t = jnp.asarray(np.stack(centers) + 0.01 * rng.normal(size=(4, 3)), jnp.float32)
+        (got, g_got), (want, g_want) = vg_got(q, t), vg_want(q, t)
+        assert float(want) > -0.9 and abs(float(want)) > 1e-3  # penalty and reward both present
+        np.testing.assert_allclose(float(got), float(want), rtol=1e-5, atol=1e-6)
+        for a, b in zip(g_got, g_want):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4 * np.abs(b).max())
+        assert np.all(np.asarray(g_got[0])[3] == 0) and np.all(np.asarray(g_got[1])[3] == 0)  # inactive
+
+
+def test_unrolled_loop_matches_single_steps_with_early_stop():
+    """Several iterations per loop trip (ICCParams.unroll) give exactly the iteration-by-iteration result, also
+    when the early stop falls inside a trip."""
+    (pts, sdf, m), surf = box_points()
+    c = np.array([0.3, -0.1, 0.05])
+    prob = one_box_problem(c, surf, pts, sdf, m)
+    T0 = np.stack([T_at(c + np.array([0.004, -0.003, 0.002])), T_at(c)])
+    p1 = icc.ICCParams(dim=D, n_iters=12, tol=2e-3, patience=2, unroll=1)
+    p5 = dataclasses.replace(p1, unroll=5)
+    r1, r5 = icc.refine(p1, prob, T0), icc.refine(p5, prob, T0)
+    n = int(r1.n_iters)
+    assert 2 < n < 12 and n % 5 != 0  # stopped early, inside a trip of 5
+    assert int(r5.n_iters) == n
+    np.testing.assert_array_equal(np.isnan(np.asarray(r1.losses)), np.arange(12) >= n)
+    np.testing.assert_allclose(np.asarray(r5.losses), np.asarray(r1.losses), rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(r5.T_world_cad), np.asarray(r1.T_world_cad), atol=1e-6)
+    assert float(r1.loss_init) == float(r1.losses[0])
 
 
 def test_does_not_move_correct_object_pulls_back_displaced_one_batch_matches_single():
