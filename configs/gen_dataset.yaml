@@ -7,6 +7,7 @@ objects: primitives               # object set: primitives | ycb
 objects_dir: null                 # folder of the set's meshes (ycb: .../models); null = the set's default
 objects_per_pile: [3, 8]          # MIN,MAX distinct objects per pile (uniform per scene)
 seed: 0
+scene_range: null                # START,STOP: render only these scene ids (piles.npz still has all; shards / val only)
 workers: 1                        # render processes (1 = in this process; GPU host: number of cores)
 val_ratio: 0.16666666666666666    # val scenes / all scenes (MoreFusion: 200 of 1200), last scene ids are val
 # camera

@@ -44,7 +44,7 @@ from sim import io as sio  # noqa: E402
 _TAG_N_OBJECTS = 1 << 20
 _TAG_CAMERA = (1 << 20) + 1
 # config keys that do not change the content of the output (excluded from the manifest meta)
-_NON_CONTENT_KEYS = ("out", "workers", "progress", "manifest_flush_s", "pile_threads")
+_NON_CONTENT_KEYS = ("out", "workers", "progress", "manifest_flush_s", "pile_threads", "scene_range")
 
 
 # ------------------------------------------------------------------------------------------------ planning
@@ -69,6 +69,10 @@ def check_config(cfg: dict) -> None:
         raise ValueError(f"compress_level must be in 0..9, got {cfg['compress_level']}")
     if cfg["pile_backend"] not in ("mujoco", "mjx"):
         raise ValueError(f"pile_backend must be 'mujoco' or 'mjx', got {cfg['pile_backend']!r}")
+    sr = cfg.get("scene_range")
+    if sr is not None and (len(sr) != 2 or not (0 <= int(sr[0]) < int(sr[1]) <= int(cfg["scenes"]))):
+        raise ValueError(f"scene_range must be null or START,STOP with 0 <= START < STOP <= scenes "
+                         f"({cfg['scenes']}), got {sr}")
     el = cfg["elevation_deg"]
     if len(el) != 2 or not (0.0 <= el[0] <= el[1] <= 90.0):
         raise ValueError(f"elevation_deg must be LO,HI with 0 <= LO <= HI <= 90, got {el}")
@@ -319,14 +323,16 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
     n_frames = int(cfg["frames"]) + int(bool(cfg["top_down"]))
     done = shard.done
     jobs = []
-    for s in range(int(cfg["scenes"])):
+    sr = cfg.get("scene_range")
+    scene_ids = range(int(cfg["scenes"])) if sr is None else range(int(sr[0]), int(sr[1]))
+    for s in scene_ids:
         todo = [f for f in range(n_frames) if frame_key(s, f) not in done]
         if todo:
             N = int(pile["n_objects"][s])
             jobs.append({"scene": s, "split": split_of[s], "class_ids": pile["class_ids"][s, :N],
                          "T_world_obj": pile["T_world_obj"][s, :N], "frames": todo, "root": str(root)})
     total = sum(len(j["frames"]) for j in jobs)
-    skipped = int(cfg["scenes"]) * n_frames - total
+    skipped = len(scene_ids) * n_frames - total
 
     pending: dict[str, dict] = {}
     last_flush = time.perf_counter()

@@ -279,3 +279,23 @@ def test_top_down_frame(tmp_path):
         np.testing.assert_allclose(T[:3, 2], [0, 0, -1], atol=1e-9)  # looks straight down
         assert T[2, 3] == pytest.approx(cfg["distance"])
         assert (fr["instance_label"] > 0).any()
+
+
+def test_scene_range_renders_the_same_frames_as_the_full_job(tmp_path, dataset):
+    """A shard (scene_range) writes exactly its scenes' frames, byte-identical in content to the full job's."""
+    root, cfg, _ = dataset
+    part = tmp_path / "part"
+    summary = gd.generate(make_cfg(part, scene_range="[1,2]"))
+    assert summary["frames_written"] == 3 and summary["frames_skipped"] == 0
+    assert [p.parent.name for p in frames_of(part)] == ["00000001"] * 3
+    for p in frames_of(part):
+        x, y = data.read_frame(p), data.read_frame(root / p.relative_to(part))
+        for k in data.FRAME_SCHEMA:
+            if k == "depth":
+                np.testing.assert_allclose(x[k], y[k], rtol=0, atol=2e-6)
+            else:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+    # the manifest meta does not depend on the range: a later full run resumes this folder
+    assert gd.generate(make_cfg(part))["frames_skipped"] == 3
+    with pytest.raises(ValueError, match="scene_range"):
+        gd.generate(make_cfg(tmp_path / "bad", scene_range="[1,5]"))
