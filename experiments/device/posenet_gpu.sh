@@ -2,6 +2,9 @@
 # dataset"), train instance cache, three variants trained concurrently (one process each, sharing the GPU), then the
 # evaluation. A rerun on the same warm machine reuses the dataset / cache and resumes each variant's checkpoint.
 #   TRAIN_MIN (default 3.5) minutes of training per variant, EVAL_FRAMES (default 150) val frames, FRAMES (3000).
+# Measured on an H200 host (2026-12-13): dataset 79 s, train cache of 3000 frames 209 s, compile + first step ~80 s per
+# variant, then 0.044 s/step (morefusion, batch 32, 3 processes sharing the GPU). With LIMIT=420, TRAIN_MIN=2.5 no time
+# was left for the evaluation: give the evaluation its own warm call (same machine: dataset and params stay in /tmp).
 [ -n "$NO_SETUP" ] || source experiments/device/setup.sh
 R=${R:-/tmp/pn}; DS=${DS:-/tmp/ds_prim}; mkdir -p $R; T0=$(date +%s)
 TRAIN_MIN=${TRAIN_MIN:-3.5}; EVAL_FRAMES=${EVAL_FRAMES:-150}; FRAMES=${FRAMES:-3000}
@@ -29,8 +32,9 @@ mkdir -p $R/all/params; for v in morefusion morefusion-occ densefusion; do tail 
   cp $R/run_$v/params/* $R/all/params/; cp $R/run_$v/train_summary.md $R/summary_$v.md; cp $R/run_$v/$v/metrics.jsonl $R/metrics_$v.jsonl; done
 pack train "train_*.log summary_*.md metrics_*.jsonl cache.log"
 tar cf - -C $R/all params | split -b 15m - $OUT/params.tar.part
-L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); echo "eval budget ${L}s"
-timeout $(( L > 200 ? L - 50 : L )) python3 -m experiments.eval_posenet out=$R/all dataset=$DS max_frames=$EVAL_FRAMES n_points=500 \
+L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); L=$(( L > 200 ? L - 50 : L )); echo "eval budget ${L}s"
+[ $L -lt 30 ] && { echo "no time left for the evaluation (run eval_posenet on the carried-back params)"; exit 0; }
+timeout $L python3 -m experiments.eval_posenet out=$R/all dataset=$DS max_frames=$EVAL_FRAMES n_points=500 \
   progress=false compile_cache=/tmp/jc > $R/eval.log 2>&1; echo "eval rc=$?"; tail -40 $R/eval.log
 cp -r $R/all/eval $R/eval_out 2>/dev/null; pack eval "eval.log eval_out"
 L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); echo "mfcore budget ${L}s"
