@@ -127,8 +127,11 @@ def refine_icc(T_init, arrays, oset, model_cfg, cfg, level: str):
         pts[ci] = icc.object_points_sdf(oc.solid_points, oc.surface_points, cfg.icc.n_points, seed=ci)
     out = np.array(T_init, np.float32)
     frame_key = arrays["scene"].astype(np.int64) * 100000 + arrays["frame"]
-    Nmax = cfg.max_objects
-    for key in np.unique(frame_key):
+    keys, counts = np.unique(frame_key, return_counts=True)
+    # one compiled size for all frames: the most objects in a frame (ICC cost grows with N^2; max_objects is only
+    # the fusion slot count)
+    Nmax = int(min(cfg.max_objects, counts.max()))
+    for key in keys:
         idx = np.flatnonzero(frame_key == key)[:Nmax]
         n = len(idx)
         pad = np.concatenate([idx, np.full(Nmax - n, idx[0])])
