@@ -7,6 +7,7 @@ classes: []                # class ids to use; [] = every class of the set (mixe
 batch: 64                  # MJX drops per call (the timed batch)
 batch_sweep: []            # extra batch sizes for the base settings, e.g. [4096,16384,65536,131072]
 repeats: 1                 # timed MJX calls per lever (min is reported)
+stream_factor: 4           # lever "stream": batch x stream_factor drops through batch refilled environments
 native_drops: 64           # drops timed on the native backend with the same settings (0: skip)
 native_threads: 0          # 0 = all cores
 quality_drops: 64          # first N drops compared to the high-accuracy native reference

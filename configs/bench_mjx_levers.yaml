@@ -5,6 +5,7 @@ objects_dir: null
 cache_dir: null
 classes: [2, 3, 7]         # class ids forming the set ([] = whole set); piles use objects_per_pile distinct ones
 objects_per_pile: 2
+composition: per_pile      # per_pile (one slot per class, unused parked) | per_batch (model of one class combination)
 batch: 2                   # piles per MJX call
 native_piles: 2            # piles of the second batch timed on native MuJoCo (0: skip)
 quality_piles: 2           # piles of the second batch in the native quality reference

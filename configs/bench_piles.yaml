@@ -27,3 +27,11 @@ speed_threshold: 0.01
 max_retries: 2
 timestep: 0.004
 render_size: 128
+# solver / MJX settings (same physics on both backends; mjx_* only change how MJX computes it)
+iterations: 20              # solver iterations (SceneOptions.iterations)
+ls_iterations: 10           # line-search iterations
+stop_fraction: 1.0          # a phase ends once this fraction of its piles is settled (1: wait for all)
+mjx_collision: grouped      # grouped (pairs grouped by padded mesh shape: few collision functions) | mjx (MJX's driver)
+mjx_pad: bucket             # grouped: exact | bucket (edge-count buckets) | vbucket (vertex-count) | max (one shape)
+max_contact_points: -1      # MJX: keep the N deepest contacts per condim (-1: all; native ignores it)
+max_geom_pairs: -1          # MJX: bounding-sphere top-N pairs per collision group (-1: all; native ignores it)

@@ -63,9 +63,28 @@ LEVERS: dict[str, tuple[dict, str]] = {
     "hulls_maxcon8": ({"collision": "hulls", "max_contact_points": 8}, "most of the gap to union closes"),
     "unionv32": ({"union_max_vertices": 32}, "~same speed (plane-convex is linear in vertices, cheap)"),
     "unionv16": ({"union_max_vertices": 16}, "~same speed; cans become 8-gons: rest poses change"),
+    "stream": ({"_stream": True}, "refill each environment with the next drop once its drop is done (on device): no waiting "
+               "for the slowest drop; ~2-3x the batched rate (mean settle 0.56 s of the 2 s batch), same per-drop results"),
+    "dt6ms": ({"timestep": 0.006}, "~1.2x fewer steps; penetration grows (7.5 ms failed on CPU)"),
+    "tol2x": ({"lin_tol": 0.02, "ang_tol": 0.2}, "drops settle one or two chunks earlier; rest poses unchanged"),
+    "maxt1.5": ({"max_time": 1.5}, "stream: rolling cans give up at 1.5 s (settled fraction -0.5 %)"),
     "layout_single": ({"_layout": "single"}, "cost ~ 1 drop per env-step"),
     "layout_multi": ({"_layout": "multi"}, "K bodies per env: dense nv=6K solver, cost >> K single drops"),
 }
+
+
+def lever(name: str) -> tuple[dict, str]:
+    """Overrides and prediction of lever ``name``; ``a+b`` combines levers (later ones win)."""
+    parts = name.split("+")
+    unknown = [p for p in parts if p not in LEVERS]
+    if unknown:
+        raise ValueError(f"unknown levers {unknown}; valid: {list(LEVERS)} (combine with '+') or 'all'")
+    if len(parts) == 1:
+        return LEVERS[name]
+    over: dict = {}
+    for p in parts:
+        over.update(LEVERS[p][0])
+    return over, "combination of " + ", ".join(parts)
 
 
 def hardware() -> dict:
@@ -232,8 +251,12 @@ def multibody_mjcf(classes, dcfg) -> str:
 
 def _n_compiled(scene):
     """Number of compiled variants of the scene's MJX drop function (None if JAX hides it)."""
+    return _n_compiled_fn(scene._mjx_fn)
+
+
+def _n_compiled_fn(fn):
     try:
-        return int(scene._mjx_fn._cache_size())
+        return int(fn._cache_size())
     except AttributeError:
         return None
 
@@ -241,13 +264,14 @@ def _n_compiled(scene):
 def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
     from sim import drops
 
-    over, prediction = LEVERS[name]
+    over, prediction = lever(name)
     over = dict(over)
     layout = over.pop("_layout", None)
+    stream = over.pop("_stream", None)
     d = dataclasses.asdict(base_dcfg)
     d.update(over)
     dcfg = drops.DropConfig.from_mapping(d)
-    row = {"lever": name, "prediction": prediction, "overrides": LEVERS[name][0]}
+    row = {"lever": name, "prediction": prediction, "overrides": lever(name)[0]}
     if layout is not None:
         row.update(layout_rate(classes, dcfg, cfg.layout_drops, cfg.layout_steps, layout))
         row["rate"] = row["drop_steps_per_s"]
@@ -255,25 +279,32 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
     t = time.perf_counter()
     scene = drops.make_drop_scene(classes, dcfg)
     row["build_s"] = time.perf_counter() - t
-    n = cfg.batch
+    if stream:  # cfg.stream_factor x batch drops through batch refilled environments
+        n = cfg.batch * cfg.stream_factor
+        call = lambda c, q, p: drops.drop_mjx_stream(scene, c, q, p, slots=cfg.batch)  # noqa: E731
+        compiled = lambda: _n_compiled_fn(scene._stream)  # noqa: E731
+    else:
+        n = cfg.batch
+        call = lambda c, q, p: drops.drop_mjx(scene, c, q, p)  # noqa: E731
+        compiled = lambda: _n_compiled(scene)  # noqa: E731
     cid1, q1, p1 = (x[:n] for x in ref_cache["warmup"])  # compile call: other poses, same shape
     cid2, q2, p2 = (x[:n] for x in ref_cache["requests"])
     t = time.perf_counter()
-    drops.drop_mjx(scene, cid1, q1, p1)
+    call(cid1, q1, p1)
     t_first = time.perf_counter() - t
     runs = []
     for _ in range(max(1, cfg.repeats)):
         t = time.perf_counter()
-        r = drops.drop_mjx(scene, cid2, q2, p2)
+        r = call(cid2, q2, p2)
         runs.append(time.perf_counter() - t)
     t_run = min(runs)
     row.update(
-        batch=cfg.batch, compile_s=max(0.0, t_first - t_run), run_s=t_run, sim_time_s=float(r.sim_time),
-        rate=cfg.batch / t_run, settled_rate=float(r.settled.sum()) / t_run,
-        recompiled=_n_compiled(scene) not in (1, None),
+        batch=n, slots=cfg.batch, compile_s=max(0.0, t_first - t_run), run_s=t_run, sim_time_s=float(r.sim_time),
+        rate=n / t_run, settled_rate=float(r.settled.sum()) / t_run,
+        recompiled=compiled() not in (1, None),
     )
     # native, same settings, all cores
-    nn = min(cfg.native_drops, cfg.batch)
+    nn = min(cfg.native_drops, n)
     if nn > 0:
         t = time.perf_counter()
         rn = drops.drop_native(scene, cid2[:nn], q2[:nn], p2[:nn], nthread=cfg.native_threads or None)
@@ -284,6 +315,11 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
     if nn > 0:
         row["native_quality"] = quality(rn, ref_cache["ref"].take(np.arange(min(nn, len(ref_cache["ref"])))), p2[:, :2], cfg.drift_limit)
     return row
+
+
+def _batch_label(r: dict) -> str:
+    slots = r.get("slots", r["batch"])
+    return f"{r['batch']}" if slots == r["batch"] else f"{r['batch']} ({slots} slots)"
 
 
 def fmt_table(rows: list[dict], hw: dict) -> str:
@@ -307,7 +343,7 @@ def fmt_table(rows: list[dict], hw: dict) -> str:
             continue
         q = r["quality"]
         lines.append(
-            f"| {r['lever']} | {r['batch']} | {r['rate']:.4g} | {r['settled_rate']:.4g} | {r.get('native_rate', float('nan')):.4g} | "
+            f"| {r['lever']} | {_batch_label(r)} | {r['rate']:.4g} | {r['settled_rate']:.4g} | {r.get('native_rate', float('nan')):.4g} | "
             f"{r.get('speedup', float('nan')):.2f} | {r['compile_s']:.1f} | {r['sim_time_s']:.2f} | {q['settled']:.3f} | "
             f"{q['pen_p99_mm']:.2f} | {q['height_w1_mm']:.2f} | {q['same_face']:.2f} | {'yes' if q['pass'] else 'NO'}"
             f"{' (recompiled!)' if r['recompiled'] else ''} | {r['prediction']} |"
@@ -331,9 +367,9 @@ def main(argv=None) -> dict:
     from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json
 
     levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)
-    unknown = [lv for lv in levers if lv not in LEVERS and not lv.startswith("batch")]
-    if unknown:
-        raise ValueError(f"unknown levers {unknown}; valid: {list(LEVERS)} or 'all'")
+    for lv in levers:
+        if not lv.startswith("batch"):
+            lever(lv)  # raises ValueError naming unknown levers
     sweep = [int(b) for b in cfg.batch_sweep]
     oset = objects.load_object_set(cfg.object_set, cfg.objects_dir, cfg.cache_dir)
     classes = [oset.by_id(int(i)) for i in cfg.classes] if cfg.classes else list(oset)
@@ -349,7 +385,8 @@ def main(argv=None) -> dict:
 
     # shared: request set for timing/quality, and the high-accuracy native reference on its first rows
     base_scene = drops.make_drop_scene(classes, base, mjx_backend=False)
-    n_max = max([cfg.batch] + sweep)
+    n_stream = cfg.batch * cfg.stream_factor if any("_stream" in lever(lv)[0] for lv in levers if not lv.startswith("batch")) else 0
+    n_max = max([cfg.batch, n_stream] + sweep)
     req1 = requests(base_scene, n_max, cfg.seed, cfg.clearance, ids)
     req2 = requests(base_scene, n_max, cfg.seed + 1, cfg.clearance, ids)  # row i is the same for every batch size
     nq = min(cfg.quality_drops, cfg.batch)
@@ -376,7 +413,7 @@ def main(argv=None) -> dict:
         try:
             row = run_lever(name, run_cfg, classes, base, ids, run_ref)
         except Exception as e:  # a lever that does not run (unsupported option, OOM) is a result too
-            row = {"lever": name, "prediction": LEVERS[name][1], "error": f"{type(e).__name__}: {e}"[:500]}
+            row = {"lever": name, "prediction": lever(name)[1], "error": f"{type(e).__name__}: {e}"[:500]}
         row["hardware"] = hw
         atomic_write_json(pathlib.Path(cfg.out) / f"{name}.json", row)
         out.add(name, {k: row[k] for k in ("rate", "compile_s", "error") if k in row})

@@ -30,22 +30,51 @@ import time
 import numpy as np
 
 LEVERS: dict[str, tuple[dict, str]] = {
-    "base": ({}, "reference: sim.scene.SceneOptions defaults (dt 4 ms, implicitfast, Newton 20/10)"),
+    "base": ({}, "reference: sim.scene.SceneOptions defaults (dt 4 ms, implicitfast, Newton 20/10), grouped collision (bucket)"),
+    "mjx_driver": ({"params": {"mjx_collision": "mjx"}}, "MJX's own collision driver (one function per mesh pair): "
+                   "same piles, compile several times longer (8 convex objects: 45 vs 7-10 functions)"),
+    "pad_exact": ({"params": {"mjx_pad": "exact"}}, "fewest FLOPs per step, more groups (longer compile)"),
+    "pad_vbucket": ({"params": {"mjx_pad": "vbucket"}}, "vertex-count buckets: fewer groups than bucket, more padding"),
+    "pad_max": ({"params": {"mjx_pad": "max"}}, "3 groups: fastest compile, ~1.5-2x more collision FLOPs"),
     "iters10_ls8": ({"options": {"iterations": 10, "ls_iterations": 8}}, "~1.3x faster than base, same quality"),
+    "iters10_ls4": ({"options": {"iterations": 10, "ls_iterations": 4}}, "line search runs all ls_iterations under vmap: faster"),
     "iters4_ls4": ({"options": {"iterations": 4, "ls_iterations": 4}}, "~1.8x faster; stacked objects may creep (more unstable)"),
     "iters2_ls4": ({"options": {"iterations": 2, "ls_iterations": 4}}, "~2x faster; NaN poses within 200 steps (seen before)"),
+    "tol1e-6": ({"options": {"tolerance": 1e-6}}, "earlier solver exit (vmapped while loop waits for the slowest env)"),
     "euler": ({"options": {"integrator": "euler"}}, "slightly faster (no implicit damping term), same quality"),
     "dt5ms": ({"options": {"timestep": 0.005}}, "~1.25x fewer steps per settled pile; passes"),
     "dt8ms": ({"options": {"timestep": 0.008}}, "~2x fewer steps; deeper penetration, maybe fails"),
     "elliptic": ({"options": {"cone": "elliptic"}}, "slower in MJX (cone projection), similar piles"),
     "cg": ({"options": {"solver": "cg"}}, "slower: CG needs more iterations than Newton"),
     "convex": ({"params": {"collision": "convex"}}, "much faster + faster compile for multi-hull sets; coarser piles"),
-    "maxcon64": ({"options": {"max_contact_points": 64}}, "faster solve (fewer rows), risk of missed contacts"),
+    "maxcon64": ({"options": {"max_contact_points": 64}}, "Newton cost ~ rows: 4-5x fewer rows; misses contacts if > 64 active"),
+    "maxcon96": ({"options": {"max_contact_points": 96}}, "like maxcon64 with margin for 8-10 object piles"),
+    "maxcon128": ({"options": {"max_contact_points": 128}}, "safe cap for multi-hull piles"),
+    "maxpairs8": ({"options": {"max_geom_pairs": 8}}, "collision on the 8 closest pairs per group: fewer SAT tests"),
+    "maxpairs16": ({"options": {"max_geom_pairs": 16}}, "collision on the 16 closest pairs per group"),
     "maxpairs64": ({"options": {"max_geom_pairs": 64}}, "faster collision (broadphase top-k), risk of missed pairs"),
+    "stop98": ({"params": {"stop_fraction": 0.98}}, "phases stop when 98 % settled: no wait for rolling stragglers"),
+    "stop95": ({"params": {"stop_fraction": 0.95}}, "phases stop at 95 %: faster, ~5 % unstable piles"),
+    "retries0": ({"params": {"max_retries": 0}}, "no region retries: MJX re-steps the whole batch for a retry"),
     "chunk25": ({"params": {"chunk_steps": 25}}, "~same: earlier stop vs more host round trips"),
     "chunk100": ({"params": {"chunk_steps": 100}}, "fewer round trips, piles stop up to 100 steps later"),
     "xla_opt0": ({"compiler": {"xla_backend_optimization_level": 0}}, "faster compile, slower run"),
 }
+
+
+def lever(name: str) -> tuple[dict, str]:
+    """Overrides and prediction of lever ``name``; ``a+b`` combines levers (later ones win)."""
+    parts = name.split("+")
+    unknown = [p for p in parts if p not in LEVERS]
+    if unknown:
+        raise ValueError(f"unknown levers {unknown}; valid: {list(LEVERS)} (combine with '+') or 'all'")
+    if len(parts) == 1:
+        return LEVERS[name]
+    over: dict = {}
+    for p in parts:
+        for k, v in LEVERS[p][0].items():
+            over.setdefault(k, {}).update(v)
+    return over, "combination of " + ", ".join(parts)
 
 
 def hardware() -> dict:
@@ -104,7 +133,7 @@ def make_params(cfg, over: dict):
 def run_lever(name, cfg, oset, ref, specs) -> dict:
     from sim import piles
 
-    over, prediction = LEVERS[name]
+    over, prediction = lever(name)
     params = make_params(cfg, over)
     copts = over.get("compiler") or None
     row = {"lever": name, "prediction": prediction, "overrides": over, "batch": cfg.batch}
@@ -117,12 +146,18 @@ def run_lever(name, cfg, oset, ref, specs) -> dict:
         gen.run(spec1, backend="mjx", render=False, compiler_options=copts)
         row["first_s"] = time.perf_counter() - t
         row["compile_s"] = gen.stats.get("compile_s", float("nan"))
+        row["trace_s"] = gen.stats.get("trace_s", float("nan"))
+        row["collision_plan"] = gen.stats.get("collision_plan")
+        row["xla_mflop_per_env"] = gen.stats.get("xla_mflop_per_env")
         res = gen.run(spec2, backend="mjx", render=False, compiler_options=copts)
         row["recompile_s"] = gen.stats.get("compile_s", 0.0)
         row["sim_s"] = gen.stats["sim_s"]
     else:  # one run; its compile time (measured by the simulator) is subtracted
         res = gen.run(spec2, backend="mjx", render=False, compiler_options=copts)
         row["compile_s"] = gen.stats.get("compile_s", float("nan"))
+        row["trace_s"] = gen.stats.get("trace_s", float("nan"))
+        row["collision_plan"] = gen.stats.get("collision_plan")
+        row["xla_mflop_per_env"] = gen.stats.get("xla_mflop_per_env")
         row["recompile_s"] = 0.0
         row["sim_s"] = gen.stats["sim_s"] - row["compile_s"]
     row["piles_per_s"] = cfg.batch / row["sim_s"]
@@ -144,19 +179,20 @@ def fmt_table(rows, hw) -> str:
         f"Hardware: {hw['device']} ({hw['n_devices']} device(s)), CPU {hw['cpu']} x{hw['cpu_cores']} cores; "
         f"jax {hw['jax']}, mujoco {hw['mujoco']}; {hw['date']}",
         "",
-        "| lever | batch | MJX piles/s | env-steps/s | native piles/s | x native | compile s | stable | inside | "
-        "pen p99 mm | height W1 mm | pass | prediction |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| lever | batch | MJX piles/s | env-steps/s | native piles/s | x native | compile s (trace) | groups | "
+        "XLA MFLOP/env | stable | inside | pen p99 mm | height W1 mm | pass | prediction |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if "error" in r:
-            lines.append(f"| {r['lever']} | | | | | | | | | | | ERROR: {r['error'][:120]} | {r['prediction']} |")
+            lines.append(f"| {r['lever']} | | | | | | | | | | | | | ERROR: {r['error'][:120]} | {r['prediction']} |")
             continue
         q = r["quality"]
         lines.append(
             f"| {r['lever']} | {r['batch']} | {r['piles_per_s']:.4g} | {r['env_steps_per_s']:.4g} | "
-            f"{r.get('native_piles_per_s', float('nan')):.4g} | {r.get('speedup', float('nan')):.2f} | {r['compile_s']:.1f} | "
-            f"{q['stable']:.3f} | {q['inside']:.3f} | {q['pen_p99_mm']:.2f} | {q['height_w1_mm']:.2f} | "
+            f"{r.get('native_piles_per_s', float('nan')):.4g} | {r.get('speedup', float('nan')):.2f} | {r['compile_s']:.1f} "
+            f"({r.get('trace_s', float('nan')):.1f}) | {(r.get('collision_plan') or {}).get('groups', 'mjx')} | "
+            f"{r.get('xla_mflop_per_env') or float('nan'):.3g} | {q['stable']:.3f} | {q['inside']:.3f} | {q['pen_p99_mm']:.2f} | {q['height_w1_mm']:.2f} | "
             f"{'yes' if q['pass'] else 'NO'}{' (recompiled!)' if r['recompile_s'] > 0 else ''} | {r['prediction']} |"
         )
     return "\n".join(lines)
@@ -178,12 +214,15 @@ def main(argv=None) -> dict:
     from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json
 
     levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)
-    unknown = [lv for lv in levers if lv not in LEVERS]
-    if unknown:
-        raise ValueError(f"unknown levers {unknown}; valid: {list(LEVERS)} or 'all'")
+    for lv in levers:
+        lever(lv)  # raises ValueError naming unknown levers
     oset = objects.load_object_set(cfg.object_set, cfg.objects_dir, cfg.cache_dir)
     if cfg.classes:
         oset = objects.ObjectSet(f"{oset.name}{list(cfg.classes)}", tuple(oset.by_id(int(i)) for i in cfg.classes))
+    if cfg.composition == "per_batch":  # model with only one class combination (no parked slots), as bench_piles
+        oset = piles.batch_composition(oset, cfg.objects_per_pile, cfg.seed, 0)
+    elif cfg.composition != "per_pile":
+        raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
     hw = hardware()
     meta = {k: v for k, v in cfg.to_dict().items() if k not in ("levers", "out", "nthread", "compile_cache")}
     meta["device"] = hw["device"]
@@ -204,7 +243,7 @@ def main(argv=None) -> dict:
         try:
             row = run_lever(name, cfg, oset, ref, specs)
         except Exception as e:  # a lever that does not run (unsupported option, OOM) is a result too
-            row = {"lever": name, "prediction": LEVERS[name][1], "error": f"{type(e).__name__}: {e}"[:500]}
+            row = {"lever": name, "prediction": lever(name)[1], "error": f"{type(e).__name__}: {e}"[:500]}
         row["hardware"] = hw
         atomic_write_json(pathlib.Path(cfg.out) / f"{name}.json", row)
         out.add(name, {"piles_per_s": row.get("piles_per_s"), "pass": row.get("quality", {}).get("pass"), "error": row.get("error")})

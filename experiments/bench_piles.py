@@ -27,6 +27,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import dataclasses
 import pathlib
 import platform
 import sys
@@ -61,6 +62,7 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         put_s = time.perf_counter() - t
         sim._program(gen.params.chunk_steps)  # compile once, outside the timed run
         compile_s = sim.compile_s
+        row.update(trace_s=sim.trace_s, collision_plan=sim.plan.summary() if sim.plan is not None else None, **sim.cost)
     else:
         sim = gen.make_sim("mujoco", B, nthread=cfg.nthread or None)
     try:
@@ -76,6 +78,7 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         compile_s=compile_s,
         put_model_s=put_s,
         piles_per_s=B / wall,
+        good_piles_per_s=float((res.stable & res.inside.all(1)).sum()) / wall,  # stable with every object inside
         env_steps_per_s=float(res.steps.sum()) / wall,
         raw_env_steps_per_s=raw / wall,
         steps_mean=float(res.steps.mean()),
@@ -88,6 +91,16 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         nthread=(sim.nthread if backend == "mujoco" else None),
     )
     return row
+
+
+def physics_params(cfg):
+    """gen_piles' PileParams plus this benchmark's solver / MJX settings (the same for both backends;
+    ``mjx_*`` only change how MJX computes, not the physics)."""
+    p = gen_piles.pile_params(cfg)
+    opts = dataclasses.replace(p.options, iterations=cfg.iterations, ls_iterations=cfg.ls_iterations,
+                               max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs)
+    return dataclasses.replace(p, options=opts, stop_fraction=cfg.stop_fraction, mjx_collision=cfg.mjx_collision,
+                               mjx_pad=cfg.mjx_pad)
 
 
 def main(argv=None) -> dict:
@@ -104,7 +117,7 @@ def main(argv=None) -> dict:
     if cfg.composition not in ("per_pile", "per_batch"):
         raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
     oset = gen_piles.load_objects(cfg)
-    params = gen_piles.pile_params(cfg)
+    params = physics_params(cfg)
     if cfg.composition == "per_batch":  # one class combination: model holds only the pile's objects
         oset = piles.batch_composition(oset, cfg.objects_per_pile, cfg.seed, 0)
     gen = piles.PileGenerator(oset, params)
@@ -127,6 +140,8 @@ def main(argv=None) -> dict:
             last[backend] = (B, row["wall_s"], row["compile_s"] + row["put_model_s"])
             rows.append(row)
             by_backend[backend] = row
+            print(format_table({"rows": [row], "ratios": []}).splitlines()[-1], flush=True)
+            sio.atomic_write_json(pathlib.Path(cfg.out), {"config": cfg.to_dict(), "rows": rows, "partial": True})
         if "mujoco" in by_backend and "mjx" in by_backend:
             a, b = by_backend["mjx"], by_backend["mujoco"]
             dh = abs(a["mean_height"] - b["mean_height"])
@@ -134,6 +149,7 @@ def main(argv=None) -> dict:
                 {
                     "batch": B,
                     "piles_per_s_mjx_over_mujoco": a["piles_per_s"] / b["piles_per_s"],
+                    "good_piles_per_s_mjx_over_mujoco": a["good_piles_per_s"] / max(b["good_piles_per_s"], 1e-12),
                     "env_steps_per_s_mjx_over_mujoco": a["env_steps_per_s"] / b["env_steps_per_s"],
                     "mean_height_diff_m": dh,
                     "heights_agree": bool(dh < cfg.height_tolerance),
@@ -157,8 +173,9 @@ def main(argv=None) -> dict:
 
 def format_table(result: dict) -> str:
     cols = [
-        ("backend", "{}"), ("batch", "{}"), ("piles_per_s", "{:.2f}"), ("env_steps_per_s", "{:.0f}"),
-        ("raw_env_steps_per_s", "{:.0f}"), ("compile_s", "{:.1f}"), ("wall_s", "{:.1f}"), ("stable_fraction", "{:.2f}"),
+        ("backend", "{}"), ("batch", "{}"), ("piles_per_s", "{:.2f}"), ("good_piles_per_s", "{:.2f}"), ("env_steps_per_s", "{:.0f}"),
+        ("raw_env_steps_per_s", "{:.0f}"), ("compile_s", "{:.1f}"), ("trace_s", "{:.1f}"), ("wall_s", "{:.1f}"),
+        ("stable_fraction", "{:.2f}"),
         ("inside_fraction", "{:.2f}"), ("max_speed", "{:.1e}"), ("max_penetration", "{:.1e}"), ("mean_height", "{:.4f}"),
     ]
     lines = [" | ".join(c for c, _ in cols)]
@@ -169,7 +186,8 @@ def format_table(result: dict) -> str:
             lines.append(" | ".join(f.format(r[c]) if r.get(c) is not None else "-" for c, f in cols))
     for q in result["ratios"]:
         lines.append(
-            f"B={q['batch']}: mjx/mujoco piles/s = {q['piles_per_s_mjx_over_mujoco']:.3f}, env-steps/s = "
+            f"B={q['batch']}: mjx/mujoco piles/s = {q['piles_per_s_mjx_over_mujoco']:.3f} (good piles "
+            f"{q['good_piles_per_s_mjx_over_mujoco']:.3f}), env-steps/s = "
             f"{q['env_steps_per_s_mjx_over_mujoco']:.3f}, |mean height diff| = {q['mean_height_diff_m'] * 100:.2f} cm "
             f"({'agree' if q['heights_agree'] else 'DISAGREE'})"
         )

@@ -59,6 +59,7 @@ __all__ = [
     "drop",
     "drop_mjx",
     "drop_native",
+    "drop_mjx_stream",
     "sample_release_poses",
     "min_vertex_height",
     "class_mjcf",
@@ -343,6 +344,10 @@ class DropScene:
     def _mjx_fn(self):
         return _build_mjx_fn(self)
 
+    @functools.cached_property
+    def _stream(self):
+        return _stream_fn(self)
+
 
 def _outer_vertices(hulls) -> np.ndarray:
     pts = np.concatenate([np.asarray(h, np.float64) for h in hulls])
@@ -556,6 +561,97 @@ def drop_mjx(scene: DropScene, class_ids, quat, pos, pad_to: int | None = None) 
     return _result(scene, cidx[:b], qpos, settled[:b], t_settle[:b], lin[:b], ang[:b], finite[:b], sim_time)
 
 
+def _stream_fn(scene: DropScene):
+    """jit of the streaming drop loop (see :func:`drop_mjx_stream`); shapes (N drops, S slots) are static."""
+    cfg = scene.config
+    template = scene.mjx_template
+    gather, in_axes = mjx_batched_model(scene)
+    n_chunks, chunk = cfg.n_chunks, cfg.chunk_steps
+    chunk_time = chunk * cfg.timestep
+    vstep = jax.vmap(mjx.step, in_axes=(in_axes, 0))
+
+    def run(tables, cidx_all, qpos_all, n_slots):
+        n = cidx_all.shape[0]
+        s = n_slots
+        d0 = mjx.make_data(template, impl=cfg.impl)
+        fresh = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (s,) + x.shape), d0)
+        first = jnp.arange(s, dtype=jnp.int32)
+        slot_drop = jnp.where(first < n, first, -1)
+        d = fresh.replace(qpos=qpos_all[jnp.clip(first, 0, n - 1)].astype(d0.qpos.dtype))
+        z = jnp.zeros((n,), jnp.float32)
+        out = dict(qpos=jnp.zeros((n, qpos_all.shape[1]), d0.qpos.dtype), settled=jnp.zeros((n,), bool),
+                   t_settle=jnp.full((n,), jnp.nan, jnp.float32), lin=z, ang=z, finite=jnp.zeros((n,), bool), t_sim=z)
+
+        def body(carry):
+            d, slot_drop, k, nxt, out, n_steps = carry
+            live = slot_drop >= 0
+            mb = gather(tables, cidx_all[jnp.clip(slot_drop, 0, n - 1)])
+            def one_step(dd, _):
+                dd = vstep(mb, dd)
+                if cfg.settle_test == "displacement":
+                    return dd, None
+                return dd, (jnp.linalg.norm(dd.qvel[:, :3], axis=1), jnp.linalg.norm(dd.qvel[:, 3:6], axis=1))
+
+            d_new, speeds = jax.lax.scan(one_step, d, None, length=chunk)
+            if cfg.settle_test == "displacement":
+                lin, ang = chunk_motion(d.qpos, d_new.qpos, chunk_time, jnp)
+            else:
+                lin, ang = speeds[0].max(0), speeds[1].max(0)
+            finite = jnp.all(jnp.isfinite(d_new.qpos), axis=1) & jnp.all(jnp.isfinite(d_new.qvel), axis=1)
+            k = k + 1
+            settled = (lin < cfg.lin_tol) & (ang < cfg.ang_tol) & finite
+            done = live & (settled | ~finite | (k >= n_chunks))
+            # finished drops: write their result (slots without a drop write out of bounds: dropped)
+            idx = jnp.where(done, slot_drop, n)
+            t_now = k.astype(jnp.float32) * chunk_time
+            out = dict(
+                qpos=out["qpos"].at[idx].set(d_new.qpos, mode="drop"),
+                settled=out["settled"].at[idx].set(settled, mode="drop"),
+                t_settle=out["t_settle"].at[idx].set(jnp.where(settled, t_now, jnp.nan), mode="drop"),
+                lin=out["lin"].at[idx].set(lin, mode="drop"), ang=out["ang"].at[idx].set(ang, mode="drop"),
+                finite=out["finite"].at[idx].set(finite, mode="drop"), t_sim=out["t_sim"].at[idx].set(t_now, mode="drop"))
+            # refill finished slots with the next drops of the queue
+            new = nxt + jnp.cumsum(done.astype(jnp.int32)) - 1
+            refill = done & (new < n)
+            slot_drop = jnp.where(refill, new, jnp.where(done, -1, slot_drop))
+            nxt = jnp.minimum(nxt + jnp.sum(done.astype(jnp.int32)), n)
+            init = fresh.replace(qpos=qpos_all[jnp.clip(new, 0, n - 1)].astype(d0.qpos.dtype))
+            d = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(refill.reshape((s,) + (1,) * (a.ndim - 1)), a, b), init, d_new)
+            k = jnp.where(done, 0, k)
+            return d, slot_drop, k, nxt, out, n_steps + chunk
+
+        def cond(carry):
+            return jnp.any(carry[1] >= 0)
+
+        init = (d, slot_drop, jnp.zeros((s,), jnp.int32), jnp.int32(min(s, n)), out, jnp.int32(0))
+        d, slot_drop, k, nxt, out, n_steps = jax.lax.while_loop(cond, body, init)
+        return out, n_steps
+
+    return jax.jit(run, static_argnums=(3,))
+
+
+def drop_mjx_stream(scene: DropScene, class_ids, quat, pos, slots: int) -> DropResult:
+    """Settle N drops with MJX through ``slots`` parallel environments, refilling each environment with the
+    next queued drop as soon as its drop is done (settled, non-finite or at ``max_time``), all on the device.
+
+    Same per-drop semantics as :func:`drop_mjx` with ``stop_fraction=1`` (settle test per chunk, a drop ends at
+    its first settled chunk or after ``max_time``), but the device never waits for the slowest drop of a batch:
+    every simulated step belongs to a drop that is still moving (until the queue runs dry at the end).
+    ``stop_fraction`` does not apply. ``sim_time`` is the simulated time of the whole stream (s)."""
+    cidx, quat, pos = _check_inputs(scene, class_ids, quat, pos)
+    if slots < 1:
+        raise ValueError(f"slots must be >= 1, got {slots}")
+    n = len(cidx)
+    qpos = np.concatenate([pos, quat], axis=1)
+    out, n_steps = scene._stream(scene.mjx_tables, jnp.asarray(cidx), jnp.asarray(qpos, jnp.float32), int(min(slots, n)))
+    out = {k: np.asarray(v) for k, v in jax.block_until_ready(out).items()}
+    sim_time = np.float32(int(n_steps) * scene.config.timestep)
+    res = _result(scene, cidx, out["qpos"].astype(np.float64), out["settled"], out["t_settle"], out["lin"], out["ang"],
+                  out["finite"], sim_time)
+    return res
+
+
 # ----------------------------------------------------------------------------------------------------
 # Native backend
 # ----------------------------------------------------------------------------------------------------
@@ -714,9 +810,13 @@ def drop(scene: DropScene, class_ids, quat, pos, backend: str = "mjx", **kw) -> 
 
     class_ids (B,) int: object-set class ids (mixed classes allowed). quat (B,4) wxyz unit, pos (B,3) m:
     release pose of the object frame in the world (must not penetrate the table). backend: "mjx" |
-    "mujoco". Returns a :class:`DropResult`. Raises ValueError on bad shapes, NaN poses, unknown ids.
+    "mujoco". ``slots=S`` (mjx): stream the drops through S refilled environments (:func:`drop_mjx_stream`).
+    Returns a :class:`DropResult`. Raises ValueError on bad shapes, NaN poses, unknown ids.
     """
     if backend == "mjx":
+        if kw.get("slots") is not None:
+            return drop_mjx_stream(scene, class_ids, quat, pos, **kw)
+        kw.pop("slots", None)
         return drop_mjx(scene, class_ids, quat, pos, **kw)
     if backend == "mujoco":
         return drop_native(scene, class_ids, quat, pos, **kw)

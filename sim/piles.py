@@ -60,6 +60,7 @@ Units: metres, seconds, radians; quaternions (w, x, y, z), poses ``T_world_obj``
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import time
@@ -71,6 +72,8 @@ import numpy as np
 from sim import scene as scn
 
 PARK_ORIGIN = np.array([3.0, 3.0])  # xy of the first parked slot (m); slot s at +s m in x
+MJX_COLLISION_MODES = ("grouped", "mjx")
+PAD_MODES = ("exact", "bucket", "vbucket", "max")  # padding of meshes for the grouped MJX collision
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,11 +89,15 @@ class PileParams:
     drop_steps: int = 1000  # max steps with the bin
     settle_steps: int = 1500  # max steps after the bin is removed
     speed_threshold: float = 1e-2  # m/s, settled below this
+    stop_fraction: float = 1.0  # a phase ends once this fraction of its piles is settled (rest: unstable / not settled)
     max_retries: int = 5  # re-samplings of objects that end outside the region
     fill_fraction: float = 0.5  # max (sum of object bbox volumes) / (bin volume)
     collision: str = "hulls"  # "hulls" (all ObjectClass.hulls) | "convex" (one hull per object)
     options: scn.SceneOptions = scn.SceneOptions()
     render_size: int = 128  # px, square top-down visibility renders
+    mjx_collision: str = "grouped"  # MJX backend: "grouped" (pairs grouped by padded mesh shape) | "mjx" (MJX's driver)
+    mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "bucket" (edge-count buckets 12/24/48/96/..) |
+    # "vbucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
 
     def __post_init__(self):
         if self.objects_per_pile < 1:
@@ -101,10 +108,16 @@ class PileParams:
             raise ValueError(f"speed_threshold must be > 0 m/s, got {self.speed_threshold}")
         if self.max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
+        if not 0 < self.stop_fraction <= 1:
+            raise ValueError(f"stop_fraction must be in (0, 1], got {self.stop_fraction}")
         if not 0 < self.drop_xy_fraction <= 1:
             raise ValueError(f"drop_xy_fraction must be in (0, 1], got {self.drop_xy_fraction}")
         if self.collision not in ("hulls", "convex"):
             raise ValueError(f"collision must be 'hulls' or 'convex', got {self.collision!r}")
+        if self.mjx_collision not in MJX_COLLISION_MODES:
+            raise ValueError(f"mjx_collision must be one of {MJX_COLLISION_MODES}, got {self.mjx_collision!r}")
+        if self.mjx_pad not in PAD_MODES:
+            raise ValueError(f"mjx_pad must be one of {PAD_MODES}, got {self.mjx_pad!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -380,7 +393,269 @@ def enable_jax_compilation_cache(path: str | os.PathLike) -> None:
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
-_MJX_PROGRAMS: dict = {}  # (model sha1, B, nsteps, compiler options) -> (mjx.Model, compiled chunk program)
+# ------------------------------------------------------------------------------------ MJX grouped collision
+#
+# MJX's collision driver (mujoco/mjx/_src/collision_driver.py, 3.17) groups candidate geom pairs by
+# FunctionKey(geom types, geom *data ids*, condim): every distinct (mesh, mesh) pair is its own vmapped
+# collision function, because the convex routines need static vertex / face / edge counts. A pile of 8
+# convex objects has 28 distinct object-object mesh pairs + 8 plane-mesh + 8 box-mesh = 45 functions; a
+# multi-hull set hundreds. Each is traced and compiled separately (CPU: 25 s trace + 127 s compile for 8
+# objects). ``_GroupedCollision`` groups pairs by *padded shape* instead: every mesh is padded to the
+# shape of its bucket (vertices: repeat vertex 0; faces: repeat face 0; face polygons: repeat their last
+# vertex, as MJX itself does; edges: repeat edge 0 -- support functions, SAT axes and the plane manifold
+# are unchanged by duplicates, which argmax/argmin never pick before the original), and the per-pair mesh
+# data are gathered into (P, ...) tables, so one vmapped function serves all pairs of a bucket pair.
+# It also drops pairs between two bodies without degrees of freedom (floor vs bin walls: their rows have a
+# zero Jacobian) and applies ``max_geom_pairs`` (bounding-sphere top-k per group, as MJX does per group)
+# and ``max_contact_points`` (deepest contacts per condim) on the new, larger groups. It replaces
+# ``collision_driver.collision`` only while our chunk program is traced (and ``make_condim`` while its
+# Data is allocated), so other MJX users in the process are unaffected.
+
+_VERT_BUCKETS = (8, 16, 32, 64, 128, 256)
+_EDGE_BUCKETS = (12, 24, 48, 96, 192, 384, 768)
+
+
+def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
+    """Pad axis 0 of ``a`` to ``n`` rows by repeating row 0."""
+    a = np.asarray(a)
+    if a.shape[0] >= n:
+        return a
+    return np.concatenate([a, np.repeat(a[:1], n - a.shape[0], axis=0)], 0)
+
+
+def _pad_convex(c: dict, sig: tuple[int, int, int, int]) -> dict:
+    nv, nf, nfv, ne = sig
+    face = np.asarray(c["face"])
+    if face.shape[1] < nfv:  # polygon vertices: repeat the last one (MJX's own 'edge' padding)
+        face = np.pad(face, ((0, 0), (0, nfv - face.shape[1]), (0, 0)), mode="edge")
+    return {
+        "vert": _pad_rows(c["vert"], nv),
+        "face": _pad_rows(face, nf),
+        "face_normal": _pad_rows(c["face_normal"], nf),
+        "edge": _pad_rows(c["edge"], ne),
+        "edge_face_normal": _pad_rows(c["edge_face_normal"], ne),
+    }
+
+
+def _shape(c: dict) -> tuple[int, int, int, int]:
+    return (int(c["vert"].shape[0]), int(c["face"].shape[0]), int(c["face"].shape[1]), int(c["edge"].shape[0]))
+
+
+class _GroupedCollision:
+    """Static collision plan of one model + the traced collision function (see the comment above)."""
+
+    def __init__(self, m: mujoco.MjModel, mx, pad: str = "bucket"):
+        from mujoco.mjx._src import collision_driver as cd
+
+        if pad not in PAD_MODES:
+            raise ValueError(f"mjx_pad={pad!r} unknown; valid: {PAD_MODES}")
+        G = mujoco.mjtGeom
+        self.pad = pad
+        self.max_geom_pairs = cd._numeric(m, "max_geom_pairs")
+        self.max_contact_points = cd._numeric(m, "max_contact_points")
+        # convex data of each mesh (as MJX computes it in put_model) and its padded signature
+        conv = {}
+        for i, cm in enumerate(mx._impl.mesh_convex):
+            if cm is not None:
+                conv[i] = {k: np.asarray(getattr(cm, k)) for k in ("vert", "face", "face_normal", "edge", "edge_face_normal")}
+        shapes = {i: _shape(c) for i, c in conv.items()}
+        if pad == "exact":
+            sig = dict(shapes)
+        elif pad == "max":
+            top = tuple(int(max(s[k] for s in shapes.values())) for k in range(4)) if shapes else (0, 0, 0, 0)
+            sig = {i: top for i in shapes}
+        else:
+            dim, edges = (3, _EDGE_BUCKETS) if pad == "bucket" else (0, _VERT_BUCKETS)
+            bucket = {i: next((b for b in edges if b >= s[dim]), s[dim]) for i, s in shapes.items()}
+            top = {}
+            for i, s in shapes.items():
+                t = top.get(bucket[i], (0, 0, 0, 0))
+                top[bucket[i]] = tuple(max(a, b) for a, b in zip(t, s))
+            sig = {i: top[bucket[i]] for i in shapes}
+        self.mesh_sig = sig
+
+        def movable(b):
+            while b > 0:
+                if m.body_dofnum[b] > 0:
+                    return True
+                b = m.body_parentid[b]
+            return False
+
+        groups: dict = {}
+        self.dropped_static = 0
+        for g1, g2, ip in cd.geom_pairs(m):
+            if ip >= 0:
+                raise NotImplementedError("explicit <pair> contacts are not supported by the grouped MJX collision")
+            if not (movable(m.geom_bodyid[g1]) or movable(m.geom_bodyid[g2])):
+                self.dropped_static += 1
+                continue
+            t1, t2 = int(m.geom_type[g1]), int(m.geom_type[g2])
+            p1, p2 = m.geom_priority[g1], m.geom_priority[g2]
+            condim = int(m.geom_condim[g1] if p1 > p2 else m.geom_condim[g2] if p1 < p2 else max(m.geom_condim[g1], m.geom_condim[g2]))
+
+            def side(g, t):
+                if t == G.mjGEOM_BOX:
+                    return ("box", 8, 6, 4, 12)
+                if t == G.mjGEOM_MESH:
+                    return ("mesh",) + sig[int(m.geom_dataid[g])]
+                raise NotImplementedError(f"geom type {t} is not supported by the grouped MJX collision")
+
+            if t1 == G.mjGEOM_PLANE:
+                s2 = side(g2, t2)
+                key = ("plane", s2[0], s2[1], condim)  # plane_convex uses vertices only
+            else:
+                s1, s2 = side(g1, t1), side(g2, t2)
+                if s1 > s2:  # canonical order: (A, B) and (B, A) share a group (normal flips with the geoms)
+                    g1, g2, s1, s2 = g2, g1, s2, s1
+                key = ("convex", s1, s2, condim)
+            groups.setdefault(key, []).append((int(g1), int(g2)))
+        self.groups = []
+        for key, pairs in sorted(groups.items(), key=lambda kv: (kv[0][-1], str(kv[0]))):
+            geom = np.asarray(pairs, np.int64)
+            k = len(pairs) if self.max_geom_pairs < 0 else min(len(pairs), self.max_geom_pairs)
+            kinds = [None, key[1]] if key[0] == "plane" else [key[1][0], key[2][0]]
+            tables = []
+            for j, kind in enumerate(kinds):
+                if kind != "mesh":  # plane / box: built from the geom size at run time
+                    tables.append(None)
+                    continue
+                rows = []
+                for g in geom[:, j]:
+                    c = conv[int(m.geom_dataid[g])]
+                    rows.append({"vert": _pad_rows(c["vert"], key[2])} if key[0] == "plane" else _pad_convex(c, key[1 + j][1:]))
+                tables.append({f: np.stack([r[f] for r in rows]) for f in rows[0]})
+            self.groups.append({"key": key, "geom": geom, "k": k, "tables": tables})
+        # contacts per condim (static): 4 per kept pair, capped by max_contact_points
+        per = {}
+        for grp in self.groups:
+            per[grp["key"][-1]] = per.get(grp["key"][-1], 0) + 4 * grp["k"]
+        if self.max_contact_points >= 0:
+            per = {c: min(n, self.max_contact_points) for c, n in per.items()}
+        self.condim_counts = dict(sorted(per.items()))
+        self.dims = np.array(sum(([c] * n for c, n in self.condim_counts.items()), []), dtype=int)
+        self.n_pairs = int(sum(len(g["geom"]) for g in self.groups))
+        self.n_groups = len(self.groups)
+
+    def summary(self) -> dict:
+        return {"groups": self.n_groups, "pairs": self.n_pairs, "pairs_kept": int(sum(g["k"] for g in self.groups)),
+                "ncon": int(self.dims.size), "static_pairs_dropped": self.dropped_static, "pad": self.pad}
+
+    # ---- traced part
+    def collide(self, m, d):
+        import jax
+        import jax.numpy as jnp
+        from mujoco.mjx._src import collision_convex as cc
+        from mujoco.mjx._src import math as mmath
+        from mujoco.mjx._src import mesh as mmesh
+        from mujoco.mjx._src.collision_types import ConvexInfo, GeomInfo
+        from mujoco.mjx._src.types import Contact
+
+        if not self.groups:  # nothing can collide
+            return d
+        eps = mujoco.mjMINVAL
+        by_condim: dict = {}
+        for grp in self.groups:
+            key, geom, k = grp["key"], grp["geom"], grp["k"]
+            sel = None
+            gj = jnp.asarray(geom)
+            if k < len(geom):  # broadphase: the k pairs with the smallest bounding-sphere gap
+                gap = jnp.linalg.norm(d.geom_xpos[geom[:, 1]] - d.geom_xpos[geom[:, 0]], axis=-1) - (
+                    m.geom_rbound[geom[:, 0]] + m.geom_rbound[geom[:, 1]])
+                _, sel = jax.lax.top_k(-gap, k)
+                gj = gj[sel]
+            tab = [None if t is None else {f: (jnp.asarray(v) if sel is None else jnp.asarray(v)[sel]) for f, v in t.items()}
+                   for t in grp["tables"]]
+            g1, g2 = (geom[:, 0], geom[:, 1]) if sel is None else (gj[:, 0], gj[:, 1])  # static gathers when possible
+
+            def convex_info(j, g):
+                info = GeomInfo(d.geom_xpos[g], d.geom_xmat[g], m.geom_size[g])
+                if tab[j] is None:  # box: MJX's box hull scaled by the geom size
+                    b = mmesh.box(info)
+                    bc = lambda x: jnp.broadcast_to(x, g.shape + x.shape)
+                    return ConvexInfo(b.pos, b.mat, b.size, b.vert, b.face, bc(b.face_normal), bc(b.edge),
+                                      bc(b.edge_face_normal))
+                t = tab[j]
+                return ConvexInfo(info.pos, info.mat, info.size, t["vert"], t["face"], t["face_normal"], t["edge"],
+                                  t["edge_face_normal"])
+
+            if key[0] == "plane":
+                if tab[1] is None:
+                    b = mmesh.box(GeomInfo(d.geom_xpos[g2], d.geom_xmat[g2], m.geom_size[g2]))
+                    vert = b.vert
+                else:
+                    vert = tab[1]["vert"]
+                dist, pos, frame = jax.vmap(_plane_convex)(d.geom_xpos[g1], d.geom_xmat[g1], d.geom_xpos[g2],
+                                                           d.geom_xmat[g2], vert)
+            else:
+                c1, c2 = convex_info(0, g1), convex_info(1, g2)
+
+                def cc_one(a, b):
+                    dist, pos, n = cc._convex_convex(a, b)
+                    return dist, pos, jax.vmap(mmath.make_frame)(n)
+
+                dist, pos, frame = jax.vmap(cc_one)(c1, c2)
+            ncon = dist.shape[1]
+            dist, pos, frame = dist.reshape(-1), pos.reshape(-1, 3), frame.reshape(-1, 3, 3)
+            # contact parameters (collision_driver._contact_groups, geom pairs), from the static pair list
+            s1, s2 = geom[:, 0], geom[:, 1]
+            margin = m.geom_margin[s1] + m.geom_margin[s2]
+            sm1, sm2 = m.geom_solmix[s1], m.geom_solmix[s2]
+            mix = sm1 / (sm1 + sm2)
+            mix = jnp.where((sm1 < eps) & (sm2 < eps), 0.5, mix)
+            mix = jnp.where((sm1 < eps) & (sm2 >= eps), 0.0, mix)
+            mix = jnp.where((sm1 >= eps) & (sm2 < eps), 1.0, mix)[:, None]
+            friction = jnp.maximum(m.geom_friction[s1], m.geom_friction[s2])
+            sr1, sr2 = m.geom_solref[s1], m.geom_solref[s2]
+            solref = jnp.where((sr1[:, [0, 0]] > 0) & (sr2[:, [0, 0]] > 0), mix * sr1 + (1 - mix) * sr2, jnp.minimum(sr1, sr2))
+            solimp = mix * m.geom_solimp[s1] + (1 - mix) * m.geom_solimp[s2]
+            pr1, pr2 = np.asarray(m.geom_priority)[s1], np.asarray(m.geom_priority)[s2]
+            pri = pr1 != pr2
+            if pri.any():  # the geom with the higher priority gives its parameters
+                hi = np.where(pr1 > pr2, s1, s2)[pri]
+                friction = friction.at[pri].set(m.geom_friction[hi])
+                solref = solref.at[pri].set(m.geom_solref[hi])
+                solimp = solimp.at[pri].set(m.geom_solimp[hi])
+            friction = friction[:, [0, 0, 1, 2, 2]]
+            if sel is not None:
+                margin, friction, solref, solimp = (x[sel] for x in (margin, friction, solref, solimp))
+            rep = lambda x: jnp.repeat(x, ncon, axis=0)
+            by_condim.setdefault(key[-1], []).append(dict(
+                dist=dist, pos=pos, frame=frame, includemargin=rep(margin), friction=rep(friction), solref=rep(solref),
+                solreffriction=jnp.zeros((dist.shape[0], mujoco.mjNREF), dist.dtype), solimp=rep(solimp), geom=rep(gj)))
+        parts = []
+        for c, n in self.condim_counts.items():
+            cat = {f: jnp.concatenate([p[f] for p in by_condim[c]]) for f in by_condim[c][0]}
+            if cat["dist"].shape[0] > n:  # max_contact_points: the n deepest contacts
+                _, idx = jax.lax.top_k(-cat["dist"], n)
+                cat = {f: v[idx] for f, v in cat.items()}
+            parts.append(cat)
+        cat = {f: jnp.concatenate([p[f] for p in parts]) for f in parts[0]}
+        geom = cat.pop("geom")
+        old = d._impl.contact
+        contact = Contact(**cat, dim=old.dim, geom1=geom[:, 0], geom2=geom[:, 1], geom=geom, efc_address=old.efc_address)
+        return d.tree_replace({"_impl.contact": contact})
+
+
+def _plane_convex(plane_pos, plane_mat, pos, mat, vert):
+    """MJX's plane_convex (collision_convex.py) for one pair, convex vertices given explicitly."""
+    import jax.numpy as jnp
+    from mujoco.mjx._src import collision_convex as cc
+    from mujoco.mjx._src import math as mmath
+
+    plane_local = mat.T @ (plane_pos - pos)
+    n = mat.T @ plane_mat[:, 2]
+    support = (plane_local - vert) @ n
+    idx = cc._manifold_points(vert, support > jnp.maximum(0, support.max() - 1e-3), n)
+    p = pos + vert[idx] @ mat.T
+    n = plane_mat[:, 2]
+    frame = jnp.stack([mmath.make_frame(n)] * 4, axis=0)
+    unique = jnp.tril(idx == idx[:, None]).sum(axis=1) == 1
+    dist = jnp.where(unique, -support[idx], 1)
+    p = p - 0.5 * dist[:, None] * n
+    return dist, p, frame
+
+
+_MJX_PROGRAMS: dict = {}  # ((model sha1, collision, pad), B, nsteps, compiler options) -> (mjx.Model, program, plan)
 
 
 def _model_key(model: mujoco.MjModel) -> str:
@@ -391,28 +666,69 @@ def _model_key(model: mujoco.MjModel) -> str:
     return hashlib.sha1(buf.tobytes()).hexdigest()
 
 
+def _cost_per_env(compiled, B: int) -> dict:
+    """XLA's cost estimate of a compiled chunk program per environment: MFLOP and MB accessed of ONE pass
+    (XLA counts every loop body once: one physics step, one solver and one line-search iteration)."""
+    try:
+        ca = compiled.cost_analysis()
+        ca = ca[0] if isinstance(ca, (list, tuple)) else ca
+        return {"xla_mflop_per_env": float(ca.get("flops", 0.0)) / 1e6 / B,
+                "xla_mb_per_env": float(ca.get("bytes accessed", 0.0)) / 1e6 / B}
+    except Exception:  # noqa: BLE001 - optional diagnostics
+        return {}
+
+
+@contextlib.contextmanager
+def _patched_collision(plan: "_GroupedCollision | None"):
+    """While active (and ``plan`` is given), MJX's ``collision_driver.collision`` / ``make_condim`` use ``plan``."""
+    if plan is None:
+        yield
+        return
+    from mujoco.mjx._src import collision_driver as cd
+
+    orig = cd.collision, cd.make_condim
+    cd.collision = plan.collide
+    cd.make_condim = lambda m, impl=None: plan.dims.copy()
+    try:
+        yield
+    finally:
+        cd.collision, cd.make_condim = orig
+
+
 class _MjxSim:
     """MJX batch: ``jit(vmap(chunk))`` with ``chunk = lax.scan(mjx.step, nsteps)`` over the whole batch.
 
-    Compiled programs are cached per (model, B, nsteps, compiler options) in this process, so a second
-    generator on the same object set and batch size does not compile again. ``compile_s`` is the time
-    spent tracing + compiling by this instance. ``compiler_options`` go to XLA (e.g.
-    ``{"xla_backend_optimization_level": 0}`` halves CPU compile time, for tests).
+    Compiled programs are cached per (model, B, nsteps, compiler options, collision mode) in this process,
+    so a second generator on the same object set and batch size does not compile again. ``compile_s`` is
+    the time spent tracing + compiling by this instance (``trace_s`` of it tracing). ``compiler_options``
+    go to XLA (e.g. ``{"xla_backend_optimization_level": 0}`` halves CPU compile time, for tests).
+    ``collision``: ``"grouped"`` (:class:`_GroupedCollision`, padding ``pad``) or ``"mjx"`` (MJX's own
+    collision driver: one collision function per distinct mesh pair).
     """
 
-    def __init__(self, model: mujoco.MjModel, B: int, compiler_options: dict | None = None):
+    def __init__(self, model: mujoco.MjModel, B: int, compiler_options: dict | None = None, collision: str = "grouped",
+                 pad: str = "bucket"):
         jax, mjx = _require_mjx()
         import jax.numpy as jnp
 
+        if collision not in MJX_COLLISION_MODES:
+            raise ValueError(f"mjx_collision={collision!r} unknown; valid: {MJX_COLLISION_MODES}")
         self.jax, self.jnp, self.mjx, self.B = jax, jnp, mjx, B
-        self.key = _model_key(model)
+        self.key = (_model_key(model), collision, pad if collision == "grouped" else "")
         self.copts = dict(compiler_options or {})
         hit = next((v for k, v in _MJX_PROGRAMS.items() if k[0] == self.key), None)
-        self.mx = hit[0] if hit is not None else mjx.put_model(model)
-        d0 = mjx.make_data(self.mx)
+        if hit is not None:
+            self.mx, self.plan = hit[0], hit[2]
+        else:
+            self.mx = mjx.put_model(model)
+            self.plan = _GroupedCollision(model, self.mx, pad) if collision == "grouped" else None
+        with _patched_collision(self.plan):
+            d0 = mjx.make_data(self.mx)
         self.d = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), d0)
         self.raw_steps = 0
         self.compile_s = 0.0
+        self.trace_s = 0.0
+        self.cost: dict = {}
 
     def _program(self, nsteps: int):
         key = (self.key, self.B, nsteps, tuple(sorted(self.copts.items())))
@@ -428,9 +744,13 @@ class _MjxSim:
 
             t = time.perf_counter()
             fn = jax.jit(jax.vmap(chunk, in_axes=(None, 0, 0)))
-            compiled = fn.lower(self.mx, self.d, jnp.ones(self.B, bool)).compile(compiler_options=self.copts or None)
+            with _patched_collision(self.plan):
+                lowered = fn.lower(self.mx, self.d, jnp.ones(self.B, bool))
+            self.trace_s += time.perf_counter() - t
+            compiled = lowered.compile(compiler_options=self.copts or None)
             self.compile_s += time.perf_counter() - t
-            _MJX_PROGRAMS[key] = (self.mx, compiled)
+            _MJX_PROGRAMS[key] = (self.mx, compiled, self.plan)
+            self.cost = _cost_per_env(compiled, self.B)
         return _MJX_PROGRAMS[key][1]
 
     def set_state(self, rows, qpos, qvel, mocap_pos):
@@ -560,12 +880,14 @@ class PileGenerator:
         if backend == "mujoco":
             return _MujocoSim(self.physics, B, nthread=nthread)
         if backend == "mjx":
-            return _MjxSim(self.physics, B, compiler_options=compiler_options)
+            return _MjxSim(self.physics, B, compiler_options=compiler_options, collision=self.params.mjx_collision,
+                           pad=self.params.mjx_pad)
         raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
 
     def _phase(self, sim, active: np.ndarray, class_ids, max_steps: int, steps: np.ndarray):
         p = self.params
         active = active.copy()
+        n0 = int(active.sum())
         done = 0
         speed = np.zeros(len(active))
         while active.any() and done < max_steps:
@@ -577,6 +899,8 @@ class PileGenerator:
             sp = self.object_speeds(qvel, class_ids).max(1)
             speed = np.where(active, sp, speed)
             active &= ~(sp < p.speed_threshold)
+            if n0 - active.sum() >= p.stop_fraction * n0:  # stop_fraction < 1: do not wait for the last piles
+                break
         return speed
 
     def simulate(
@@ -627,7 +951,11 @@ class PileGenerator:
                 spec = _resample(spec, np.nonzero(need)[0], outside, attempt + 1, self.object_set, p)
             qpos, qvel = sim.get()
             speed = self.object_speeds(qvel, spec.class_ids).max(1)
-            self.stats = {"sim_s": time.perf_counter() - t0, "raw_steps": float(sim.raw_steps), "compile_s": float(getattr(sim, "compile_s", 0.0))}
+            self.stats = {"sim_s": time.perf_counter() - t0, "raw_steps": float(sim.raw_steps), "compile_s": float(getattr(sim, "compile_s", 0.0)),
+                          "trace_s": float(getattr(sim, "trace_s", 0.0))}
+            if getattr(sim, "plan", None) is not None:
+                self.stats["collision_plan"] = sim.plan.summary()
+            self.stats.update(getattr(sim, "cost", {}) or {})
         finally:
             if own:
                 sim.close()

@@ -205,6 +205,87 @@ def test_mjx_same_seed_same_pile(mjx_case):
     assert gen.stats["compile_s"] == 0.0
 
 
+def test_grouped_collision_plan(prims):
+    """The grouped MJX collision keeps every candidate pair of MJX's driver (minus static-static pairs: floor
+    vs bin walls) in far fewer groups; padding modes trade groups for padding; caps size the contacts."""
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver as cd
+
+    sub = piles.batch_composition(prims, 8, 0, 0)
+    for coll in ("convex", "hulls"):
+        m, _ = scene.build_scene(sub.classes, bin=scene.BinSpec(half_size=(0.15, 0.15)), visual=False, collision=coll)
+        mx = mjx.put_model(m)
+        n_mjx = len(cd._geom_groups(m))
+        pairs = {tuple(sorted(g[:2])) for g in cd.geom_pairs(m)}
+        groups = {}
+        for pad in piles.PAD_MODES:
+            plan = piles._GroupedCollision(m, mx, pad)
+            got = {tuple(sorted(p)) for g in plan.groups for p in g["geom"].tolist()}
+            assert plan.dropped_static == 4 and len(got) == len(pairs) - 4 and got < pairs  # 4 walls x floor
+            assert plan.dims.size == 4 * len(got)
+            groups[pad] = plan.n_groups
+        assert groups["max"] == 3 and groups["max"] <= groups["vbucket"] <= groups["exact"] < n_mjx / 4
+    opts = scene.SceneOptions(max_contact_points=64, max_geom_pairs=8)
+    m, _ = scene.build_scene(sub.classes, bin=scene.BinSpec(half_size=(0.15, 0.15)), options=opts, visual=False, collision="convex")
+    plan = piles._GroupedCollision(m, mjx.put_model(m), "max")
+    assert plan.dims.size == 64 and all(g["k"] == min(8, len(g["geom"])) for g in plan.groups)
+    with pytest.raises(ValueError, match="mjx_pad"):
+        piles.PileParams(mjx_pad="huge")
+    with pytest.raises(ValueError, match="stop_fraction"):
+        piles.PileParams(stop_fraction=0.0)
+
+
+def test_grouped_collision_matches_mjx_driver(prims):
+    """Same contacts (pairs, depths, points, frames) as MJX's own collision driver, box walls and plane included,
+    with every mesh padded to one shape (pad="max": the most padding)."""
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver as cd, smooth
+
+    three = objects.ObjectSet("three", tuple(prims.by_id(i) for i in (4, 8, 10)))  # soup can, gelatin box, banana (6 hulls)
+    p = piles.PileParams(objects_per_pile=3, bin=scene.BinSpec(half_size=(0.1, 0.1)), collision="hulls")
+    gen = piles.PileGenerator(three, p)
+    spec = piles.sample_pile_specs(three, 1, seed=3, params=p)
+    m = gen.physics
+    d = mujoco.MjData(m)
+    d.qpos[:] = gen.full_qpos(spec.class_ids, spec.quat, spec.pos)[0]
+    for _ in range(250):  # into the bin, touching each other and the walls
+        mujoco.mj_step(m, d)
+    mx = mjx.put_model(m)
+    out = {}
+    for mode in ("mjx", "max"):
+        plan = None if mode == "mjx" else piles._GroupedCollision(m, mx, mode)
+        with piles._patched_collision(plan):
+            dx = mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos, jnp.float32))
+            fn = jax.jit(lambda dd: cd.collision(mx, smooth.kinematics(mx, dd))._impl.contact)
+            c = fn.lower(dx).compile(compiler_options=FAST_XLA)(dx)
+        act = np.asarray(c.dist) < 0
+        rows = [(tuple(g), round(float(dd), 6)) for g, dd in zip(np.asarray(c.geom)[act].tolist(), np.asarray(c.dist)[act])]
+        order = np.lexsort((np.asarray(c.dist)[act], np.asarray(c.geom)[act][:, 1], np.asarray(c.geom)[act][:, 0]))
+        out[mode] = (sorted(rows), np.asarray(c.pos)[act][order], np.asarray(c.frame)[act][order])
+    slot, floor = gen.info.geom_slot, gen.info.floor_geom_id
+    kinds = {"floor" if floor in g else "object" if min(slot[g[0]], slot[g[1]]) >= 0 else "wall" for g, _ in out["mjx"][0]}
+    assert kinds == {"floor", "wall", "object"}, kinds  # every collision function kind is exercised
+    assert [r[0] for r in out["mjx"][0]] == [r[0] for r in out["max"][0]]
+    np.testing.assert_allclose([r[1] for r in out["mjx"][0]], [r[1] for r in out["max"][0]], atol=1e-6)
+    np.testing.assert_allclose(out["mjx"][1], out["max"][1], atol=1e-6)
+    np.testing.assert_allclose(out["mjx"][2], out["max"][2], atol=1e-5)
+
+
+def test_stop_fraction_native(prims, small_params):
+    """stop_fraction < 1: a phase ends as soon as that fraction of its piles is settled; 1: waits for all."""
+    import dataclasses
+
+    spec = piles.sample_pile_specs(prims, 4, seed=7, params=small_params)
+    full = piles.PileGenerator(prims, small_params).run(spec, backend="mujoco", render=False, nthread=2)
+    part = piles.PileGenerator(prims, dataclasses.replace(small_params, stop_fraction=0.5, max_retries=0)).run(
+        spec, backend="mujoco", render=False, nthread=2)
+    assert part.steps.sum() < full.steps.sum()
+    assert part.stable.sum() >= 2
+
+
 # ------------------------------------------------------------------------------------------------ CLI
 def _cli_args(out, n, **kw):
     args = {
