@@ -4,7 +4,7 @@ out: out/bench_piles.json   # JSON results (a table is printed too)
 objects: primitives         # primitives | ycb
 objects_dir: null
 cache_dir: null
-classes: [1, 2, 3, 4, 7, 8] # class subset (names or ids; [] = whole set). MJX compile grows ~ (hulls in set)^2
+classes: [1, 2, 3, 4, 7, 8] # class subset (names or ids; [] = whole set)
 objects_per_pile: 4
 composition: per_pile       # per_pile (one slot per class, unused parked) | per_batch (only the pile's classes)
 backends: [mujoco, mjx]
@@ -32,6 +32,6 @@ iterations: 20              # solver iterations (SceneOptions.iterations)
 ls_iterations: 10           # line-search iterations
 stop_fraction: 1.0          # a phase ends once this fraction of its piles is settled (1: wait for all)
 mjx_collision: grouped      # grouped (pairs grouped by padded mesh shape: few collision functions) | mjx (MJX's driver)
-mjx_pad: bucket             # grouped: exact | bucket (edge-count buckets) | vbucket (vertex-count) | max (one shape)
+mjx_pad: bucket             # grouped: exact | ebucket (edge-count buckets) | bucket (vertex-count) | max (one shape)
 max_contact_points: -1      # MJX: keep the N deepest contacts per condim (-1: all; native ignores it)
 max_geom_pairs: -1          # MJX: bounding-sphere top-N pairs per collision group (-1: all; native ignores it)

@@ -65,6 +65,8 @@ LEVERS: dict[str, tuple[dict, str]] = {
     "unionv16": ({"union_max_vertices": 16}, "~same speed; cans become 8-gons: rest poses change"),
     "stream": ({"_stream": True}, "refill each environment with the next drop once its drop is done (on device): no waiting "
                "for the slowest drop; ~2-3x the batched rate (mean settle 0.56 s of the 2 s batch), same per-drop results"),
+    "stream_full": ({"_stream": "full"}, "stream carrying the whole MJX Data through the loops (stream carries qpos, "
+                    "qvel, warmstart, time only): same results, more memory traffic per step"),
     "dt6ms": ({"timestep": 0.006}, "~1.2x fewer steps; penetration grows (7.5 ms failed on CPU)"),
     "tol2x": ({"lin_tol": 0.02, "ang_tol": 0.2}, "drops settle one or two chunks earlier; rest poses unchanged"),
     "maxt1.5": ({"max_time": 1.5}, "stream: rolling cans give up at 1.5 s (settled fraction -0.5 %)"),
@@ -281,8 +283,9 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
     row["build_s"] = time.perf_counter() - t
     if stream:  # cfg.stream_factor x batch drops through batch refilled environments
         n = cfg.batch * cfg.stream_factor
-        call = lambda c, q, p: drops.drop_mjx_stream(scene, c, q, p, slots=cfg.batch)  # noqa: E731
-        compiled = lambda: _n_compiled_fn(scene._stream)  # noqa: E731
+        carry = "full" if stream == "full" else "slim"
+        call = lambda c, q, p: drops.drop_mjx_stream(scene, c, q, p, slots=cfg.batch, carry=carry)  # noqa: E731
+        compiled = lambda: _n_compiled_fn(scene._stream if carry == "slim" else scene._stream_full)  # noqa: E731
     else:
         n = cfg.batch
         call = lambda c, q, p: drops.drop_mjx(scene, c, q, p)  # noqa: E731
@@ -300,6 +303,7 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
     t_run = min(runs)
     row.update(
         batch=n, slots=cfg.batch, compile_s=max(0.0, t_first - t_run), run_s=t_run, sim_time_s=float(r.sim_time),
+        env_s_per_drop=float(r.sim_time) * (cfg.batch if stream else n) / n,  # simulated env-seconds per drop
         rate=n / t_run, settled_rate=float(r.settled.sum()) / t_run,
         recompiled=compiled() not in (1, None),
     )

@@ -34,7 +34,7 @@ LEVERS: dict[str, tuple[dict, str]] = {
     "mjx_driver": ({"params": {"mjx_collision": "mjx"}}, "MJX's own collision driver (one function per mesh pair): "
                    "same piles, compile several times longer (8 convex objects: 45 vs 7-10 functions)"),
     "pad_exact": ({"params": {"mjx_pad": "exact"}}, "fewest FLOPs per step, more groups (longer compile)"),
-    "pad_vbucket": ({"params": {"mjx_pad": "vbucket"}}, "vertex-count buckets: fewer groups than bucket, more padding"),
+    "pad_ebucket": ({"params": {"mjx_pad": "ebucket"}}, "edge-count buckets: fewer SAT edge pairs than bucket, more groups"),
     "pad_max": ({"params": {"mjx_pad": "max"}}, "3 groups: fastest compile, ~1.5-2x more collision FLOPs"),
     "iters10_ls8": ({"options": {"iterations": 10, "ls_iterations": 8}}, "~1.3x faster than base, same quality"),
     "iters10_ls4": ({"options": {"iterations": 10, "ls_iterations": 4}}, "line search runs all ls_iterations under vmap: faster"),

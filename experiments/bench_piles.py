@@ -10,11 +10,17 @@ For every batch size B the SAME B pile specs (seed) are settled with the same cr
   on both backends for the same piles), and ``raw_env_steps_per_s`` = steps the backend actually
   computed / wall (MJX steps all B piles every chunk, settled ones frozen);
 * ``compile_s`` (MJX: trace + XLA compile of the chunk program, plus ``put_model_s``);
-* quality at the end, so speed is compared at equal quality: fraction stable, fraction of piles with
-  all objects inside, max object speed (m/s), max penetration (m), mean object-centre height (m),
-  mean replaced objects per pile;
-* per B, the ratio ``mjx / mujoco`` of piles/s and whether the mean heights agree within
-  ``height_tolerance`` (the issue's statistical agreement check; run it with B >= 32).
+* ``good_piles_per_s``: piles that end stable with every object inside, per second;
+* quality at the end, so speed is compared at equal quality: fraction finite, fraction stable, fraction of
+  piles with all objects inside, max object speed (m/s), max and p99 penetration, mean object-centre
+  height (m), mean replaced objects per pile;
+* per B, the ratio ``mjx / mujoco`` of piles/s (and good piles/s), whether the mean heights agree within
+  ``height_tolerance`` (the issue's statistical agreement check; run it with B >= 32) and the per-class
+  Wasserstein-1 distance of the final heights (mm, same piles);
+* MJX rows: ``trace_s`` (part of ``compile_s``), the grouped collision plan and XLA's cost estimate.
+
+Solver and MJX settings (``iterations``, ``ls_iterations``, ``stop_fraction``, ``mjx_collision``, ``mjx_pad``,
+``max_contact_points``, ``max_geom_pairs``) are config keys; both backends get the same physics settings.
 
 Runs whose estimated time (previous batch size of that backend: its compile time + its run time scaled
 linearly in B) would exceed ``time_budget_s`` are skipped and listed as such. Each batch size compiles
@@ -32,6 +38,8 @@ import pathlib
 import platform
 import sys
 import time
+
+import numpy as np
 
 
 from experiments import gen_piles
@@ -86,11 +94,25 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         inside_fraction=float(res.inside.all(1).mean()),
         max_speed=float(res.max_speed.max()),
         max_penetration=float(res.max_penetration.max()),
+        pen_p99_mm=float(np.percentile(np.nan_to_num(res.max_penetration, nan=1.0), 99) * 1e3),
+        finite_fraction=float((np.isfinite(res.pos).all((1, 2)) & np.isfinite(res.quat).all((1, 2))).mean()),
         mean_height=float(res.height.mean()),
         replaced_mean=float(res.replaced.mean()),
         nthread=(sim.nthread if backend == "mujoco" else None),
     )
-    return row
+    return row, res
+
+
+def heights_w1(a, b) -> float:
+    """Mean over classes of the Wasserstein-1 distance (mm) between the final object heights of two results."""
+    from scipy.stats import wasserstein_distance
+
+    w = []
+    for c in np.unique(b.class_ids):
+        x, y = a.height[(a.class_ids == c) & np.isfinite(a.height)], b.height[(b.class_ids == c) & np.isfinite(b.height)]
+        if len(x) and len(y):
+            w.append(wasserstein_distance(x, y))
+    return float(np.mean(w) * 1e3) if w else float("nan")
 
 
 def physics_params(cfg):
@@ -125,7 +147,7 @@ def main(argv=None) -> dict:
     rows, ratios, last = [], [], {}
     for B in cfg.batches:
         spec = piles.sample_pile_specs(oset, B, cfg.seed, params)
-        by_backend = {}
+        by_backend, results = {}, {}
         for backend in cfg.backends:
             elapsed = time.perf_counter() - t_start
             if backend in last:
@@ -136,7 +158,8 @@ def main(argv=None) -> dict:
                     print(f"skip {backend} B={B}: estimated {est:.0f} s, {elapsed:.0f} s of {cfg.time_budget_s} s used", flush=True)
                     continue
             print(f"run {backend} B={B} ...", flush=True)
-            row = run_one(gen, spec, backend, cfg)
+            row, res = run_one(gen, spec, backend, cfg)
+            results[backend] = res
             last[backend] = (B, row["wall_s"], row["compile_s"] + row["put_model_s"])
             rows.append(row)
             by_backend[backend] = row
@@ -152,6 +175,7 @@ def main(argv=None) -> dict:
                     "good_piles_per_s_mjx_over_mujoco": a["good_piles_per_s"] / max(b["good_piles_per_s"], 1e-12),
                     "env_steps_per_s_mjx_over_mujoco": a["env_steps_per_s"] / b["env_steps_per_s"],
                     "mean_height_diff_m": dh,
+                    "height_w1_mm": heights_w1(results["mjx"], results["mujoco"]),  # per-class, same piles
                     "heights_agree": bool(dh < cfg.height_tolerance),
                 }
             )
@@ -188,7 +212,8 @@ def format_table(result: dict) -> str:
         lines.append(
             f"B={q['batch']}: mjx/mujoco piles/s = {q['piles_per_s_mjx_over_mujoco']:.3f} (good piles "
             f"{q['good_piles_per_s_mjx_over_mujoco']:.3f}), env-steps/s = "
-            f"{q['env_steps_per_s_mjx_over_mujoco']:.3f}, |mean height diff| = {q['mean_height_diff_m'] * 100:.2f} cm "
+            f"{q['env_steps_per_s_mjx_over_mujoco']:.3f}, |mean height diff| = {q['mean_height_diff_m'] * 100:.2f} cm, "
+            f"height W1 {q['height_w1_mm']:.2f} mm "
             f"({'agree' if q['heights_agree'] else 'DISAGREE'})"
         )
     return "\n".join(lines)

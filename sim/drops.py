@@ -17,6 +17,9 @@ pose is recorded. This module does that on two backends with the same semantics:
   steps; a drop whose max speeds over a chunk fall below tolerance is settled and frozen from then on
   (so its result does not depend on its batch mates), and the batch stops once ``stop_fraction`` of it
   is settled (or non-finite) or at ``max_time``.
+  :func:`drop_mjx_stream` (``drop(..., slots=S)``) streams N drops through S environments instead:
+  a finished drop's environment is refilled with the next queued drop on the device (``lax.while_loop``),
+  so no environment waits for the slowest drop of a batch; per-drop results are identical.
 * ``mujoco`` -- native MuJoCo on all CPU cores through ``mujoco.rollout`` (C++ thread pool), with the
   same chunking, freezing and stop rule; settled drops leave the active set.
 
@@ -346,7 +349,11 @@ class DropScene:
 
     @functools.cached_property
     def _stream(self):
-        return _stream_fn(self)
+        return _stream_fn(self, "slim")
+
+    @functools.cached_property
+    def _stream_full(self):
+        return _stream_fn(self, "full")
 
 
 def _outer_vertices(hulls) -> np.ndarray:
@@ -561,43 +568,62 @@ def drop_mjx(scene: DropScene, class_ids, quat, pos, pad_to: int | None = None) 
     return _result(scene, cidx[:b], qpos, settled[:b], t_settle[:b], lin[:b], ang[:b], finite[:b], sim_time)
 
 
-def _stream_fn(scene: DropScene):
-    """jit of the streaming drop loop (see :func:`drop_mjx_stream`); shapes (N drops, S slots) are static."""
+def _stream_fn(scene: DropScene, carry: str = "slim"):
+    """jit of the streaming drop loop (see :func:`drop_mjx_stream`); shapes (N drops, S slots) are static.
+
+    carry="slim": the loops carry only the state MJX reads from the previous step (qpos, qvel, qacc_warmstart,
+    time) and rebuild the rest of ``Data`` from a constant template each step (everything else is recomputed
+    by ``mjx.step``), so far less memory moves per step; "full" carries the whole ``Data``."""
+    if carry not in ("slim", "full"):
+        raise ValueError(f"carry must be 'slim' or 'full', got {carry!r}")
     cfg = scene.config
     template = scene.mjx_template
     gather, in_axes = mjx_batched_model(scene)
     n_chunks, chunk = cfg.n_chunks, cfg.chunk_steps
     chunk_time = chunk * cfg.timestep
     vstep = jax.vmap(mjx.step, in_axes=(in_axes, 0))
+    slim = carry == "slim"
 
     def run(tables, cidx_all, qpos_all, n_slots):
         n = cidx_all.shape[0]
         s = n_slots
         d0 = mjx.make_data(template, impl=cfg.impl)
         fresh = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (s,) + x.shape), d0)
+
+        def pack(d):
+            return (d.qpos, d.qvel, d.qacc_warmstart, d.time) if slim else d
+
+        def unpack(st):
+            return fresh.replace(qpos=st[0], qvel=st[1], qacc_warmstart=st[2], time=st[3]) if slim else st
+
+        def qpos_qvel(st):
+            return (st[0], st[1]) if slim else (st.qpos, st.qvel)
+
         first = jnp.arange(s, dtype=jnp.int32)
         slot_drop = jnp.where(first < n, first, -1)
-        d = fresh.replace(qpos=qpos_all[jnp.clip(first, 0, n - 1)].astype(d0.qpos.dtype))
+        st = pack(fresh.replace(qpos=qpos_all[jnp.clip(first, 0, n - 1)].astype(d0.qpos.dtype)))
         z = jnp.zeros((n,), jnp.float32)
         out = dict(qpos=jnp.zeros((n, qpos_all.shape[1]), d0.qpos.dtype), settled=jnp.zeros((n,), bool),
                    t_settle=jnp.full((n,), jnp.nan, jnp.float32), lin=z, ang=z, finite=jnp.zeros((n,), bool), t_sim=z)
 
         def body(carry):
-            d, slot_drop, k, nxt, out, n_steps = carry
+            st, slot_drop, k, nxt, out, n_steps = carry
             live = slot_drop >= 0
             mb = gather(tables, cidx_all[jnp.clip(slot_drop, 0, n - 1)])
-            def one_step(dd, _):
-                dd = vstep(mb, dd)
-                if cfg.settle_test == "displacement":
-                    return dd, None
-                return dd, (jnp.linalg.norm(dd.qvel[:, :3], axis=1), jnp.linalg.norm(dd.qvel[:, 3:6], axis=1))
 
-            d_new, speeds = jax.lax.scan(one_step, d, None, length=chunk)
+            def one_step(sst, _):
+                dd = vstep(mb, unpack(sst))
+                if cfg.settle_test == "displacement":
+                    return pack(dd), None
+                return pack(dd), (jnp.linalg.norm(dd.qvel[:, :3], axis=1), jnp.linalg.norm(dd.qvel[:, 3:6], axis=1))
+
+            st_new, speeds = jax.lax.scan(one_step, st, None, length=chunk)
+            (qpos0, _), (qpos1, qvel1) = qpos_qvel(st), qpos_qvel(st_new)
             if cfg.settle_test == "displacement":
-                lin, ang = chunk_motion(d.qpos, d_new.qpos, chunk_time, jnp)
+                lin, ang = chunk_motion(qpos0, qpos1, chunk_time, jnp)
             else:
                 lin, ang = speeds[0].max(0), speeds[1].max(0)
-            finite = jnp.all(jnp.isfinite(d_new.qpos), axis=1) & jnp.all(jnp.isfinite(d_new.qvel), axis=1)
+            finite = jnp.all(jnp.isfinite(qpos1), axis=1) & jnp.all(jnp.isfinite(qvel1), axis=1)
             k = k + 1
             settled = (lin < cfg.lin_tol) & (ang < cfg.ang_tol) & finite
             done = live & (settled | ~finite | (k >= n_chunks))
@@ -605,7 +631,7 @@ def _stream_fn(scene: DropScene):
             idx = jnp.where(done, slot_drop, n)
             t_now = k.astype(jnp.float32) * chunk_time
             out = dict(
-                qpos=out["qpos"].at[idx].set(d_new.qpos, mode="drop"),
+                qpos=out["qpos"].at[idx].set(qpos1, mode="drop"),
                 settled=out["settled"].at[idx].set(settled, mode="drop"),
                 t_settle=out["t_settle"].at[idx].set(jnp.where(settled, t_now, jnp.nan), mode="drop"),
                 lin=out["lin"].at[idx].set(lin, mode="drop"), ang=out["ang"].at[idx].set(ang, mode="drop"),
@@ -615,36 +641,40 @@ def _stream_fn(scene: DropScene):
             refill = done & (new < n)
             slot_drop = jnp.where(refill, new, jnp.where(done, -1, slot_drop))
             nxt = jnp.minimum(nxt + jnp.sum(done.astype(jnp.int32)), n)
-            init = fresh.replace(qpos=qpos_all[jnp.clip(new, 0, n - 1)].astype(d0.qpos.dtype))
-            d = jax.tree_util.tree_map(
-                lambda a, b: jnp.where(refill.reshape((s,) + (1,) * (a.ndim - 1)), a, b), init, d_new)
+            init = pack(fresh.replace(qpos=qpos_all[jnp.clip(new, 0, n - 1)].astype(d0.qpos.dtype)))
+            st = jax.tree_util.tree_map(
+                lambda a, b: jnp.where(refill.reshape((s,) + (1,) * (a.ndim - 1)), a, b), init, st_new)
             k = jnp.where(done, 0, k)
-            return d, slot_drop, k, nxt, out, n_steps + chunk
+            return st, slot_drop, k, nxt, out, n_steps + chunk
 
         def cond(carry):
             return jnp.any(carry[1] >= 0)
 
-        init = (d, slot_drop, jnp.zeros((s,), jnp.int32), jnp.int32(min(s, n)), out, jnp.int32(0))
-        d, slot_drop, k, nxt, out, n_steps = jax.lax.while_loop(cond, body, init)
+        init = (st, slot_drop, jnp.zeros((s,), jnp.int32), jnp.int32(min(s, n)), out, jnp.int32(0))
+        _, _, _, _, out, n_steps = jax.lax.while_loop(cond, body, init)
         return out, n_steps
 
     return jax.jit(run, static_argnums=(3,))
 
 
-def drop_mjx_stream(scene: DropScene, class_ids, quat, pos, slots: int) -> DropResult:
+def drop_mjx_stream(scene: DropScene, class_ids, quat, pos, slots: int, carry: str = "slim") -> DropResult:
     """Settle N drops with MJX through ``slots`` parallel environments, refilling each environment with the
     next queued drop as soon as its drop is done (settled, non-finite or at ``max_time``), all on the device.
 
     Same per-drop semantics as :func:`drop_mjx` with ``stop_fraction=1`` (settle test per chunk, a drop ends at
     its first settled chunk or after ``max_time``), but the device never waits for the slowest drop of a batch:
     every simulated step belongs to a drop that is still moving (until the queue runs dry at the end).
-    ``stop_fraction`` does not apply. ``sim_time`` is the simulated time of the whole stream (s)."""
+    ``stop_fraction`` does not apply. ``sim_time`` is the simulated time of the whole stream (s). ``carry``:
+    "slim" (loops carry qpos, qvel, qacc_warmstart, time only) or "full" (the whole MJX ``Data``); same results."""
     cidx, quat, pos = _check_inputs(scene, class_ids, quat, pos)
     if slots < 1:
         raise ValueError(f"slots must be >= 1, got {slots}")
+    if carry not in ("slim", "full"):
+        raise ValueError(f"carry must be 'slim' or 'full', got {carry!r}")
     n = len(cidx)
     qpos = np.concatenate([pos, quat], axis=1)
-    out, n_steps = scene._stream(scene.mjx_tables, jnp.asarray(cidx), jnp.asarray(qpos, jnp.float32), int(min(slots, n)))
+    fn = scene._stream if carry == "slim" else scene._stream_full
+    out, n_steps = fn(scene.mjx_tables, jnp.asarray(cidx), jnp.asarray(qpos, jnp.float32), int(min(slots, n)))
     out = {k: np.asarray(v) for k, v in jax.block_until_ready(out).items()}
     sim_time = np.float32(int(n_steps) * scene.config.timestep)
     res = _result(scene, cidx, out["qpos"].astype(np.float64), out["settled"], out["t_settle"], out["lin"], out["ang"],

@@ -32,15 +32,16 @@ model has ONE SLOT PER CLASS of the object set (``sim.scene.build_scene(object_s
 visual=False)``); a pile uses ``objects_per_pile`` distinct classes and the unused slots are parked
 upright on the floor far from the bin, 1 m apart (``PARK_ORIGIN``), touching nothing but the floor.
 Both backends step the very same ``MjModel`` (MJX via ``mjx.put_model``), so their difference is the
-solver implementation only. Cost: MJX-JAX has no dynamic broadphase; it compiles one collision
-function per distinct (mesh, mesh) pair and allocates constraint rows for every pair, and its dense
-solver grows with nv^2..nv^3, so compile time and step cost grow with the square of the number of hulls
-in the set. Measured on the 2-core dev CPU (XLA -O0): 2 classes / 6 collision groups: trace 19 s +
-compile 64 s; 6 classes / 28 groups: trace 63 s + compile 216 s (wall, machine shared). Groups for
-the primitives set (14 classes): 401 with ``collision="hulls"``, 120 with ``"convex"``.
+solver implementation only. Cost: MJX-JAX has no dynamic broadphase and allocates constraint rows for
+every candidate pair; its own collision driver compiles one collision function per distinct (mesh,
+mesh) pair, so compile time grew with the square of the number of hulls (8 convex objects: 45 functions,
+CPU trace 25 s + compile 127 s). The default ``mjx_collision="grouped"`` (:class:`_GroupedCollision`)
+groups pairs by padded mesh shape instead (8 convex primitives: 7 functions with the default vertex-count
+buckets, 10 with exact shapes, 3 with ``mjx_pad="max"``; YCB: 3), with the same contacts (``tests/test_piles.py``), and applies ``SceneOptions.max_contact_points``
+/ ``max_geom_pairs`` to those groups. Lever measurements: ``experiments/README.md`` ("Lever table").
 Lever ``composition="per_batch"`` (:func:`batch_composition`): one class combination per batch, model
-with only those N objects (no parked slots; N=4: 14 groups), one compile per combination. Native MuJoCo
-has a real broadphase and sparse solver, so parked slots cost it little.
+with only those N objects (no parked slots), one compile per combination. Native MuJoCo has a real
+broadphase and sparse solver, so parked slots cost it little.
 Rendering uses a second model with the visual meshes and the same qpos layout.
 
 Backend agreement, measured (dev CPU, ``experiments.bench_piles batches=[32] classes=[2,3,7]
@@ -73,7 +74,7 @@ from sim import scene as scn
 
 PARK_ORIGIN = np.array([3.0, 3.0])  # xy of the first parked slot (m); slot s at +s m in x
 MJX_COLLISION_MODES = ("grouped", "mjx")
-PAD_MODES = ("exact", "bucket", "vbucket", "max")  # padding of meshes for the grouped MJX collision
+PAD_MODES = ("exact", "ebucket", "bucket", "max")  # padding of meshes for the grouped MJX collision
 
 
 @dataclasses.dataclass(frozen=True)
@@ -96,8 +97,8 @@ class PileParams:
     options: scn.SceneOptions = scn.SceneOptions()
     render_size: int = 128  # px, square top-down visibility renders
     mjx_collision: str = "grouped"  # MJX backend: "grouped" (pairs grouped by padded mesh shape) | "mjx" (MJX's driver)
-    mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "bucket" (edge-count buckets 12/24/48/96/..) |
-    # "vbucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
+    mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "ebucket" (edge-count buckets 12/24/48/96/..) |
+    # "bucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
 
     def __post_init__(self):
         if self.objects_per_pile < 1:
@@ -465,7 +466,7 @@ class _GroupedCollision:
             top = tuple(int(max(s[k] for s in shapes.values())) for k in range(4)) if shapes else (0, 0, 0, 0)
             sig = {i: top for i in shapes}
         else:
-            dim, edges = (3, _EDGE_BUCKETS) if pad == "bucket" else (0, _VERT_BUCKETS)
+            dim, edges = (3, _EDGE_BUCKETS) if pad == "ebucket" else (0, _VERT_BUCKETS)
             bucket = {i: next((b for b in edges if b >= s[dim]), s[dim]) for i, s in shapes.items()}
             top = {}
             for i, s in shapes.items():

@@ -192,8 +192,10 @@ def test_stream_matches_batched(scene, batch, res_mjx):
     """Streaming 6 drops through 2 refilled environments gives each drop the same result as the batched call
     (per-drop settle test and freezing), and never simulates more than the batched call would."""
     r = drops.drop(scene, *batch, backend="mjx", slots=2)
+    full = drops.drop_mjx_stream(scene, *batch, slots=2, carry="full")  # whole Data carried: same results
     for f in ("pos", "quat", "settle_time", "lin_speed", "ang_speed", "penetration"):
         np.testing.assert_allclose(getattr(r, f), getattr(res_mjx, f), atol=1e-6, err_msg=f)
+        np.testing.assert_allclose(getattr(full, f), getattr(res_mjx, f), atol=1e-6, err_msg=f)
     np.testing.assert_array_equal(r.settled, res_mjx.settled)
     assert float(r.sim_time) <= 3 * float(res_mjx.sim_time) + 1e-6  # 3 waves of 2 slots at most
     with pytest.raises(ValueError, match="slots"):

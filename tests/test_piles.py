@@ -224,7 +224,7 @@ def test_grouped_collision_plan(prims):
             assert plan.dropped_static == 4 and len(got) == len(pairs) - 4 and got < pairs  # 4 walls x floor
             assert plan.dims.size == 4 * len(got)
             groups[pad] = plan.n_groups
-        assert groups["max"] == 3 and groups["max"] <= groups["vbucket"] <= groups["exact"] < n_mjx / 4
+        assert groups["max"] == 3 and groups["max"] <= groups["bucket"] <= groups["exact"] < n_mjx / 4
     opts = scene.SceneOptions(max_contact_points=64, max_geom_pairs=8)
     m, _ = scene.build_scene(sub.classes, bin=scene.BinSpec(half_size=(0.15, 0.15)), options=opts, visual=False, collision="convex")
     plan = piles._GroupedCollision(m, mjx.put_model(m), "max")

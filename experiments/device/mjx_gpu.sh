@@ -1,0 +1,37 @@
+# GPU device call (<= 540 s with setup; BUDGET overrides): MJX pile settling and drops at the levers measured on the
+# dev CPU (issue "GPU label generation", experiments/README.md "Lever table"). Each step has a timeout and packs
+# its results into $OUT/<step>.tgz as soon as it ends (bench_piles also rewrites its JSON after every row), so a call
+# cut off midway still returns the finished steps. Same scenes on both backends; native runs on all host cores.
+#   piles      primitives, 8 objects per pile, 2048 piles (per-batch composition), best CPU-measured settings:
+#              grouped MJX collision + contact cap 96 + Newton 10 / line search 4 + phases stop at 98 % settled;
+#              native with the same solver settings, same scenes (the ratio and height agreement are in the JSON)
+#   drops      batched base vs streaming (refilled environments) + per-step levers, 65536 environments, vs native
+#   piles_base the same 2048 piles with the exact defaults (grouped collision, no caps, 20/10 iterations)
+#   ycb        YCB set (YCB_DIR from setup.sh), 8 objects, 1024 piles, best settings, both backends
+# Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
+T0=$(date +%s)
+if [ -z "$SMOKE" ]; then source experiments/device/setup.sh; else export CLUTTERBOT_CACHE=${CLUTTERBOT_CACHE:-$PWD/.cache/clutterbot}; fi
+OUT=${OUT:-/tmp/mjx_gpu_out}; mkdir -p $OUT
+if [ -n "$SMOKE" ]; then TS=8; B=${BUDGET:-4000}; else TS=1; B=${BUDGET:-540}; fi  # CPU compiles are ~10x slower
+R=/tmp/res_mjx; mkdir -p $R
+left() { echo $(( B - ($(date +%s) - T0) )); }
+step() { name=$1; t=$(( $2 * TS )); shift 2; l=$(( $(left) - 5 )); [ $t -gt $l ] && t=$l; [ $t -lt 20 ] && { echo "skip $name"; return; }
+  echo "=== $name (${t}s, $(date +%T))"; timeout $t "$@" > $R/$name.log 2>&1; echo "rc=$?"; tail -14 $R/$name.log
+  tar czf $OUT/$name.tgz -C $R $(ls $R | grep "^$name") 2>/dev/null; }
+J=/tmp/jc
+if [ -n "$SMOKE" ]; then  # tiny sizes for the CPU check
+  PB=4; PY=2; DB=8; DN=8; DQ=8; OBJ=3; NT=2; YCB_DIR=${YCB_DIR:-/tmp/ycb/models}
+  PS="drop_steps=100 settle_steps=100 max_retries=0"; DS="drop.max_time=0.2 stream_factor=2"
+else
+  PB=2048; PY=1024; DB=65536; DN=8192; DQ=2048; OBJ=8; NT=0; PS=""; DS="stream_factor=8"
+fi
+P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT jax_cache_dir=$J $PS"
+BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
+step piles 200 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
+step drops 100 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
+  levers=[base,stream,stream+iters4_ls2,stream_full,stream+iters4_ls2+chunk10,stream+iters4_ls2+dt6ms] compile_cache=$J out=$R/drops
+step piles_base 130 $P batches=[$PB] backends=[mjx,mujoco] out=$R/piles_base/bench_piles.json
+if [ -d "$YCB_DIR" ]; then
+  step ycb 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] $BEST out=$R/ycb/bench_piles.json
+else echo "no YCB_DIR: skip ycb"; fi
+echo "total $(( $(date +%s) - T0 ))s"
