@@ -15,6 +15,7 @@ n_points: 128                    # must match training (data.n_points)
 min_visible_pixels: 50
 max_objects: 40                   # fusion slots; tracking opens a slot when a mask matches no rendered grid (IoU < 0.4): 16 overflowed at 6-10 objects x 15 views
 max_frames: 0                    # 0 = all frames of the split
+threads: 8                       # threads building the instances (scenes in parallel; same rows for any value)
 n_model_points: 500              # model points of the ADD / ADD-S metrics
 batch_size: 16
 seed: 0

@@ -29,6 +29,7 @@ data:
   occupancy: single_bg           # training occupancy input (see mf.train.OCCUPANCY_LEVELS)
   max_frames: 0                  # 0 = all train frames
   threads: 4                     # loader threads
+  cache_threads: 8               # threads building the instance cache (scenes in parallel; same rows for any value)
   max_objects: 16                # fusion slots (>= objects per pile)
 train:
   batch_size: 4                  # thesis: 16

@@ -272,7 +272,7 @@ def main(argv=None):
                               min_visible_pixels=cfg.min_visible_pixels)
     arrays = tr.build_instance_arrays(frames, ref_cfg, scfg, diagonals, levels, max_frames=cfg.max_frames,
                                       seed=cfg.seed, progress=cfg.progress, max_objects=cfg.max_objects,
-                                      with_target=True)
+                                      with_target=True, workers=cfg.threads)
     n = len(arrays["rgb"])
     print(f"[eval] {n} instances from {len(frames)} {cfg.split} frames in {time.time() - t0:.1f} s", flush=True)
     cid = np.asarray(ref_cfg.class_ids)[arrays["class_index"]]

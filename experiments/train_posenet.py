@@ -86,7 +86,7 @@ def instance_arrays(cfg, root, split, model_cfg, diagonals, levels, out_dir, max
         t = time.time()
         arrays = tr.build_instance_arrays(frames, model_cfg, scfg, diagonals, tuple(levels), max_frames=max_frames,
                                           seed=cfg.seed, progress=progress, max_objects=cfg.data.max_objects,
-                                          with_target=with_target)
+                                          with_target=with_target, workers=cfg.data.cache_threads)
         tr.save_arrays(path, arrays, meta)
         print(f"[data] {split}: {len(arrays['rgb'])} instances from {len(frames)} frames in {time.time() - t:.1f} s "
               f"-> {path}", flush=True)

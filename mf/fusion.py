@@ -49,6 +49,7 @@ __all__ = [
     "logit",
     "init_state",
     "add_object",
+    "add_objects",
     "fuse_frame",
     "classify_points",
     "target_grids",
@@ -193,6 +194,42 @@ def add_object(params: FusionParams, state: FusionState, slot: int, class_id: in
         class_ids=state.class_ids.at[slot].set(class_id),
         cad_aligned=state.cad_aligned.at[slot].set(False),
         n_frames=state.n_frames.at[slot].set(0),
+    )
+
+
+def add_objects(params: FusionParams, state: FusionState, slots, class_ids, centers, pitches) -> FusionState:
+    """Start several objects at once: slots (N,) int distinct, class_ids (N,) int, centers (N, 3) m (grid centres),
+    pitches (N,) m. Same result as N calls of :func:`add_object`, with one scatter per field instead of N."""
+    slots = np.asarray(slots)
+    centers = jnp.asarray(centers, jnp.float32)
+    check_shape("slots", slots, (None,))
+    n = slots.shape[0]
+    check_shape("centers", centers, (n, 3))
+    check_finite("centers", centers)
+    pitches = np.asarray(pitches, np.float32)
+    class_ids = np.asarray(class_ids, np.int32)
+    check_shape("pitches", pitches, (n,))
+    check_shape("class_ids", class_ids, (n,))
+    if n == 0:
+        return state
+    if not np.all(pitches > 0) or not np.all(np.isfinite(pitches)):
+        raise ValueError(f"pitches must be positive and finite, got {pitches}")
+    if slots.min() < 0 or slots.max() >= params.max_objects:
+        raise ValueError(f"slots {slots} out of range [0, {params.max_objects})")
+    if len(np.unique(slots)) != n:
+        raise ValueError(f"slots must be distinct, got {slots}")
+    slots = jnp.asarray(slots, jnp.int32)
+    p = jnp.asarray(pitches)
+    origins = centers - p[:, None] * (params.dim - 1) / 2.0
+    return dataclasses.replace(
+        state,
+        grids=state.grids.at[slots].set(0.0),
+        origins=state.origins.at[slots].set(origins),
+        pitches=state.pitches.at[slots].set(p),
+        active=state.active.at[slots].set(True),
+        class_ids=state.class_ids.at[slots].set(jnp.asarray(class_ids)),
+        cad_aligned=state.cad_aligned.at[slots].set(False),
+        n_frames=state.n_frames.at[slots].set(0),
     )
 
 

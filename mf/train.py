@@ -502,9 +502,9 @@ class OccupancyBuilder:
         c = np.median(np.stack(list(centers_world.values())), axis=0)
         bg_pitch = self.bg_size / self.params.bg_dim
         state = self.fusion.init_state(self.params, c - bg_pitch * (self.params.bg_dim - 1) / 2, bg_pitch)
-        for iid, cw in centers_world.items():
-            state = self.fusion.add_object(self.params, state, iid - 1, 0, cw, pitches[iid])
-        return state
+        ids = list(centers_world)
+        return self.fusion.add_objects(self.params, state, np.asarray(ids) - 1, np.zeros(len(ids), np.int32),
+                                       np.stack([centers_world[i] for i in ids]), [pitches[i] for i in ids])
 
     def fuse(self, state, frame: dict[str, np.ndarray], with_bg: bool):
         lab = frame["instance_label"].astype(np.int32) - 1  # instance k -> slot k - 1, background -> -1
@@ -528,8 +528,8 @@ class OccupancyBuilder:
 
 def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diagonals: np.ndarray,
                           levels: tuple[str, ...] = ("single_bg",), max_frames: int = 0, seed: int = 0,
-                          progress: bool = True, max_objects: int = 16, with_target: bool = False
-                          ) -> dict[str, np.ndarray]:
+                          progress: bool = True, max_objects: int = 16, with_target: bool = False,
+                          workers: int = 1) -> dict[str, np.ndarray]:
     """All eligible instances of a ``mf.data.FrameDataset`` as stacked numpy arrays (host memory).
 
     Keys: rgb (N, S, S, 3) uint8, pix (N, P, 2) int32, points (N, P, 3) float32, class_index (N,) int32, origin
@@ -537,8 +537,12 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
     (N,), instance_id (N,), class_id (N,), bbox (N, 4), T_cam2world (N, 4, 4), and ``grid_<level>`` (N, D, D, D)
     uint8 for every occupancy level (and ``target_<level>``, the target's own fused occupancy, with ``with_target``,
     for ICC). Instances below ``sample_cfg.min_visible_pixels`` are skipped; classes outside
-    the network's set raise ValueError. ``max_frames`` > 0 limits the frames (first scenes first).
+    the network's set raise ValueError. ``max_frames`` > 0 limits the frames (first scenes first). ``workers``
+    threads build scenes concurrently (host sampling overlaps the fusion on the device); the rows and their order
+    do not depend on it (each frame's sampling seed is ``[seed, scene, frame]``).
     """
+    import concurrent.futures as cf
+
     from mf import data as mdata
 
     for lv in levels:
@@ -546,6 +550,8 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
             raise ValueError(f"unknown occupancy level {lv!r}; expected one of {OCCUPANCY_LEVELS}")
     if sample_cfg.crop_size != model_cfg.image_size:
         raise ValueError(f"sample crop_size {sample_cfg.crop_size} != network image_size {model_cfg.image_size}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     D = model_cfg.grid_size
     n = len(frames) if max_frames <= 0 else min(max_frames, len(frames))
     if n == 0:
@@ -554,13 +560,9 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
     for i in range(n):
         by_scene.setdefault(frames.scene_id(i), []).append(i)
     occ = OccupancyBuilder(D, max_objects=max_objects) if any(lv != "none" for lv in levels) else None
-    rows: list[dict] = []
-    try:
-        from tqdm import tqdm
-        bar = tqdm(total=n, desc=f"samples {frames.split}", disable=not progress)
-    except ImportError:  # pragma: no cover
-        bar = None
-    for scene, fids in by_scene.items():
+
+    def scene_rows(scene: int, fids: list[int]) -> list[dict]:
+        rows: list[dict] = []
         frame_data = [frames[i] for i in fids]
         samples_per_frame = []
         for fi, fr in zip(fids, frame_data):
@@ -599,8 +601,6 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
                             st = occ.fuse(st, fr, with_bg=lv.endswith("bg"))
                         fused_states[lv] = st
         for fi, fr, out in zip(fids, frame_data, samples_per_frame):
-            if bar is not None:
-                bar.update(1)
             if not out:
                 continue
             ids = np.asarray([int(s["instance_id"]) for s in out])
@@ -632,6 +632,20 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
                     if with_target:
                         row[f"target_{lv}"] = targets[lv][j]
                 rows.append(row)
+        return rows
+
+    try:
+        from tqdm import tqdm
+        bar = tqdm(total=n, desc=f"samples {frames.split}", disable=not progress)
+    except ImportError:  # pragma: no cover
+        bar = None
+    rows: list[dict] = []
+    with cf.ThreadPoolExecutor(workers, thread_name_prefix="mf-cache") as pool:
+        futures = [pool.submit(scene_rows, scene, fids) for scene, fids in by_scene.items()]
+        for fut, fids in zip(futures, by_scene.values()):  # in scene order
+            rows.extend(fut.result())
+            if bar is not None:
+                bar.update(len(fids))
     if bar is not None:
         bar.close()
     if not rows:

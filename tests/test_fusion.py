@@ -1,3 +1,4 @@
+import jax
 import numpy as np
 import pytest
 
@@ -204,3 +205,24 @@ def test_bad_input_raises():
     with pytest.raises(ValueError, match="class id"):
         inst = np.where(lab >= 0, 1, 0)
         fusion.associate(p, fusion.init_state(p, [0, 0, 0], 0.1), depth, inst, inst * 4, KMAT, np.eye(4), {1: 0.3})
+
+
+def test_add_objects_equals_repeated_add_object_and_checks_input():
+    p = fusion.FusionParams(dim=8, max_objects=4, bg_dim=8)
+    st0 = fusion.init_state(p, [0, 0, 0], 0.1)
+    centers = np.array([[0.1, 0.2, 0.9], [-0.3, 0.0, 1.2]])
+    one = fusion.add_object(p, fusion.add_object(p, st0, 3, 5, centers[0], 0.01), 1, 7, centers[1], 0.02)
+    both = fusion.add_objects(p, st0, [3, 1], [5, 7], centers, [0.01, 0.02])
+    for a, b in zip(jax.tree_util.tree_leaves(one), jax.tree_util.tree_leaves(both)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert fusion.add_objects(p, st0, np.zeros(0, int), [], np.zeros((0, 3)), []) is st0
+    with pytest.raises(ValueError, match="slots must be distinct"):
+        fusion.add_objects(p, st0, [1, 1], [5, 7], centers, [0.01, 0.02])
+    with pytest.raises(ValueError, match="out of range"):
+        fusion.add_objects(p, st0, [1, 4], [5, 7], centers, [0.01, 0.02])
+    with pytest.raises(ValueError, match="pitches must be positive"):
+        fusion.add_objects(p, st0, [0, 1], [5, 7], centers, [0.01, 0.0])
+    with pytest.raises(ValueError, match=r"centers: expected shape \(2, 3\)"):
+        fusion.add_objects(p, st0, [0, 1], [5, 7], centers[:, :2], [0.01, 0.02])
+    with pytest.raises(ValueError, match="NaN|finite"):
+        fusion.add_objects(p, st0, [0, 1], [5, 7], [[np.nan, 0, 0], [0, 0, 1]], [0.01, 0.02])

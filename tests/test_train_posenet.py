@@ -208,3 +208,12 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     # a checkpoint of another variant in the run folder is refused
     with pytest.raises(ValueError, match="holds a 'morefusion' network but a 'densefusion'"):
         tr.load_params(dataclasses.replace(CFG, variant="densefusion"), out / "params", prefix="morefusion")
+    # the instance cache does not depend on the number of build threads (2 scenes in parallel vs one by one)
+    scfg = mdata.SampleConfig(crop_size=32, n_points=32)
+    a1, a2 = (tr.build_instance_arrays(frames, CFG, scfg, DIAGONALS, ("single_bg", "fused_bg"), progress=False,
+                                       workers=w, with_target=True) for w in (1, 2))
+    assert set(a1) == set(a2) and len(a1["rgb"]) >= 1
+    for k in a1:
+        np.testing.assert_array_equal(a1[k], a2[k], err_msg=k)
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        tr.build_instance_arrays(frames, CFG, scfg, DIAGONALS, workers=0)

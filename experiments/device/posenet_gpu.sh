@@ -1,7 +1,9 @@
 # Pose network on one GPU device call (<= 10 min): the full 1200 x 15 primitives dataset (timed, issue "Rendering and
 # dataset"), train instance cache, three variants trained concurrently (one process each, sharing the GPU), then the
 # evaluation. A rerun on the same warm machine reuses the dataset / cache and resumes each variant's checkpoint.
-#   TRAIN_MIN (default 3.5) minutes of training per variant, EVAL_FRAMES (default 150) val frames, FRAMES (3000).
+#   TRAIN_MIN (default 3.5; auto = the rest of LIMIT less EVAL_RESERVE s) minutes of training per variant, EVAL_FRAMES (default 150) val frames, FRAMES (3000),
+#   REFINE_SCENES (default 0) val scenes of the full-size refinement experiment run in the background, NO_EVAL=1
+#   to stop after training (the evaluation then gets the next warm call).
 # Measured on an H200 host (2026-12-13): dataset 79 s, train cache of 3000 frames 209 s, compile + first step ~80 s per
 # variant, then 0.044 s/step (morefusion, batch 32, 3 processes sharing the GPU). With LIMIT=420, TRAIN_MIN=2.5 no time
 # was left for the evaluation: give the evaluation its own warm call (same machine: dataset and params stay in /tmp).
@@ -17,13 +19,24 @@ if [ ! -f $DS/generate_summary.json ]; then
   cp $DS/generate_summary.json $R/ 2>/dev/null; du -sh $DS | tee -a $R/dataset.log; pack dataset "dataset.log generate_summary.json"
 fi
 [ -f $DS/generate_summary.json ] || { echo "no dataset"; exit 1; }
+# optional, in the background while the networks train: the full-size refinement experiment (issue "MoreFusion core")
+# on the first REFINE_SCENES val scenes (resumable per scene: a rerun continues), packed at the end of the call
+if [ "${REFINE_SCENES:-0}" -gt 0 ]; then
+  RL=$(( ${LIMIT:-585} - ($(date +%s) - T0) - 25 ))
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.12 timeout $RL python3 -m experiments.eval_refinement dataset=$DS split=val \
+    scenes=$REFINE_SCENES frames=15 out=$R/refine n_png=3 progress=false >> $R/refine.log 2>&1 &
+  RPID=$!
+fi
 # train instance cache once (max_steps=0 trains nothing), shared by the three variant runs
-S=$(date +%s); python3 -m experiments.train_posenet out=$R/cache_run dataset=$DS gen.enabled=false $M $D \
+S=$(date +%s); python3 -m experiments.train_posenet out=$R/cache_run data.cache_threads=${CACHE_THREADS:-12} dataset=$DS gen.enabled=false $M $D \
   train.max_steps=0 eval.enabled=false export.enabled=false progress=false compile_cache=/tmp/jc > $R/cache.log 2>&1
 echo "cache rc=$? $(( $(date +%s) - S ))s"; grep "\[data\]" $R/cache.log; tail -3 $R/cache.log
+if [ "$TRAIN_MIN" = auto ]; then  # what is left of LIMIT, less EVAL_RESERVE s (default 40) for packing / evaluation
+  TRAIN_MIN=$(awk "BEGIN{printf \"%.2f\", (${LIMIT:-585} - $(date +%s) + $T0 - ${EVAL_RESERVE:-40}) / 60}"); fi
+echo "training ${TRAIN_MIN} min per variant"
 for v in morefusion morefusion-occ densefusion; do
   mkdir -p $R/run_$v; ln -sfn $R/cache_run/cache $R/run_$v/cache
-  XLA_PYTHON_CLIENT_MEM_FRACTION=0.28 python3 -m experiments.train_posenet out=$R/run_$v dataset=$DS gen.enabled=false \
+  XLA_PYTHON_CLIENT_MEM_FRACTION=0.26 python3 -m experiments.train_posenet out=$R/run_$v dataset=$DS gen.enabled=false \
     variants=[$v] $M $D train.batch_size=${BATCH:-32} train.lr=0.0003 train.max_steps=1000000 train.max_minutes=$TRAIN_MIN \
     train.log_every=10 eval.enabled=false export.pack=false progress=false compile_cache=/tmp/jc > $R/train_$v.log 2>&1 &
 done
@@ -32,11 +45,14 @@ mkdir -p $R/all/params; for v in morefusion morefusion-occ densefusion; do tail 
   cp $R/run_$v/params/* $R/all/params/; cp $R/run_$v/train_summary.md $R/summary_$v.md; cp $R/run_$v/$v/metrics.jsonl $R/metrics_$v.jsonl; done
 pack train "train_*.log summary_*.md metrics_*.jsonl cache.log"
 tar cf - -C $R/all params | split -b 15m - $OUT/params.tar.part
-L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); L=$(( L > 200 ? L - 50 : L )); echo "eval budget ${L}s"
-[ $L -lt 30 ] && { echo "no time left for the evaluation (run eval_posenet on the carried-back params)"; exit 0; }
+pack_refine() { [ -n "$RPID" ] && { wait $RPID; echo "refine rc=$?"; tail -30 $R/refine.log; pack refine "refine.log refine"; }; }
+L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); L=$(( L > 200 ? L - 50 : L - 20 )); echo "eval budget ${L}s"
+[ -n "$NO_EVAL" ] && L=0
+[ $L -lt 30 ] && { echo "no evaluation in this call (run eval_posenet on the carried-back params)"; pack_refine; exit 0; }
 timeout $L python3 -m experiments.eval_posenet out=$R/all dataset=$DS max_frames=$EVAL_FRAMES n_points=500 \
-  progress=false compile_cache=/tmp/jc > $R/eval.log 2>&1; echo "eval rc=$?"; tail -40 $R/eval.log
+  threads=12 progress=false compile_cache=/tmp/jc > $R/eval.log 2>&1; echo "eval rc=$?"; tail -40 $R/eval.log
 cp -r $R/all/eval $R/eval_out 2>/dev/null; pack eval "eval.log eval_out"
+pack_refine
 L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); echo "mfcore budget ${L}s"
 if [ $L -gt 40 ]; then timeout $L python3 -m experiments.bench_mfcore n_objects=10 width=640 height=480 n_points=1000 \
   icc_batch=[1,8] repeats=20 out=$R/mfcore > $R/mfcore.log 2>&1; echo "mfcore rc=$?"; tail -20 $R/mfcore.log; pack mfcore "mfcore.log mfcore"; fi
