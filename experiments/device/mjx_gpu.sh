@@ -6,8 +6,8 @@
 #              grouped MJX collision + contact cap 96 + Newton 10 / line search 4 + phases stop at 98 % settled;
 #              native with the same solver settings, same scenes (the ratio and height agreement are in the JSON)
 #   drops      batched base vs streaming (refilled environments) + per-step levers, 65536 environments, vs native
-#   piles_base the same 2048 piles with the exact defaults (grouped collision, no caps, 20/10 iterations)
 #   ycb        YCB set (YCB_DIR from setup.sh), 8 objects, 1024 piles, best settings, both backends
+#   piles_base the same 2048 piles with the exact defaults (grouped collision, no caps, 20/10 iterations)
 # Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
 T0=$(date +%s)
 if [ -z "$SMOKE" ]; then source experiments/device/setup.sh; else export CLUTTERBOT_CACHE=${CLUTTERBOT_CACHE:-$PWD/.cache/clutterbot}; fi
@@ -30,8 +30,8 @@ BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
 step piles 200 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
 step drops 100 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
   levers=[base,stream,stream+iters4_ls2,stream_full,stream+iters4_ls2+chunk10,stream+iters4_ls2+dt6ms] compile_cache=$J out=$R/drops
-step piles_base 130 $P batches=[$PB] backends=[mjx,mujoco] out=$R/piles_base/bench_piles.json
 if [ -d "$YCB_DIR" ]; then
   step ycb 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] $BEST out=$R/ycb/bench_piles.json
 else echo "no YCB_DIR: skip ycb"; fi
+step piles_base 130 $P batches=[$PB] backends=[mjx,mujoco] out=$R/piles_base/bench_piles.json
 echo "total $(( $(date +%s) - T0 ))s"
