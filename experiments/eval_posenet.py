@@ -282,6 +282,13 @@ def main(argv=None):
                "main_level": cfg.main_level, "variants": {}, "levels": {}, "refinement": {},
                "refine_variant": cfg.refine_variant, "timing_s": {}}
     curves, preds = {}, {}
+
+    def save_partial(what: str) -> None:  # a run cut off later still leaves the finished sections
+        results["timing_s"]["total"] = round(time.time() - t0, 2)
+        sio.atomic_write_json(ev / "results.json", {**results, "partial": True})
+        sio.atomic_write_bytes(ev / "table.md", markdown(results, cfg.vis_threshold).encode())
+        print(f"[eval] {what} done at {time.time() - t0:.0f} s", flush=True)
+
     for v, (mc, params) in nets.items():
         t = time.time()
         lvls = levels if v == "morefusion" else (cfg.main_level,)
@@ -296,6 +303,7 @@ def main(argv=None):
             if v == "morefusion" and lv in cfg.levels:
                 results["levels"][lv] = s
         results["timing_s"][f"predict_{v}"] = round(time.time() - t, 2)
+        save_partial(f"variant {v}")
     rv = cfg.refine_variant
     if cfg.refine and rv in nets:
         mc, _ = nets[rv]
@@ -314,6 +322,7 @@ def main(argv=None):
             e = pose_errors(done[r], arrays, model_points, mc.symmetric)
             results["refinement"][r] = auc_summary(e, cid, vis, cfg.vis_threshold)
             results["timing_s"][f"refine_{r}"] = round(time.time() - t, 2)
+            save_partial(f"refinement {r}")
             if r != "none":
                 curves[f"{rv}+{r}"] = e["add_s"]
                 preds[f"{rv}/{cfg.main_level}/{r}"] = done[r]
