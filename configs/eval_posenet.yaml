@@ -13,7 +13,7 @@ refine_variant: morefusion
 vis_threshold: 0.3               # "heavily occluded" subset: visibility < this
 n_points: 128                    # must match training (data.n_points)
 min_visible_pixels: 50
-max_objects: 40                   # fusion slots; tracking opens a slot when a mask matches no rendered grid (IoU < 0.4): 16 overflowed at 6-10 objects x 15 views
+max_objects: 16                   # fusion slots of the occupancy grids (slots are ground-truth instance ids: >= objects per pile)
 max_frames: 0                    # 0 = all frames of the split
 threads: 8                       # threads building the instances (scenes in parallel; same rows for any value)
 n_model_points: 500              # model points of the ADD / ADD-S metrics

@@ -83,13 +83,16 @@ def instance_arrays(cfg, root, split, model_cfg, diagonals, levels, out_dir, max
     path = pathlib.Path(out_dir) / "cache" / f"{split}_{key}.npz"
     arrays = tr.load_arrays(path, meta)
     if arrays is None:
-        t = time.time()
+        t, st = time.time(), {}
         arrays = tr.build_instance_arrays(frames, model_cfg, scfg, diagonals, tuple(levels), max_frames=max_frames,
                                           seed=cfg.seed, progress=progress, max_objects=cfg.data.max_objects,
-                                          with_target=with_target, workers=cfg.data.cache_threads)
+                                          with_target=with_target, workers=cfg.data.cache_threads, stats=st)
+        t_build = time.time() - t
         tr.save_arrays(path, arrays, meta)
-        print(f"[data] {split}: {len(arrays['rgb'])} instances from {len(frames)} frames in {time.time() - t:.1f} s "
-              f"-> {path}", flush=True)
+        print(f"[data] {split}: {len(arrays['rgb'])} instances from {st['frames']} of {len(frames)} frames in "
+              f"{time.time() - t:.1f} s (build {t_build:.1f} s with {st['workers']} threads; summed over threads: "
+              f"read {st['read_s']:.1f} s, sample {st['sample_s']:.1f} s, occupancy {st['occupancy_s']:.1f} s; "
+              f"save {time.time() - t - t_build:.1f} s) -> {path}", flush=True)
     return arrays
 
 
@@ -252,6 +255,10 @@ def main(argv=None):
             raise ValueError(f"unknown variant {v!r}; expected some of {pn.VARIANTS}")
     if cfg.data.occupancy not in tr.OCCUPANCY_LEVELS:
         raise ValueError(f"data.occupancy must be one of {tr.OCCUPANCY_LEVELS}, got {cfg.data.occupancy!r}")
+    if not cfg.train.max_minutes >= 0:
+        raise ValueError(f"train.max_minutes must be >= 0 (0 = no time limit), got {cfg.train.max_minutes}")
+    if cfg.data.cache_threads < 1:
+        raise ValueError(f"data.cache_threads must be >= 1, got {cfg.data.cache_threads}")
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()

@@ -517,7 +517,8 @@ class OccupancyBuilder:
               T_cam2world: np.ndarray) -> np.ndarray:
         """(N,) ids, (N, 3) camera-frame voxel-0 centres, (N,) pitches -> (no-entry, target) (N, D, D, D) uint8."""
         n = len(instance_ids)
-        pad = self.params.max_objects - n  # pad to a fixed size: one compile
+        # pad to a multiple of 8 (few compiles; the work grows with the padded size, padded rows are dropped)
+        pad = min(self.params.max_objects, -(-n // 8) * 8) - n
         slots = np.concatenate([np.asarray(instance_ids) - 1, np.zeros(pad, int)]).astype(np.int32)
         o = np.concatenate([origins_cam, np.zeros((pad, 3))]).astype(np.float32)
         p = np.concatenate([pitches, np.ones(pad)]).astype(np.float32)
@@ -529,7 +530,7 @@ class OccupancyBuilder:
 def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diagonals: np.ndarray,
                           levels: tuple[str, ...] = ("single_bg",), max_frames: int = 0, seed: int = 0,
                           progress: bool = True, max_objects: int = 16, with_target: bool = False,
-                          workers: int = 1) -> dict[str, np.ndarray]:
+                          workers: int = 1, stats: dict | None = None) -> dict[str, np.ndarray]:
     """All eligible instances of a ``mf.data.FrameDataset`` as stacked numpy arrays (host memory).
 
     Keys: rgb (N, S, S, 3) uint8, pix (N, P, 2) int32, points (N, P, 3) float32, class_index (N,) int32, origin
@@ -539,7 +540,8 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
     for ICC). Instances below ``sample_cfg.min_visible_pixels`` are skipped; classes outside
     the network's set raise ValueError. ``max_frames`` > 0 limits the frames (first scenes first). ``workers``
     threads build scenes concurrently (host sampling overlaps the fusion on the device); the rows and their order
-    do not depend on it (each frame's sampling seed is ``[seed, scene, frame]``).
+    do not depend on it (each frame's sampling seed is ``[seed, scene, frame]``). ``stats``: a dict that receives
+    the time per stage summed over threads (read_s, sample_s, occupancy_s), wall_s, frames and workers.
     """
     import concurrent.futures as cf
 
@@ -561,9 +563,11 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
         by_scene.setdefault(frames.scene_id(i), []).append(i)
     occ = OccupancyBuilder(D, max_objects=max_objects) if any(lv != "none" for lv in levels) else None
 
-    def scene_rows(scene: int, fids: list[int]) -> list[dict]:
+    def scene_rows(scene: int, fids: list[int]) -> tuple[list[dict], dict[str, float]]:
         rows: list[dict] = []
+        t = {"read": time.perf_counter()}
         frame_data = [frames[i] for i in fids]
+        t["sample"] = time.perf_counter()
         samples_per_frame = []
         for fi, fr in zip(fids, frame_data):
             rng = np.random.default_rng([seed, scene, fi])
@@ -583,6 +587,7 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
                 s["class_index"] = np.int32(ci)
                 s["pitch"] = np.float32(pitch)
                 s["origin"] = (np.median(s["points"], 0) - pitch * (D - 1) / 2).astype(np.float32)
+        t["occupancy"] = time.perf_counter()
         fused_states = {}
         if any(lv.startswith("fused") for lv in levels):
             centers, pitches = {}, {}
@@ -632,7 +637,9 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
                     if with_target:
                         row[f"target_{lv}"] = targets[lv][j]
                 rows.append(row)
-        return rows
+        t["end"] = time.perf_counter()
+        k = list(t)
+        return rows, {a: t[b] - t[a] for a, b in zip(k[:-1], k[1:])}
 
     try:
         from tqdm import tqdm
@@ -640,14 +647,22 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
     except ImportError:  # pragma: no cover
         bar = None
     rows: list[dict] = []
+    t0 = time.perf_counter()
     with cf.ThreadPoolExecutor(workers, thread_name_prefix="mf-cache") as pool:
         futures = [pool.submit(scene_rows, scene, fids) for scene, fids in by_scene.items()]
         for fut, fids in zip(futures, by_scene.values()):  # in scene order
-            rows.extend(fut.result())
+            r, st = fut.result()
+            rows.extend(r)
+            if stats is not None:
+                for key, v in st.items():
+                    stats[f"{key}_s"] = stats.get(f"{key}_s", 0.0) + v
             if bar is not None:
                 bar.update(len(fids))
     if bar is not None:
         bar.close()
+    if stats is not None:
+        stats["wall_s"] = time.perf_counter() - t0
+        stats["frames"], stats["workers"] = n, workers
     if not rows:
         raise ValueError(f"no instance of {frames.root} (split {frames.split!r}) passes the sample filters "
                          f"(min_visible_pixels={sample_cfg.min_visible_pixels})")

@@ -208,12 +208,24 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     # a checkpoint of another variant in the run folder is refused
     with pytest.raises(ValueError, match="holds a 'morefusion' network but a 'densefusion'"):
         tr.load_params(dataclasses.replace(CFG, variant="densefusion"), out / "params", prefix="morefusion")
-    # the instance cache does not depend on the number of build threads (2 scenes in parallel vs one by one)
+    # the instance cache depends neither on the number of build threads (2 scenes in parallel vs one by one) nor on
+    # the number of fusion slots beyond the instance ids (16 vs 24: inactive slots and padded rows are ignored)
     scfg = mdata.SampleConfig(crop_size=32, n_points=32)
+    st = {}
     a1, a2 = (tr.build_instance_arrays(frames, CFG, scfg, DIAGONALS, ("single_bg", "fused_bg"), progress=False,
-                                       workers=w, with_target=True) for w in (1, 2))
+                                       workers=w, max_objects=k, with_target=True, stats=st) for w, k in ((1, 16), (2, 24)))
+    assert st["frames"] == len(frames) and st["workers"] == 2 and st["occupancy_s"] > 0
     assert set(a1) == set(a2) and len(a1["rgb"]) >= 1
     for k in a1:
         np.testing.assert_array_equal(a1[k], a2[k], err_msg=k)
     with pytest.raises(ValueError, match="workers must be >= 1"):
         tr.build_instance_arrays(frames, CFG, scfg, DIAGONALS, workers=0)
+
+
+def test_train_config_bad_values_raise(tmp_path):
+    from experiments import train_posenet
+
+    with pytest.raises(ValueError, match=r"train.max_minutes must be >= 0"):
+        train_posenet.main([f"out={tmp_path}", "train.max_minutes=-0.15"])
+    with pytest.raises(ValueError, match=r"data.cache_threads must be >= 1"):
+        train_posenet.main([f"out={tmp_path}", "data.cache_threads=0"])

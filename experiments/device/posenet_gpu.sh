@@ -11,7 +11,7 @@
 R=${R:-/tmp/pn}; DS=${DS:-/tmp/ds_prim}; mkdir -p $R; T0=$(date +%s)
 TRAIN_MIN=${TRAIN_MIN:-3.5}; EVAL_FRAMES=${EVAL_FRAMES:-150}; FRAMES=${FRAMES:-3000}
 M=${MODEL:-"model.image_size=128 model.grid_size=32 model.width_mult=0.5 model.trunk_blocks=[2,2,2,2] model.compute_dtype=bfloat16"}
-D="data.n_points=500 data.n_model_points=300 data.max_frames=$FRAMES data.threads=4 data.max_objects=40"
+D="data.n_points=500 data.n_model_points=300 data.max_frames=$FRAMES data.threads=4 data.max_objects=16"
 pack() { tar czf $OUT/$1.tgz -C $R $(cd $R && ls -d $2 2>/dev/null) 2>/dev/null; }
 if [ ! -f $DS/generate_summary.json ]; then
   S=$(date +%s); timeout ${GEN_S:-300} python3 -m experiments.gen_dataset out=$DS scenes=${SCENES:-1200} frames=15 workers=${WORKERS:-16} \
@@ -34,13 +34,17 @@ echo "cache rc=$? $(( $(date +%s) - S ))s"; grep "\[data\]" $R/cache.log; tail -
 if [ "$TRAIN_MIN" = auto ]; then  # what is left of LIMIT, less EVAL_RESERVE s (default 40) for packing / evaluation
   TRAIN_MIN=$(awk "BEGIN{printf \"%.2f\", (${LIMIT:-585} - $(date +%s) + $T0 - ${EVAL_RESERVE:-40}) / 60}"); fi
 echo "training ${TRAIN_MIN} min per variant"
+awk "BEGIN{exit !($TRAIN_MIN < 1.5)}" && { echo "less than 1.5 min left for training: skip it"; TRAIN_MIN=0; }
+TP=""
 for v in morefusion morefusion-occ densefusion; do
+  [ "$TRAIN_MIN" = 0 ] && continue
   mkdir -p $R/run_$v; ln -sfn $R/cache_run/cache $R/run_$v/cache
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.26 python3 -m experiments.train_posenet out=$R/run_$v dataset=$DS gen.enabled=false \
     variants=[$v] $M $D train.batch_size=${BATCH:-32} train.lr=0.0003 train.max_steps=1000000 train.max_minutes=$TRAIN_MIN \
     train.log_every=10 eval.enabled=false export.pack=false progress=false compile_cache=/tmp/jc > $R/train_$v.log 2>&1 &
+  TP="$TP $!"
 done
-wait; echo "train done $(( $(date +%s) - T0 ))s"
+[ -n "$TP" ] && wait $TP; echo "train done $(( $(date +%s) - T0 ))s"
 mkdir -p $R/all/params; for v in morefusion morefusion-occ densefusion; do tail -4 $R/train_$v.log
   cp $R/run_$v/params/* $R/all/params/; cp $R/run_$v/train_summary.md $R/summary_$v.md; cp $R/run_$v/$v/metrics.jsonl $R/metrics_$v.jsonl; done
 pack train "train_*.log summary_*.md metrics_*.jsonl cache.log"
