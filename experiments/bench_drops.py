@@ -32,10 +32,11 @@ import numpy as np
 
 # prediction for each lever, written before measuring (the outcome and why go in experiments/README.md)
 LEVERS: dict[str, tuple[dict, str]] = {
-    "base": ({}, "reference point: defaults of DropConfig"),
+    "base": ({}, "reference point: defaults of DropConfig (iterations 4 / ls 2 since session 3; ls 4 before)"),
     "iters2_ls4": ({"iterations": 2, "ls_iterations": 4}, "~1.4x faster than base; fails quality (jitter, sinks mm, not settled)"),
     "iters3_ls3": ({"iterations": 3, "ls_iterations": 3}, "~1.2x faster; borderline quality"),
     "iters4_ls2": ({"iterations": 4, "ls_iterations": 2}, "~1.2x faster; passes (line search barely matters at nv=6)"),
+    "ls4": ({"ls_iterations": 4}, "the default before session 3 (line search 4): same quality as ls 2, slower"),
     "iters8_ls8": ({"iterations": 8, "ls_iterations": 8}, "~1.6x slower; same quality as base"),
     "cg": ({"solver": "cg"}, "similar or slower: CG needs more iterations than Newton at nv=6"),
     "elliptic": ({"cone": "elliptic"}, "fewer rows (3 vs 4 per contact) but cone projection: ~same speed"),

@@ -274,7 +274,9 @@ def main(argv=None):
                                       seed=cfg.seed, progress=cfg.progress, max_objects=cfg.max_objects,
                                       with_target=True, workers=cfg.threads)
     n = len(arrays["rgb"])
-    print(f"[eval] {n} instances from {len(frames)} {cfg.split} frames in {time.time() - t0:.1f} s", flush=True)
+    n_fr = len(np.unique(arrays["scene"] * 100000 + arrays["frame"]))
+    print(f"[eval] {n} instances from {n_fr} of {len(frames)} {cfg.split} frames in {time.time() - t0:.1f} s",
+          flush=True)
     cid = np.asarray(ref_cfg.class_ids)[arrays["class_index"]]
     vis = arrays["visibility"]
     results = {"device": str(jax.devices()[0].device_kind), "n_instances": n,

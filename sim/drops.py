@@ -119,7 +119,7 @@ class DropConfig:
     settle_test: str = "displacement"  # net pose change / chunk time | speed: max |v|, |w| over the chunk
     solver: str = "newton"  # newton | cg
     iterations: int = 4  # 2 under-converges in float32 MJX: drops jitter and sink 3.5 mm (bench lever)
-    ls_iterations: int = 4
+    ls_iterations: int = 2  # 2 vs 4: same quality on 2048 H100 drops (pen p99 0.27 vs 0.26 mm), fewer line-search steps
     cone: str = "pyramidal"  # pyramidal | elliptic
     integrator: str = "euler"  # euler | implicitfast
     jacobian: str = "dense"  # dense | sparse | auto

@@ -28,8 +28,8 @@ fi
 P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT jax_cache_dir=$J $PS"
 BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
 step piles 200 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
-step drops 100 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
-  levers=[base,stream,stream+iters4_ls2,stream_full,stream+iters4_ls2+chunk10,stream+iters4_ls2+dt6ms] compile_cache=$J out=$R/drops
+step drops 130 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
+  levers=[stream,base,stream+ls4,stream+stop99,stream+chunk10,stream+dt6ms,stream_full] compile_cache=$J out=$R/drops
 if [ -d "$YCB_DIR" ]; then
   step ycb 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] $BEST out=$R/ycb/bench_piles.json
 else echo "no YCB_DIR: skip ycb"; fi
