@@ -184,7 +184,12 @@ def add_object(params: FusionParams, state: FusionState, slot: int, class_id: in
     if isinstance(slot, (int, np.integer)) and not 0 <= slot < params.max_objects:
         raise ValueError(f"slot {slot} out of range [0, {params.max_objects})")
     pitch = jnp.asarray(pitch, jnp.float32)
-    origin = center - pitch * (params.dim - 1) / 2.0
+    return _start_slots(params, state, slot, class_id, center, pitch)
+
+
+def _start_slots(params: FusionParams, state: FusionState, slot, class_id, center, pitch) -> FusionState:
+    """Empty, active grids at ``slot`` (one index or (N,)) centred at ``center`` ((3,) or (N, 3)) m."""
+    origin = center - pitch[..., None] * (params.dim - 1) / 2.0
     return dataclasses.replace(
         state,
         grids=state.grids.at[slot].set(0.0),
@@ -218,19 +223,8 @@ def add_objects(params: FusionParams, state: FusionState, slots, class_ids, cent
         raise ValueError(f"slots {slots} out of range [0, {params.max_objects})")
     if len(np.unique(slots)) != n:
         raise ValueError(f"slots must be distinct, got {slots}")
-    slots = jnp.asarray(slots, jnp.int32)
-    p = jnp.asarray(pitches)
-    origins = centers - p[:, None] * (params.dim - 1) / 2.0
-    return dataclasses.replace(
-        state,
-        grids=state.grids.at[slots].set(0.0),
-        origins=state.origins.at[slots].set(origins),
-        pitches=state.pitches.at[slots].set(p),
-        active=state.active.at[slots].set(True),
-        class_ids=state.class_ids.at[slots].set(jnp.asarray(class_ids)),
-        cad_aligned=state.cad_aligned.at[slots].set(False),
-        n_frames=state.n_frames.at[slots].set(0),
-    )
+    return _start_slots(params, state, jnp.asarray(slots, jnp.int32), jnp.asarray(class_ids), centers,
+                        jnp.asarray(pitches))
 
 
 def occupancy_probability(log_odds: jax.Array) -> jax.Array:

@@ -9,7 +9,9 @@
 # was left for the evaluation: give the evaluation its own warm call (same machine: dataset and params stay in /tmp).
 [ -n "$NO_SETUP" ] || source experiments/device/setup.sh
 R=${R:-/tmp/pn}; DS=${DS:-/tmp/ds_prim}; mkdir -p $R; T0=$(date +%s)
-TRAIN_MIN=${TRAIN_MIN:-3.5}; EVAL_FRAMES=${EVAL_FRAMES:-150}; FRAMES=${FRAMES:-3000}
+# FRAMES defaults to the previous call's value on this machine: another value would rebuild the cache (~200 s)
+TRAIN_MIN=${TRAIN_MIN:-3.5}; EVAL_FRAMES=${EVAL_FRAMES:-150}; FRAMES=${FRAMES:-$(cat $R/frames 2>/dev/null || echo 3000)}
+echo $FRAMES > $R/frames
 M=${MODEL:-"model.image_size=128 model.grid_size=32 model.width_mult=0.5 model.trunk_blocks=[2,2,2,2] model.compute_dtype=bfloat16"}
 D="data.n_points=500 data.n_model_points=300 data.max_frames=$FRAMES data.threads=4 data.max_objects=16"
 pack() { tar czf $OUT/$1.tgz -C $R $(cd $R && ls -d $2 2>/dev/null) 2>/dev/null; }
