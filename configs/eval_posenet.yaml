@@ -18,6 +18,7 @@ max_frames: 0                    # 0 = all frames of the split
 threads: 8                       # threads building the instances (scenes in parallel; same rows for any value)
 n_model_points: 500              # model points of the ADD / ADD-S metrics
 batch_size: 16
+compute_dtype: null               # null = as trained; float32 on a CPU (bfloat16 convolutions are emulated there, slow)
 seed: 0
 icp:
   max_iters: 50

@@ -13,6 +13,7 @@ curves), ``overlays.png`` (predicted model points on the RGB: green = prediction
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 import sys
@@ -257,9 +258,15 @@ def main(argv=None):
     for r in cfg.refine:
         if r not in ("none", "icp", "icc", "icc+icp"):
             raise ValueError(f"unknown refinement {r!r}; expected none, icp, icc, icc+icp")
+    if cfg.compute_dtype not in (None, "float32", "bfloat16"):
+        raise ValueError(f"compute_dtype must be null, float32 or bfloat16, got {cfg.compute_dtype!r}")
+    if cfg.threads < 1:
+        raise ValueError(f"threads must be >= 1, got {cfg.threads}")
     t0 = time.time()
     oset = load_object_set(cfg.objects, cfg.objects_dir)
     nets = {v: load_variant(params_dir, v) for v in cfg.variants}
+    if cfg.compute_dtype is not None:  # e.g. float32 on a CPU, where bfloat16 convolutions are emulated and slow
+        nets = {v: (dataclasses.replace(mc, compute_dtype=cfg.compute_dtype), p) for v, (mc, p) in nets.items()}
     ref_cfg = next(iter(nets.values()))[0]
     for v, (mc, _) in nets.items():
         if (mc.image_size, mc.grid_size, mc.class_ids) != (ref_cfg.image_size, ref_cfg.grid_size, ref_cfg.class_ids):

@@ -229,3 +229,9 @@ def test_train_config_bad_values_raise(tmp_path):
         train_posenet.main([f"out={tmp_path}", "train.max_minutes=-0.15"])
     with pytest.raises(ValueError, match=r"data.cache_threads must be >= 1"):
         train_posenet.main([f"out={tmp_path}", "data.cache_threads=0"])
+    from experiments import eval_posenet
+
+    with pytest.raises(ValueError, match=r"compute_dtype must be null, float32 or bfloat16, got 'float16'"):
+        eval_posenet.main([f"out={tmp_path}", "compute_dtype=float16"])
+    with pytest.raises(ValueError, match=r"threads must be >= 1"):
+        eval_posenet.main([f"out={tmp_path}", "threads=0"])

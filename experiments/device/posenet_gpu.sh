@@ -59,6 +59,13 @@ timeout $L python3 -m experiments.eval_posenet out=$R/all dataset=$DS max_frames
   threads=12 progress=false compile_cache=/tmp/jc > $R/eval.log 2>&1; echo "eval rc=$?"; tail -40 $R/eval.log
 cp -r $R/all/eval $R/eval_out 2>/dev/null; pack eval "eval.log eval_out"
 pack_refine
+# speed of the trained (reduced) network: train step alone on the GPU, 10-object inference (target < 20 ms), frame ->
+# refined poses on a dataset frame (issue "pose network", Performance)
+L=$(( ${LIMIT:-585} - ($(date +%s) - T0) - 10 )); echo "bench budget ${L}s"
+if [ $L -gt 60 ]; then timeout $L python3 -m experiments.bench_posenet out=$R/bench $M n_points=500 n_model_points=300 \
+  batch_size=${BATCH:-32} train_steps=20 infer_reps=20 e2e.dataset=$DS e2e.reps=5 variants=[morefusion,densefusion] \
+  params_dir=$R/all/params compile_cache=/tmp/jc > $R/bench.log 2>&1; echo "bench rc=$?"; tail -20 $R/bench.log
+  pack bench "bench.log bench"; fi
 L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); echo "mfcore budget ${L}s"
 if [ $L -gt 40 ]; then timeout $L python3 -m experiments.bench_mfcore n_objects=10 width=640 height=480 n_points=1000 \
   icc_batch=[1,8] repeats=20 out=$R/mfcore > $R/mfcore.log 2>&1; echo "mfcore rc=$?"; tail -20 $R/mfcore.log; pack mfcore "mfcore.log mfcore"; fi
