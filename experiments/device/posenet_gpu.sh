@@ -43,7 +43,7 @@ for v in morefusion morefusion-occ densefusion; do
   mkdir -p $R/run_$v; ln -sfn $R/cache_run/cache $R/run_$v/cache
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.26 python3 -m experiments.train_posenet out=$R/run_$v dataset=$DS gen.enabled=false \
     variants=[$v] $M $D train.batch_size=${BATCH:-32} train.lr=0.0003 train.max_steps=1000000 train.max_minutes=$TRAIN_MIN \
-    train.log_every=10 eval.enabled=false export.pack=false progress=false compile_cache=/tmp/jc > $R/train_$v.log 2>&1 &
+    train.log_every=10 train.ckpt_minutes=1 eval.enabled=false export.pack=false progress=false compile_cache=/tmp/jc > $R/train_$v.log 2>&1 &
   TP="$TP $!"
 done
 [ -n "$TP" ] && wait $TP; echo "train done $(( $(date +%s) - T0 ))s"
