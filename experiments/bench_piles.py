@@ -122,7 +122,7 @@ def physics_params(cfg):
     opts = dataclasses.replace(p.options, iterations=cfg.iterations, ls_iterations=cfg.ls_iterations,
                                max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs)
     return dataclasses.replace(p, options=opts, stop_fraction=cfg.stop_fraction, mjx_collision=cfg.mjx_collision,
-                               mjx_pad=cfg.mjx_pad)
+                               mjx_pad=cfg.mjx_pad, warp_contacts=cfg.warp_contacts)
 
 
 def main(argv=None) -> dict:

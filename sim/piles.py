@@ -55,6 +55,9 @@ Backends (same function, ``backend=``)
   cores, one MjData per thread); only unsettled piles are stepped.
 * ``"mjx"``: ``mjx.put_model`` + ``jit(vmap(lax.scan(mjx.step)))`` over the whole batch; settled piles
   are frozen with ``where`` (fixed shapes), so a pile's result does not depend on its batch mates.
+  ``PileParams.mjx_collision="warp"`` runs the same loop on MJX's MuJoCo Warp implementation
+  (``impl="warp"``: MuJoCo's own algorithms with a dynamic broadphase; needs ``warp-lang``). On the
+  dev CPU it reproduced the native piles (same settle steps, heights within 1e-7 m), where MJX-JAX differs.
 
 Units: metres, seconds, radians; quaternions (w, x, y, z), poses ``T_world_obj`` of the object frame.
 """
@@ -73,7 +76,7 @@ import numpy as np
 from sim import scene as scn
 
 PARK_ORIGIN = np.array([3.0, 3.0])  # xy of the first parked slot (m); slot s at +s m in x
-MJX_COLLISION_MODES = ("grouped", "mjx")
+MJX_COLLISION_MODES = ("grouped", "mjx", "warp")
 PAD_MODES = ("exact", "ebucket", "bucket", "max")  # padding of meshes for the grouped MJX collision
 
 
@@ -97,6 +100,8 @@ class PileParams:
     options: scn.SceneOptions = scn.SceneOptions()
     render_size: int = 128  # px, square top-down visibility renders
     mjx_collision: str = "grouped"  # MJX backend: "grouped" (pairs grouped by padded mesh shape) | "mjx" (MJX's driver)
+    # | "warp" (MuJoCo Warp through MJX, impl="warp": its own broadphase / collision / solver; needs warp-lang)
+    warp_contacts: int = 256  # "warp": contact rows per pile (the batch shares naconmax = B x this), njmax = 4 x this
     mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "ebucket" (edge-count buckets 12/24/48/96/..) |
     # "bucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
 
@@ -117,6 +122,8 @@ class PileParams:
             raise ValueError(f"collision must be 'hulls' or 'convex', got {self.collision!r}")
         if self.mjx_collision not in MJX_COLLISION_MODES:
             raise ValueError(f"mjx_collision must be one of {MJX_COLLISION_MODES}, got {self.mjx_collision!r}")
+        if self.warp_contacts < 1:
+            raise ValueError(f"warp_contacts must be >= 1, got {self.warp_contacts}")
         if self.mjx_pad not in PAD_MODES:
             raise ValueError(f"mjx_pad must be one of {PAD_MODES}, got {self.mjx_pad!r}")
 
@@ -708,24 +715,48 @@ class _MjxSim:
     """
 
     def __init__(self, model: mujoco.MjModel, B: int, compiler_options: dict | None = None, collision: str = "grouped",
-                 pad: str = "bucket"):
+                 pad: str = "bucket", warp_contacts: int = 256):
         jax, mjx = _require_mjx()
         import jax.numpy as jnp
 
         if collision not in MJX_COLLISION_MODES:
             raise ValueError(f"mjx_collision={collision!r} unknown; valid: {MJX_COLLISION_MODES}")
         self.jax, self.jnp, self.mjx, self.B = jax, jnp, mjx, B
-        self.key = (_model_key(model), collision, pad if collision == "grouped" else "")
+        self.key = (_model_key(model), collision, pad if collision == "grouped" else "",
+                    B * warp_contacts if collision == "warp" else 0)
         self.copts = dict(compiler_options or {})
         hit = next((v for k, v in _MJX_PROGRAMS.items() if k[0] == self.key), None)
         if hit is not None:
             self.mx, self.plan = hit[0], hit[2]
+        elif collision == "warp":  # MuJoCo Warp through MJX (needs warp-lang); its own collision and broadphase
+            try:
+                import warp  # noqa: F401
+            except ImportError as e:
+                raise RuntimeError("mjx_collision='warp' needs the warp-lang package (pip install "
+                                   "'clutterbot[warp]', i.e. warp-lang==1.19.0)") from e
+            self.mx = mjx.put_model(model, impl="warp")
+            self.plan = None
         else:
             self.mx = mjx.put_model(model)
             self.plan = _GroupedCollision(model, self.mx, pad) if collision == "grouped" else None
-        with _patched_collision(self.plan):
-            d0 = mjx.make_data(self.mx)
-        self.d = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), d0)
+        if collision == "warp":
+            d0 = mjx.make_data(model, impl="warp", naconmax=B * warp_contacts, njmax=4 * warp_contacts)
+        else:
+            with _patched_collision(self.plan):
+                d0 = mjx.make_data(self.mx)
+        if collision == "warp":
+            # Warp keeps per-world fields (state, kinematics) and batch-global ones (contact buffer of naconmax
+            # rows shared by all worlds, index tables): only the per-world fields get the batch axis
+            # (MJX's DataWarp vmaps itself: its DATA_NON_VMAP fields stay unbatched)
+            from mujoco.mjx.warp import types as wtypes
+
+            def batched(path, x):
+                return getattr(path[-1], "name", None) not in wtypes.DATA_NON_VMAP
+        else:
+            def batched(path, x):
+                return True
+        self.batched = jax.tree_util.tree_map_with_path(batched, d0)
+        self.d = jax.tree.map(lambda x, b: jnp.broadcast_to(x, (B,) + x.shape) if b else x, d0, self.batched)
         self.raw_steps = 0
         self.compile_s = 0.0
         self.trace_s = 0.0
@@ -736,12 +767,14 @@ class _MjxSim:
         if key not in _MJX_PROGRAMS:
             jax, jnp, mjx = self.jax, self.jnp, self.mjx
 
+            batched = self.batched
+
             def chunk(mx, d, active):
                 def body(d, _):
                     return mjx.step(mx, d), None
 
                 d_new, _ = jax.lax.scan(body, d, None, length=nsteps)
-                return jax.tree.map(lambda a, b: jnp.where(active, a, b), d_new, d)
+                return jax.tree.map(lambda a, b, bt: jnp.where(active, a, b) if bt else a, d_new, d, batched)
 
             t = time.perf_counter()
             fn = jax.jit(jax.vmap(chunk, in_axes=(None, 0, 0)))
@@ -882,7 +915,7 @@ class PileGenerator:
             return _MujocoSim(self.physics, B, nthread=nthread)
         if backend == "mjx":
             return _MjxSim(self.physics, B, compiler_options=compiler_options, collision=self.params.mjx_collision,
-                           pad=self.params.mjx_pad)
+                           pad=self.params.mjx_pad, warp_contacts=self.params.warp_contacts)
         raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
 
     def _phase(self, sim, active: np.ndarray, class_ids, max_steps: int, steps: np.ndarray):

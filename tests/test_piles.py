@@ -9,6 +9,7 @@ hold on MJX too and the mean object height must agree with the native backend's 
 edges - moves it by more than that; the issue's 1 cm over 32 piles is run by bench_piles on the GPU).
 """
 
+import dataclasses
 import json
 import os
 import sys
@@ -195,6 +196,23 @@ def test_mjx_quality_and_agreement(mjx_case):
                 assert r.height[b, j] > half_min - 3e-3
     # mean object height of the random piles agrees within 1.5 cm (see module docstring)
     assert abs(r_mjx.height[1:].mean() - r_mj.height[1:].mean()) < 0.015
+
+
+def test_warp_backend_reproduces_native(mjx_case):
+    """MJX's MuJoCo Warp implementation (mjx_collision="warp") runs MuJoCo's own collision and solver: on the
+    flat pile and one random pile it settles in the same number of steps as native MuJoCo, at the same poses."""
+    pytest.importorskip("warp", reason="warp-lang is part of the test extras")
+    two, p, _, spec, _, r_mj = mjx_case
+    sub = piles.PileSpec(spec.seed, spec.index[:2], spec.class_ids[:2], spec.quat[:2], spec.pos[:2], spec.layer_z[:2])
+    pw = dataclasses.replace(p, mjx_collision="warp", warp_contacts=64)
+    r = piles.PileGenerator(two, pw).run(sub, backend="mjx", render=False)
+    _check_quality(r, pw)
+    np.testing.assert_array_equal(r.steps, r_mj.steps[:2])
+    np.testing.assert_allclose(r.pos, r_mj.pos[:2], atol=1e-3)
+    dots = np.abs(np.sum(r.quat * r_mj.quat[:2], axis=-1))
+    assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(1.0))
+    with pytest.raises(ValueError, match="warp_contacts must be >= 1"):
+        dataclasses.replace(p, mjx_collision="warp", warp_contacts=0)
 
 
 def test_mjx_same_seed_same_pile(mjx_case):

@@ -8,6 +8,9 @@
 #   drops      batched base vs streaming (refilled environments) + per-step levers, 65536 environments, vs native
 #   ycb        YCB set (YCB_DIR from setup.sh), 8 objects, 1024 piles, best settings, both backends
 #   piles_base the same 2048 piles with the exact defaults (grouped collision, no caps, 20/10 iterations)
+#   piles_warp / ycb_warp  the piles / YCB steps on MuJoCo Warp (mjx_collision=warp) with the default solver,
+#              only where warp-lang is installed (its wheel comes in parts: experiments/device/warp_parts.sh)
+# STEPS="piles_warp ycb_warp" runs only the named steps (e.g. the last call of a lease, once warp is installed).
 # Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
 T0=$(date +%s)
 if [ -z "$SMOKE" ]; then source experiments/device/setup.sh; else export CLUTTERBOT_CACHE=${CLUTTERBOT_CACHE:-$PWD/.cache/clutterbot}; fi
@@ -15,7 +18,9 @@ OUT=${OUT:-/tmp/mjx_gpu_out}; mkdir -p $OUT
 if [ -n "$SMOKE" ]; then TS=8; B=${BUDGET:-4000}; else TS=1; B=${BUDGET:-540}; fi  # CPU compiles are ~10x slower
 R=/tmp/res_mjx; mkdir -p $R
 left() { echo $(( B - ($(date +%s) - T0) )); }
-step() { name=$1; t=$(( $2 * TS )); shift 2; l=$(( $(left) - 5 )); [ $t -gt $l ] && t=$l; [ $t -lt 20 ] && { echo "skip $name"; return; }
+# STEPS="a b": run only these steps (default: all whose needs are met)
+step() { name=$1; t=$(( $2 * TS )); shift 2; [ -n "$STEPS" ] && [[ " $STEPS " != *" $name "* ]] && return
+  l=$(( $(left) - 5 )); [ $t -gt $l ] && t=$l; [ $t -lt 20 ] && { echo "skip $name"; return; }
   echo "=== $name (${t}s, $(date +%T))"; timeout $t "$@" > $R/$name.log 2>&1; echo "rc=$?"; tail -14 $R/$name.log
   tar czf $OUT/$name.tgz -C $R $(ls $R | grep "^$name") 2>/dev/null; }
 J=/tmp/jc
@@ -28,6 +33,12 @@ fi
 P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT jax_cache_dir=$J $PS"
 BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
 step piles 200 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
+# MuJoCo Warp through MJX (impl="warp"), when warp-lang is installed (experiments/device/warp_parts.sh)
+if python3 -c "import warp" 2>/dev/null; then
+  step piles_warp 200 $P batches=[$PB] backends=[mjx,mujoco] mjx_collision=warp out=$R/piles_warp/bench_piles.json
+  [ -d "$YCB_DIR" ] && step ycb_warp 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] \
+    mjx_collision=warp out=$R/ycb_warp/bench_piles.json
+else echo "no warp-lang: skip piles_warp"; fi
 step drops 130 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
   levers=[stream,base,stream+ls4,stream+stop99,stream+chunk10,stream+dt6ms,stream_full] compile_cache=$J out=$R/drops
 if [ -d "$YCB_DIR" ]; then
