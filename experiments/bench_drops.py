@@ -30,6 +30,8 @@ import time
 
 import numpy as np
 
+from experiments.config import combine_levers
+
 # prediction for each lever, written before measuring (the outcome and why go in experiments/README.md)
 LEVERS: dict[str, tuple[dict, str]] = {
     "base": ({}, "reference point: defaults of DropConfig (iterations 4 / ls 2 since session 3; ls 4 before)"),
@@ -78,16 +80,7 @@ LEVERS: dict[str, tuple[dict, str]] = {
 
 def lever(name: str) -> tuple[dict, str]:
     """Overrides and prediction of lever ``name``; ``a+b`` combines levers (later ones win)."""
-    parts = name.split("+")
-    unknown = [p for p in parts if p not in LEVERS]
-    if unknown:
-        raise ValueError(f"unknown levers {unknown}; valid: {list(LEVERS)} (combine with '+') or 'all'")
-    if len(parts) == 1:
-        return LEVERS[name]
-    over: dict = {}
-    for p in parts:
-        over.update(LEVERS[p][0])
-    return over, "combination of " + ", ".join(parts)
+    return combine_levers(LEVERS, name)
 
 
 def hardware() -> dict:

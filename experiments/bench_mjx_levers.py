@@ -29,6 +29,8 @@ import time
 
 import numpy as np
 
+from experiments.config import combine_levers
+
 LEVERS: dict[str, tuple[dict, str]] = {
     "base": ({}, "reference: sim.scene.SceneOptions defaults (dt 4 ms, implicitfast, Newton 20/10), grouped collision (bucket)"),
     "mjx_driver": ({"params": {"mjx_collision": "mjx"}}, "MJX's own collision driver (one function per mesh pair): "
@@ -64,17 +66,7 @@ LEVERS: dict[str, tuple[dict, str]] = {
 
 def lever(name: str) -> tuple[dict, str]:
     """Overrides and prediction of lever ``name``; ``a+b`` combines levers (later ones win)."""
-    parts = name.split("+")
-    unknown = [p for p in parts if p not in LEVERS]
-    if unknown:
-        raise ValueError(f"unknown levers {unknown}; valid: {list(LEVERS)} (combine with '+') or 'all'")
-    if len(parts) == 1:
-        return LEVERS[name]
-    over: dict = {}
-    for p in parts:
-        for k, v in LEVERS[p][0].items():
-            over.setdefault(k, {}).update(v)
-    return over, "combination of " + ", ".join(parts)
+    return combine_levers(LEVERS, name)
 
 
 def hardware() -> dict:

@@ -126,3 +126,28 @@ def load_config(name_or_path: str | pathlib.Path, overrides: Sequence[str] = ())
         raise ConfigError(f"config file {path} does not exist")
     defaults = yaml.safe_load(path.read_text()) or {}
     return Config(parse_overrides(defaults, overrides))
+
+
+def _merge(a: dict, b: Mapping[str, Any]) -> dict:
+    """``a`` updated with ``b``; dict values are merged key by key (recursively), other values replaced."""
+    for k, v in b.items():
+        a[k] = _merge(dict(a.get(k) or {}), v) if isinstance(v, Mapping) else v
+    return a
+
+
+def combine_levers(table: Mapping[str, tuple[dict, str]], name: str) -> tuple[dict, str]:
+    """(overrides, prediction) of lever ``name`` of ``table`` (name -> (overrides, prediction)).
+
+    ``a+b`` combines levers: their overrides are merged in order (later ones win; nested dicts merge key by
+    key). Raises ValueError naming unknown levers.
+    """
+    parts = name.split("+")
+    unknown = [p for p in parts if p not in table]
+    if unknown:
+        raise ValueError(f"unknown levers {unknown}; valid: {list(table)} (combine with '+') or 'all'")
+    if len(parts) == 1:
+        return table[name]
+    over: dict = {}
+    for p in parts:
+        _merge(over, table[p][0])
+    return over, "combination of " + ", ".join(parts)

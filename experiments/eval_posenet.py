@@ -287,7 +287,7 @@ def main(argv=None):
     cid = np.asarray(ref_cfg.class_ids)[arrays["class_index"]]
     vis = arrays["visibility"]
     results = {"device": str(jax.devices()[0].device_kind), "n_instances": n,
-               "n_frames": int(len(np.unique(arrays["scene"] * 100000 + arrays["frame"]))),
+               "n_frames": int(n_fr),
                "main_level": cfg.main_level, "variants": {}, "levels": {}, "refinement": {},
                "refine_variant": cfg.refine_variant, "timing_s": {}}
     curves, preds = {}, {}

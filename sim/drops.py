@@ -496,13 +496,17 @@ def mjx_batched_model(scene: DropScene):
     return gather, in_axes
 
 
-def _build_mjx_fn(scene: DropScene):
+def _mjx_setup(scene: DropScene):
+    """What both MJX drop loops need: (config, Data template, model gather, chunks per drop, steps per chunk,
+    chunk time s, step vmapped over environments with a batched model)."""
     cfg = scene.config
-    template = scene.mjx_template
     gather, in_axes = mjx_batched_model(scene)
-    n_chunks, chunk = cfg.n_chunks, cfg.chunk_steps
-    chunk_time = chunk * cfg.timestep
     vstep = jax.vmap(mjx.step, in_axes=(in_axes, 0))
+    return cfg, scene.mjx_template, gather, cfg.n_chunks, cfg.chunk_steps, cfg.chunk_steps * cfg.timestep, vstep
+
+
+def _build_mjx_fn(scene: DropScene):
+    cfg, template, gather, n_chunks, chunk, chunk_time, vstep = _mjx_setup(scene)
 
     def run(tables, cidx, quat, pos):
         # cidx (B,) int32 rows; quat (B,4); pos (B,3)
@@ -576,12 +580,7 @@ def _stream_fn(scene: DropScene, carry: str = "slim"):
     by ``mjx.step``), so far less memory moves per step; "full" carries the whole ``Data``."""
     if carry not in ("slim", "full"):
         raise ValueError(f"carry must be 'slim' or 'full', got {carry!r}")
-    cfg = scene.config
-    template = scene.mjx_template
-    gather, in_axes = mjx_batched_model(scene)
-    n_chunks, chunk = cfg.n_chunks, cfg.chunk_steps
-    chunk_time = chunk * cfg.timestep
-    vstep = jax.vmap(mjx.step, in_axes=(in_axes, 0))
+    cfg, template, gather, n_chunks, chunk, chunk_time, vstep = _mjx_setup(scene)
     slim = carry == "slim"
 
     def run(tables, cidx_all, qpos_all, n_slots):

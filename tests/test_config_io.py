@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments.config import ConfigError, load_config, parse_overrides
+from experiments.config import ConfigError, combine_levers, load_config, parse_overrides
 from sim import io as sio
 
 DEFAULTS = {"n": 4, "lr": 0.001, "name": "a", "flag": False, "sizes": [1, 2], "opt": {"iters": 30, "lr": 0.01}, "maybe": None}
@@ -77,3 +77,13 @@ def test_sharded_output_resume_and_meta_guard(tmp_path):
     assert json.loads((tmp_path / "manifest.json").read_text())["items"]["shard0"] == {"n": 3}
     with pytest.raises(ValueError, match="another job"):
         sio.ShardedOutput(tmp_path, {"seed": 2, "sizes": [1, 2]})
+
+
+def test_combine_levers_merges_in_order_and_names_unknown_ones():
+    table = {"a": ({"x": 1, "opts": {"p": 1, "q": 2}}, "pa"), "b": ({"x": 2, "opts": {"q": 3}, "l": [1]}, "pb")}
+    assert combine_levers(table, "a") == table["a"]
+    over, pred = combine_levers(table, "a+b")
+    assert over == {"x": 2, "opts": {"p": 1, "q": 3}, "l": [1]} and pred == "combination of a, b"
+    assert table["a"][0] == {"x": 1, "opts": {"p": 1, "q": 2}}  # the table is not modified
+    with pytest.raises(ValueError, match=r"unknown levers \['c'\]"):
+        combine_levers(table, "a+c")
