@@ -30,6 +30,7 @@ icc:
   n_points: 600                  # object points (solid + surface) per class
   max_inside: 256
   max_surface: 128
+  frames_per_batch: 16           # frames refined together (vmap); one compiled shape for all chunks
 overlays: 4                      # frames with predicted-model overlays (PNG)
 progress: true
 compile_cache: null                # folder for JAX's persistent compilation cache (reruns on a warm machine skip compiles)

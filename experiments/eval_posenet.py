@@ -130,21 +130,32 @@ def refine_icc(T_init, arrays, oset, model_cfg, cfg, level: str):
     frame_key = arrays["scene"].astype(np.int64) * 100000 + arrays["frame"]
     keys, counts = np.unique(frame_key, return_counts=True)
     # one compiled size for all frames: the most objects in a frame (ICC cost grows with N^2; max_objects is only
-    # the fusion slot count)
+    # the fusion slot count), fixed point-set sizes, and frames refined S at a time (vmap over frames)
     Nmax = int(min(cfg.max_objects, counts.max()))
+    S = int(cfg.icc.frames_per_batch)
+    probs, T0, where = [], [], []
     for key in keys:
         idx = np.flatnonzero(frame_key == key)[:Nmax]
         n = len(idx)
         pad = np.concatenate([idx, np.full(Nmax - n, idx[0])])
         ci = arrays["class_index"][pad]
-        prob = icc.make_problem(
+        probs.append(icc.make_problem(
             np.stack([pts[int(c)][0] for c in ci]), np.stack([pts[int(c)][1] for c in ci]),
             np.stack([pts[int(c)][2] for c in ci]), arrays[f"target_{level}"][pad].astype(np.float32),
             arrays[f"grid_{level}"][pad].astype(np.float32), arrays["origin"][pad], arrays["pitch"][pad],
             active=np.arange(Nmax) < n, max_inside=cfg.icc.max_inside, max_surface=cfg.icc.max_surface,
-        )
-        res = icc.refine(params, prob, jnp.asarray(T_init[pad]))
-        out[idx] = np.asarray(res.T_world_cad)[:n]
+            fixed_size=True,
+        ))
+        T0.append(T_init[pad])
+        where.append(idx)
+    for s in range(0, len(probs), S):
+        chunk = list(range(s, min(s + S, len(probs))))
+        chunk_p = chunk + [chunk[0]] * (S - len(chunk))  # pad the last chunk: one compiled shape
+        batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[probs[k] for k in chunk_p])
+        res = icc.refine_batch(params, batch, jnp.asarray(np.stack([T0[k] for k in chunk_p])))
+        T = np.asarray(res.T_world_cad)
+        for r, k in enumerate(chunk):
+            out[where[k]] = T[r, : len(where[k])]
     return out
 
 
@@ -262,6 +273,8 @@ def main(argv=None):
         raise ValueError(f"compute_dtype must be null, float32 or bfloat16, got {cfg.compute_dtype!r}")
     if cfg.threads < 1:
         raise ValueError(f"threads must be >= 1, got {cfg.threads}")
+    if cfg.icc.frames_per_batch < 1:
+        raise ValueError(f"icc.frames_per_batch must be >= 1, got {cfg.icc.frames_per_batch}")
     t0 = time.time()
     oset = load_object_set(cfg.objects, cfg.objects_dir)
     nets = {v: load_variant(params_dir, v) for v in cfg.variants}

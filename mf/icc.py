@@ -158,7 +158,7 @@ def _pad_rows(rows: list[np.ndarray], size: int) -> tuple[np.ndarray, np.ndarray
 def make_problem(
     points, sdf, point_mask, grid_target, grid_no_entry, origins, pitches, active=None,
     inside_depth: float = 2.0, surface_band: float = 0.5, max_inside: int | None = None,
-    max_surface: int | None = None, seed: int = 0,
+    max_surface: int | None = None, seed: int = 0, fixed_size: bool = False,
 ) -> ICCProblem:
     """Build and check an ICCProblem (host side).
 
@@ -168,6 +168,8 @@ def make_problem(
     "inside" = deeper than ``inside_depth`` voxels (so that with delta_t = 2 voxels the inside grid stays within
     the object and touching objects are not penalised), "surface" = within ``surface_band`` voxels of the surface.
     ``max_inside`` / ``max_surface`` cap the sets by random subsampling (fewer points = faster ICC).
+    ``fixed_size``: pad the sets to exactly ``max_inside`` / ``max_surface`` rows (masked), so that problems of
+    different scenes have the same shapes (one compile; stackable for :func:`refine_batch`).
     """
     points = np.asarray(points, np.float32)
     check_shape("points", points, (None, None, 3))
@@ -209,8 +211,12 @@ def make_problem(
         if max_surface is not None and len(ps) > max_surface:
             ps = ps[rng.choice(len(ps), max_surface, replace=False)]
         ins.append(pi), surf.append(ps)
-    ip, imask = _pad_rows(ins, max(1, max(len(x) for x in ins)))
-    sp, smask = _pad_rows(surf, max(1, max(len(x) for x in surf)))
+    if fixed_size and (max_inside is None or max_surface is None):
+        raise ValueError("fixed_size=True needs max_inside and max_surface")
+    ni = max_inside if fixed_size else max(1, max(len(x) for x in ins))
+    ns = max_surface if fixed_size else max(1, max(len(x) for x in surf))
+    ip, imask = _pad_rows(ins, ni)
+    sp, smask = _pad_rows(surf, ns)
     f = jnp.asarray
     return ICCProblem(f(ip), f(imask), f(sp), f(smask), f(grid_target), f(grid_no_entry), f(origins), f(pitches),
                       f(active))

@@ -222,6 +222,30 @@ def test_does_not_move_correct_object_pulls_back_displaced_one_batch_matches_sin
     assert int(single.n_iters) == int(batch.n_iters[1])
 
 
+def test_fixed_size_problem_pads_point_sets_and_refines_the_same():
+    """fixed_size=True pads the point sets to exactly max_inside / max_surface masked rows (one shape for every
+    scene); the padding changes neither the loss nor the refined poses."""
+    (pts, sdf, m), _ = box_points()
+    centers = [np.zeros(3), np.array([0.07, 0.0, 0.0])]
+    args = (np.stack([pts, pts]), np.stack([sdf, sdf]), np.stack([m, m]), np.zeros((2, D, D, D)),
+            np.zeros((2, D, D, D)), np.stack([grid_origin(c) for c in centers]), np.full(2, PITCH))
+    var = icc.make_problem(*args, max_inside=100_000, max_surface=100_000)
+    fix = icc.make_problem(*args, max_inside=5000, max_surface=6000, fixed_size=True)
+    n_in, n_sf = int(var.inside_mask.sum(1).max()), int(var.surface_mask.sum(1).max())
+    assert n_in < 5000 and n_sf < 6000  # the caps are above the real counts: rows are padding
+    assert fix.inside_points.shape == (2, 5000, 3) and fix.surface_points.shape == (2, 6000, 3)
+    assert var.inside_points.shape == (2, n_in, 3)
+    np.testing.assert_array_equal(fix.inside_mask.sum(1), var.inside_mask.sum(1))
+    T0 = np.stack([T_at(c) for c in centers])
+    q, t = jnp.asarray([[1.0, 0, 0, 0]] * 2), jnp.asarray(T0[:, :3, 3])
+    np.testing.assert_allclose(float(icc.icc_loss(PARAMS, fix, q, t)), float(icc.icc_loss(PARAMS, var, q, t)),
+                               rtol=1e-5)
+    a, b = icc.refine(PARAMS, fix, T0), icc.refine(PARAMS, var, T0)
+    np.testing.assert_allclose(np.asarray(a.T_world_cad), np.asarray(b.T_world_cad), atol=1e-5)
+    with pytest.raises(ValueError, match="fixed_size"):
+        icc.make_problem(*args, max_inside=5000, fixed_size=True)
+
+
 def test_bad_input_raises():
     (pts, sdf, m), surf = box_points()
     g = np.zeros((1, D, D, D))
