@@ -13,6 +13,9 @@ Wasserstein-1 distance, mm). Each lever's row is written to ``<out>/<lever>.json
 listed in ``<out>/manifest.json`` (resumable: a rerun skips finished levers); the table is printed and
 written to ``<out>/table.md`` and ``<out>/summary.json``.
 
+Lever ``warp`` (``impl="warp"``) runs one MuJoCo Warp batch per class (padded to a bucket of its group size),
+so its compile call uses the timed call's class ids (fresh poses): the timed call then reuses every program.
+
 The ``layout_*`` levers are a fixed-step micro-benchmark (no settle detection) of the layout choice: one
 free body per environment with a class-batched model (ours) against one environment holding one body per
 class (K bodies colliding only with the plane): drop-steps/s at the same number of drops.
@@ -73,6 +76,8 @@ LEVERS: dict[str, tuple[dict, str]] = {
     "dt6ms": ({"timestep": 0.006}, "~1.2x fewer steps; penetration grows (7.5 ms failed on CPU)"),
     "tol2x": ({"lin_tol": 0.02, "ang_tol": 0.2}, "drops settle one or two chunks earlier; rest poses unchanged"),
     "maxt1.5": ({"max_time": 1.5}, "stream: rolling cans give up at 1.5 s (settled fraction -0.5 %)"),
+    "warp": ({"impl": "warp"}, "MuJoCo Warp's per-class batches: its GPU collision and solver beat MJX-JAX's on one convex "
+             "body; prediction 1.5-3x base (CPU: far slower, kernel launches per step)"),
     "layout_single": ({"_layout": "single"}, "cost ~ 1 drop per env-step"),
     "layout_multi": ({"_layout": "multi"}, "K bodies per env: dense nv=6K solver, cost >> K single drops"),
 }
@@ -246,7 +251,11 @@ def multibody_mjcf(classes, dcfg) -> str:
 
 
 def _n_compiled(scene):
-    """Number of compiled variants of the scene's MJX drop function (None if JAX hides it)."""
+    """Number of compiled variants of the scene's MJX drop function(s) (None if JAX hides it); impl="warp": of all
+    its per-(class, bucket) settle loops."""
+    if scene.config.impl == "warp":
+        counts = [_n_compiled_fn(fn) for fn, _ in scene._warp_fns.values()]
+        return None if None in counts else sum(counts)
     return _n_compiled_fn(scene._mjx_fn)
 
 
@@ -275,6 +284,8 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
     t = time.perf_counter()
     scene = drops.make_drop_scene(classes, dcfg)
     row["build_s"] = time.perf_counter() - t
+    if stream and dcfg.impl == "warp":
+        raise NotImplementedError("lever combines streaming with impl='warp': drop_mjx_stream is not wired for Warp")
     if stream:  # cfg.stream_factor x batch drops through batch refilled environments
         n = cfg.batch * cfg.stream_factor
         carry = "full" if stream == "full" else "slim"
@@ -286,9 +297,15 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
         compiled = lambda: _n_compiled(scene)  # noqa: E731
     cid1, q1, p1 = (x[:n] for x in ref_cache["warmup"])  # compile call: other poses, same shape
     cid2, q2, p2 = (x[:n] for x in ref_cache["requests"])
+    if dcfg.impl == "warp":  # shape = the class split (one program per class group size bucket): same ids, other poses
+        import jax
+
+        cid1 = cid2
+        q1, p1 = drops.sample_release_poses(jax.random.key(cfg.seed + 2), ref_cache["scene"], cid1, clearance=tuple(cfg.clearance))
     t = time.perf_counter()
     call(cid1, q1, p1)
     t_first = time.perf_counter() - t
+    n_first = compiled()  # warp: one program per (class, bucket) the first call needed
     runs = []
     for _ in range(max(1, cfg.repeats)):
         t = time.perf_counter()
@@ -299,7 +316,8 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
         batch=n, slots=cfg.batch, compile_s=max(0.0, t_first - t_run), run_s=t_run, sim_time_s=float(r.sim_time),
         env_s_per_drop=float(r.sim_time) * (cfg.batch if stream else n) / n,  # simulated env-seconds per drop
         rate=n / t_run, settled_rate=float(r.settled.sum()) / t_run,
-        recompiled=compiled() not in (1, None),
+        # warp: the timed call's class split may need a bucket the first call did not (then it compiled)
+        recompiled=(compiled() != n_first) if dcfg.impl == "warp" else compiled() not in (1, None),
     )
     # native, same settings, all cores
     nn = min(cfg.native_drops, n)

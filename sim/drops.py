@@ -20,6 +20,12 @@ pose is recorded. This module does that on two backends with the same semantics:
   :func:`drop_mjx_stream` (``drop(..., slots=S)``) streams N drops through S environments instead:
   a finished drop's environment is refilled with the next queued drop on the device (``lax.while_loop``),
   so no environment waits for the slowest drop of a batch; per-drop results are identical.
+* ``mjx`` with ``DropConfig.impl="warp"`` -- MuJoCo Warp through MJX (needs ``warp-lang``). Warp cannot
+  batch a per-class model, so the drops are grouped by class: one Warp model per class (real hulls, as
+  native) and one batch per class, each running the same chunked settle loop (settle test, freezing,
+  ``stop_fraction`` per class group); results are scattered back to the request order. Each class group is
+  padded to a bucket size (:func:`_warp_bucket`, or ``pad_to``) and its compiled loop is cached on the
+  scene per (class, bucket). Streaming (:func:`drop_mjx_stream`) is not wired for Warp.
 * ``mujoco`` -- native MuJoCo on all CPU cores through ``mujoco.rollout`` (C++ thread pool), with the
   same chunking, freezing and stop rule; settled drops leave the active set.
 
@@ -108,6 +114,9 @@ class DropConfig:
     stop_fraction: the batch stops once this fraction of its drops is settled or non-finite (< 1 lets
     a few cans that roll for seconds on their side come back unsettled).
     max_contact_points: MJX cap on contacts per model (-1: none).
+    impl: "jax" (MJX-JAX, class-batched model) or "warp" (MuJoCo Warp, per-class batches; needs warp-lang).
+    warp_contacts: Warp contact buffer per drop: naconmax = (class batch) x warp_contacts contacts shared by
+    the batch, njmax = warp_contacts x (constraint rows per contact) rows per drop.
     disable: MuJoCo disable-flag names (see ``_DISABLE_FLAGS``). friction: (slide, torsion, roll).
     """
 
@@ -131,7 +140,8 @@ class DropConfig:
     disable: tuple[str, ...] = ("equality", "frictionloss", "limit", "actuation", "spring", "damper")
     table_z: float = 0.0
     stop_fraction: float = 1.0  # stop the batch once this fraction of drops is settled (or non-finite)
-    impl: str = "jax"  # MJX implementation; only "jax" is wired (warp raises NotImplementedError)
+    impl: str = "jax"  # MJX implementation: jax (class-batched model) | warp (MuJoCo Warp, one batch per class)
+    warp_contacts: int = 8  # impl="warp": contact rows per drop (naconmax = batch x this; one convex body on a plane)
 
     def __post_init__(self):
         if not self.timestep > 0:
@@ -169,6 +179,13 @@ class DropConfig:
             raise ValueError(f"DropConfig.disable: unknown flags {bad}; valid: {sorted(_DISABLE_FLAGS)}")
         if self.impl not in ("jax", "warp"):
             raise ValueError(f"DropConfig.impl must be 'jax' or 'warp', got {self.impl!r}")
+        if self.warp_contacts < 1:
+            raise ValueError(f"DropConfig.warp_contacts must be >= 1, got {self.warp_contacts}")
+
+    @property
+    def efc_rows_per_contact(self) -> int:
+        """Constraint rows of one contact: condim for elliptic cones (or condim 1), 2 (condim - 1) pyramidal."""
+        return self.condim if self.cone == "elliptic" or self.condim == 1 else 2 * (self.condim - 1)
 
     @property
     def n_chunks(self) -> int:
@@ -308,7 +325,9 @@ class DropScene:
     hull_verts (C, Vt, 3) float64: vertices of the convex hull of all of a class's hulls (same lowest
     point as the parts in any pose), object frame, padded by repeating the class's first vertex.
     native_models: per-class MjModel with real hulls only. mjx_template / mjx_tables: template MJX model and the (C, ...) tables of
-    every model leaf that differs between classes (``mjx_leaf_index`` says which flattened leaf).
+    every model leaf that differs between classes (``mjx_leaf_index`` says which flattened leaf); None / ()
+    with impl="warp". warp_models (C,): per-class MJX models with impl="warp" (of ``native_models``); () unless
+    impl="warp".
     """
 
     config: DropConfig
@@ -321,6 +340,7 @@ class DropScene:
     mjx_leaf_index: tuple[int, ...]
     mjx_tables: tuple[jax.Array, ...]
     mjx_batched_paths: tuple[str, ...]
+    warp_models: tuple[Any, ...] = ()
 
     @property
     def n_classes(self) -> int:
@@ -348,6 +368,11 @@ class DropScene:
         return _build_mjx_fn(self)
 
     @functools.cached_property
+    def _warp_fns(self) -> dict:
+        """impl="warp": {(class row, bucket): (jitted settle loop, batched Data template)}, filled on first use."""
+        return {}
+
+    @functools.cached_property
     def _stream(self):
         return _stream_fn(self, "slim")
 
@@ -369,7 +394,8 @@ def make_drop_scene(classes: Sequence[Any], config: DropConfig = DropConfig(), m
     """Compile per-class drop models and the batched MJX tables.
 
     classes: object classes (``sim.objects.ObjectClass``: class_id, name, hulls, mass). mjx_backend=False
-    skips the MJX tables (native-only scene).
+    skips the MJX tables (native-only scene). ``config.impl="warp"``: no tables; one MuJoCo Warp model per
+    class instead (RuntimeError if warp-lang is missing).
     """
     classes = list(classes)
     if not classes:
@@ -379,11 +405,6 @@ def make_drop_scene(classes: Sequence[Any], config: DropConfig = DropConfig(), m
         raise ValueError(f"duplicate class ids {ids}")
     for c in classes:
         _check_class(c)
-    if mjx_backend and config.impl != "jax":
-        raise NotImplementedError(
-            f"DropConfig.impl={config.impl!r}: only MJX-JAX is wired here (the class-batched model is a JAX pytree); "
-            "MJX-Warp needs warp-lang + mujoco_warp on a CUDA device and its own batching (put_model batch_sizes)"
-        )
     n_coll = [len(collision_hulls(c, config)) for c in classes]
     n_slots = max(n_coll)
 
@@ -393,8 +414,10 @@ def make_drop_scene(classes: Sequence[Any], config: DropConfig = DropConfig(), m
     vt = max(len(v) for v in outer)
     hull_verts = np.stack([_pad_rows(v, vt) for v in outer])
 
-    template, leaf_index, tables, paths = None, (), (), ()
-    if mjx_backend:
+    template, leaf_index, tables, paths, warp_models = None, (), (), (), ()
+    if mjx_backend and config.impl == "warp":
+        warp_models = tuple(_warp_model(m) for m in native)
+    elif mjx_backend:
         template, leaf_index, tables, paths = _mjx_tables(classes, config, n_slots)
     return DropScene(
         config=config,
@@ -407,6 +430,7 @@ def make_drop_scene(classes: Sequence[Any], config: DropConfig = DropConfig(), m
         mjx_leaf_index=leaf_index,
         mjx_tables=tables,
         mjx_batched_paths=paths,
+        warp_models=warp_models,
     )
 
 
@@ -479,6 +503,8 @@ def mjx_batched_model(scene: DropScene):
     """Return ``gather(tables, cidx) -> Model`` (leaves batched (B, ...) by class row) and the vmap
     ``in_axes`` tree for that model (0 on batched leaves, None elsewhere)."""
     if scene.mjx_template is None:
+        if scene.warp_models:
+            raise ValueError("this drop scene uses impl='warp' (per-class Warp models, no class-batched MJX model)")
         raise ValueError("this drop scene was built with mjx_backend=False")
     leaves, treedef = jax.tree_util.tree_flatten(scene.mjx_template)
     index = scene.mjx_leaf_index
@@ -555,12 +581,15 @@ def _build_mjx_fn(scene: DropScene):
 
 def drop_mjx(scene: DropScene, class_ids, quat, pos, pad_to: int | None = None) -> DropResult:
     """Settle B drops with MJX (see :func:`drop` for arguments). ``pad_to``: pad the batch to this size
-    with copies of the first drop (results stripped) so varying batch sizes share one compile."""
+    with copies of the first drop (results stripped) so varying batch sizes share one compile.
+    impl="warp" (:func:`_drop_warp`): one batch per class; ``pad_to`` pads every class group to that size."""
     cidx, quat, pos = _check_inputs(scene, class_ids, quat, pos)
     b = len(cidx)
+    if pad_to is not None and pad_to < b:
+        raise ValueError(f"pad_to={pad_to} is smaller than the batch ({b})")
+    if scene.config.impl == "warp":
+        return _drop_warp(scene, cidx, quat, pos, pad_to)
     if pad_to is not None:
-        if pad_to < b:
-            raise ValueError(f"pad_to={pad_to} is smaller than the batch ({b})")
         extra = pad_to - b
         cidx = np.concatenate([cidx, np.repeat(cidx[:1], extra)])
         quat = np.concatenate([quat, np.repeat(quat[:1], extra, axis=0)])
@@ -570,6 +599,140 @@ def drop_mjx(scene: DropScene, class_ids, quat, pos, pad_to: int | None = None) 
     qpos, settled, t_settle, lin, ang, finite, sim_time = (np.asarray(x) for x in jax.block_until_ready(out))
     qpos = qpos[:b].astype(np.float64)
     return _result(scene, cidx[:b], qpos, settled[:b], t_settle[:b], lin[:b], ang[:b], finite[:b], sim_time)
+
+
+# ----------------------------------------------------------------------------------------------------
+# MJX-Warp backend (impl="warp"): one Warp model and one batch per class
+# ----------------------------------------------------------------------------------------------------
+
+
+def _require_warp():
+    try:
+        import warp  # noqa: F401
+    except ImportError as e:
+        raise RuntimeError("DropConfig.impl='warp' needs the warp-lang package (pip install 'clutterbot[warp]', "
+                           "i.e. warp-lang==1.19.0)") from e
+    from mujoco.mjx.warp import types as wtypes
+
+    return wtypes
+
+
+def _warp_model(model: mujoco.MjModel):
+    """MJX model of one class with impl="warp". Solver-limit overflow prints are off (iterations /
+    ls_iterations are meant to be small and hit their limit every step); buffer overflows still print."""
+    _require_warp()
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    mx = mjx.put_model(model, impl="warp")
+    quiet = int(mx.opt._impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    return mx.tree_replace({"opt._impl.warn_overflow": quiet})  # static field: part of the treedef
+
+
+def _warp_bucket(n: int) -> int:
+    """Batch size a class group of n drops is padded to: next power of two up to 16, then the next multiple
+    of 1/8 of the power of two below n (< 12.5 % padding; class groups of a mixed batch differ by a few %
+    and mostly share a bucket, so a new class split rarely recompiles)."""
+    if n < 1:
+        raise ValueError(f"class group size must be >= 1, got {n}")
+    if n <= 16:
+        return 1 << (n - 1).bit_length()
+    step = 1 << (n.bit_length() - 4)
+    return -(-n // step) * step
+
+
+def _warp_fn(scene: DropScene, c: int, bp: int):
+    """(jitted settle loop, batched Data template) of class row ``c`` at batch size ``bp``, cached on the scene."""
+    key = (int(c), int(bp))
+    if key not in scene._warp_fns:
+        scene._warp_fns[key] = _build_warp_fn(scene, *key)
+    return scene._warp_fns[key]
+
+
+def _build_warp_fn(scene: DropScene, c: int, bp: int):
+    wtypes = _require_warp()
+    cfg = scene.config
+    n_chunks, chunk, chunk_time = cfg.n_chunks, cfg.chunk_steps, cfg.chunk_steps * cfg.timestep
+    wc = cfg.warp_contacts
+    d0 = mjx.make_data(scene.native_models[c], impl="warp", naconmax=bp * wc, njmax=cfg.efc_rows_per_contact * wc)
+    # Warp keeps per-world fields (state, kinematics) and batch-global ones (the naconmax contact rows shared
+    # by all worlds, counters): only the per-world fields get the batch axis (DataWarp's DATA_NON_VMAP stay
+    # unbatched through vmap) and only those may be frozen with jnp.where
+    batched = jax.tree_util.tree_map_with_path(lambda path, x: getattr(path[-1], "name", None) not in wtypes.DATA_NON_VMAP, d0)
+    d_b = jax.tree.map(lambda x, bt: jnp.broadcast_to(x, (bp,) + x.shape) if bt else x, d0, batched)
+
+    def chunk_env(mx, d):  # one environment (under vmap): chunk steps, per-step speeds for settle_test="speed"
+        def one_step(d, _):
+            d = mjx.step(mx, d)
+            if cfg.settle_test == "displacement":
+                return d, None
+            return d, (jnp.linalg.norm(d.qvel[:3]), jnp.linalg.norm(d.qvel[3:6]))
+
+        return jax.lax.scan(one_step, d, None, length=chunk)
+
+    vchunk = jax.vmap(chunk_env, in_axes=(None, 0))
+
+    def run(mx, d, qpos, real):
+        # qpos (Bp, 7) = (pos, quat wxyz); real (Bp,) bool: False on padding rows (not counted by stop_fraction)
+        d = d.replace(qpos=qpos.astype(d.qpos.dtype))
+        n_real = jnp.maximum(jnp.sum(real.astype(jnp.float32)), 1.0)
+
+        def body(carry):
+            d, settled, t_settle, k, lin_prev, ang_prev = carry
+            d_new, speeds = vchunk(mx, d)  # speeds: (Bp, chunk) each
+            if cfg.settle_test == "displacement":
+                lin, ang = chunk_motion(d.qpos, d_new.qpos, chunk_time, jnp)
+            else:
+                lin, ang = speeds[0].max(1), speeds[1].max(1)
+            finite = jnp.all(jnp.isfinite(d_new.qpos), axis=1) & jnp.all(jnp.isfinite(d_new.qvel), axis=1)
+            now = (lin < cfg.lin_tol) & (ang < cfg.ang_tol) & finite
+            # settled drops are frozen (per-world leaves only; the shared contact buffer is the new one)
+            d = jax.tree.map(lambda a, o, bt: jnp.where(settled.reshape((bp,) + (1,) * (a.ndim - 1)), o, a) if bt else a,
+                             d_new, d, batched)
+            lin, ang = jnp.where(settled, lin_prev, lin), jnp.where(settled, ang_prev, ang)
+            t_now = (k + 1).astype(jnp.float32) * chunk_time
+            t_settle = jnp.where(now & ~settled, t_now, t_settle)
+            return d, settled | now, t_settle, k + 1, lin, ang
+
+        def cond(carry):
+            d, settled, _, k, _, _ = carry
+            done = (settled | ~jnp.all(jnp.isfinite(d.qpos), axis=1)) & real
+            return (k < n_chunks) & (jnp.sum(done.astype(jnp.float32)) / n_real < cfg.stop_fraction)
+
+        z = jnp.zeros((bp,), jnp.float32)
+        init = (d, jnp.zeros((bp,), bool), jnp.full((bp,), jnp.nan, jnp.float32), jnp.int32(0), z, z)
+        d, settled, t_settle, k, lin, ang = jax.lax.while_loop(cond, body, init)
+        finite = jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
+        return d.qpos, settled, t_settle, lin, ang, finite, k.astype(jnp.float32) * chunk_time
+
+    return jax.jit(run), d_b
+
+
+def _drop_warp(scene: DropScene, cidx: np.ndarray, quat: np.ndarray, pos: np.ndarray, pad_to: int | None) -> DropResult:
+    """impl="warp": settle checked drops (cidx (B,) rows, quat (B,4), pos (B,3)) one class group at a time.
+
+    Each group is padded (copies of its first drop) to ``pad_to`` or :func:`_warp_bucket`; ``stop_fraction``
+    applies per group; ``sim_time`` is the longest group's simulated time."""
+    if not scene.warp_models:
+        raise ValueError("this drop scene has no Warp models (built with mjx_backend=False or impl='jax')")
+    b = len(cidx)
+    qpos = np.concatenate([pos, quat], axis=1)  # (B, 7)
+    out_q = np.full((b, 7), np.nan)
+    settled, finite = np.zeros(b, bool), np.zeros(b, bool)
+    t_settle, lin, ang = np.full(b, np.nan), np.zeros(b), np.zeros(b)
+    sim_time = 0.0
+    for c in np.unique(cidx):
+        rows = np.flatnonzero(cidx == c)  # (n,) original order
+        n = rows.size
+        bp = pad_to if pad_to is not None else _warp_bucket(n)
+        take = np.concatenate([rows, np.repeat(rows[:1], bp - n)])  # (bp,)
+        fn, d = _warp_fn(scene, c, bp)
+        real = np.arange(bp) < n
+        res = fn(scene.warp_models[c], d, jnp.asarray(qpos[take], jnp.float32), jnp.asarray(real))
+        q, st, ts, ln, an, fin, t = (np.asarray(x) for x in jax.block_until_ready(res))
+        out_q[rows] = q[:n]
+        settled[rows], t_settle[rows], lin[rows], ang[rows], finite[rows] = st[:n], ts[:n], ln[:n], an[:n], fin[:n]
+        sim_time = max(sim_time, float(t))
+    return _result(scene, cidx, out_q, settled, t_settle, lin, ang, finite, np.float32(sim_time))
 
 
 def _stream_fn(scene: DropScene, carry: str = "slim"):
@@ -665,6 +828,10 @@ def drop_mjx_stream(scene: DropScene, class_ids, quat, pos, slots: int, carry: s
     every simulated step belongs to a drop that is still moving (until the queue runs dry at the end).
     ``stop_fraction`` does not apply. ``sim_time`` is the simulated time of the whole stream (s). ``carry``:
     "slim" (loops carry qpos, qvel, qacc_warmstart, time only) or "full" (the whole MJX ``Data``); same results."""
+    if scene.config.impl == "warp":
+        raise NotImplementedError(
+            "drop_mjx_stream is not wired for DropConfig.impl='warp' (Warp needs one model per class, the stream refills "
+            "environments with any class); use the batched drop_mjx / drop(..., slots=None)")
     cidx, quat, pos = _check_inputs(scene, class_ids, quat, pos)
     if slots < 1:
         raise ValueError(f"slots must be >= 1, got {slots}")

@@ -273,3 +273,35 @@ def test_chunk_motion_analytic():
 
     lin32, ang32 = drops.chunk_motion(jnp.asarray(np.c_[p0, q0], jnp.float32), jnp.asarray(np.c_[p1, q1], jnp.float32), 0.1, jnp)
     np.testing.assert_allclose(np.asarray(ang32), theta / 0.1, rtol=1e-3, atol=1e-4)  # float32: small angles stay accurate
+
+
+def test_warp_matches_native(oset):
+    """impl="warp" (MuJoCo Warp, one batch per class): interleaved classes come back in request order and agree
+    with native drops (box flat, on its side, upside down, tilted 10 deg, released 1 cm up); class groups of 3
+    and 5 are padded to buckets 4 and 8 (padding stripped); a repeated call reuses the cached programs."""
+    pytest.importorskip("warp")
+    cfg = drops.DropConfig(max_time=0.5, chunk_steps=20, impl="warp")
+    sc = drops.make_drop_scene([oset.by_id(2), oset.by_id(7)], cfg)  # cracker box, pudding box
+    assert sc.mjx_template is None and len(sc.warp_models) == 2
+    cid = np.array([2, 7, 7, 2, 2, 7, 7, 7])
+    q = np.stack([_rx(a) for a in (0, 0, 90, 90, 180, 180, 10, -10)])
+    low = drops.min_vertex_height(sc, sc.class_index(cid), q, np.zeros((8, 3)))
+    pos = np.c_[np.arange(8) * 0.3, np.zeros(8), 0.01 - low]
+    r = drops.drop(sc, cid, q, pos, backend="mjx")
+    rn = drops.drop_native(sc, cid, q, pos, nthread=2)
+    np.testing.assert_array_equal(r.class_id, cid)
+    assert r.finite.all() and r.settled.all()
+    np.testing.assert_array_equal(r.settled, rn.settled)
+    np.testing.assert_allclose(r.pos, rn.pos, atol=3e-3)
+    ang = (Rotation.from_quat(r.quat, scalar_first=True).inv() * Rotation.from_quat(rn.quat, scalar_first=True)).magnitude()
+    assert np.all(np.degrees(ang) < 2.0), np.degrees(ang)
+    assert np.all(r.penetration < 2e-3)
+    assert sorted(sc._warp_fns) == [(0, 4), (1, 8)]
+    r2 = drops.drop(sc, cid, q, pos, backend="mjx")
+    np.testing.assert_array_equal(r2.pos, r.pos)
+    assert len(sc._warp_fns) == 2 and all(fn._cache_size() == 1 for fn, _ in sc._warp_fns.values())
+    with pytest.raises(NotImplementedError, match="warp"):
+        drops.drop(sc, cid, q, pos, backend="mjx", slots=4)
+    with pytest.raises(ValueError, match="warp_contacts"):
+        drops.DropConfig(impl="warp", warp_contacts=0)
+    assert [drops._warp_bucket(n) for n in (1, 3, 5, 16, 17, 100, 4369)] == [1, 4, 8, 16, 18, 104, 4608]

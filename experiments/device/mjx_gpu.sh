@@ -10,6 +10,7 @@
 #   piles_base the same 2048 piles with the exact defaults (grouped collision, no caps, 20/10 iterations)
 #   piles_warp / ycb_warp  the piles / YCB steps on MuJoCo Warp (mjx_collision=warp) with the default solver,
 #              only where warp-lang is installed (its wheel comes in parts: experiments/device/warp_parts.sh)
+#   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
 # STEPS="piles_warp ycb_warp" runs only the named steps (e.g. the last call of a lease, once warp is installed).
 # Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
 T0=$(date +%s)
@@ -38,11 +39,22 @@ if python3 -c "import warp" 2>/dev/null; then
   step piles_warp 200 $P batches=[$PB] backends=[mjx,mujoco] mjx_collision=warp out=$R/piles_warp/bench_piles.json
   [ -d "$YCB_DIR" ] && step ycb_warp 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] \
     mjx_collision=warp out=$R/ycb_warp/bench_piles.json
+  # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
+  step drops_warp 150 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
+    levers=[warp,stream] compile_cache=$J out=$R/drops_warp
 else echo "no warp-lang: skip piles_warp"; fi
 step drops 130 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
   levers=[stream,base,stream+ls4,stream+stop99,stream+chunk10,stream+dt6ms,stream_full] compile_cache=$J out=$R/drops
 if [ -d "$YCB_DIR" ]; then
   step ycb 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] $BEST out=$R/ycb/bench_piles.json
 else echo "no YCB_DIR: skip ycb"; fi
+# pose network speed (issue "pose network"), random parameters (speed does not depend on them), 1 generated scene:
+# the reduced network that was trained on the device and the thesis' full-size one
+PN="python3 -m experiments.bench_posenet train_steps=20 infer_reps=20 e2e.reps=5 variants=[morefusion,densefusion] compile_cache=$J"
+[ -n "$SMOKE" ] && PN="python3 -m experiments.bench_posenet"
+step posenet_reduced 150 $PN out=$R/posenet_reduced model.image_size=128 model.grid_size=32 model.width_mult=0.5 \
+  model.compute_dtype=bfloat16 batch_size=32 n_points=500 n_model_points=300
+[ -z "$SMOKE" ] && step posenet_full 150 $PN out=$R/posenet_full model.image_size=256 model.grid_size=32 model.width_mult=1.0 \
+  model.trunk_blocks=[2,2,2,2] model.compute_dtype=bfloat16 batch_size=16 n_points=1000 n_model_points=500 e2e.dataset=$R/posenet_reduced/dataset
 step piles_base 130 $P batches=[$PB] backends=[mjx,mujoco] out=$R/piles_base/bench_piles.json
 echo "total $(( $(date +%s) - T0 ))s"
