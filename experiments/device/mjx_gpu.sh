@@ -43,8 +43,8 @@ if python3 -c "import warp" 2>/dev/null; then
   step drops_warp 150 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
     levers=[warp,stream] compile_cache=$J out=$R/drops_warp
 else echo "no warp-lang: skip piles_warp"; fi
-step drops 130 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
-  levers=[stream,base,stream+ls4,stream+stop99,stream+chunk10,stream+dt6ms,stream_full] compile_cache=$J out=$R/drops
+step drops 170 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
+  levers=[stream,stream+chunk10,stream+dt6ms,stream+tol2x,stream+maxt1.5,stream+ls4,base] compile_cache=$J out=$R/drops
 if [ -d "$YCB_DIR" ]; then
   step ycb 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] $BEST out=$R/ycb/bench_piles.json
 else echo "no YCB_DIR: skip ycb"; fi
