@@ -40,8 +40,9 @@ if python3 -c "import warp" 2>/dev/null; then
   [ -d "$YCB_DIR" ] && step ycb_warp 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] \
     mjx_collision=warp out=$R/ycb_warp/bench_piles.json
   # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
-  step drops_warp 150 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
-    levers=[warp,stream] compile_cache=$J out=$R/drops_warp
+  # (per-class groups of a mixed batch: 2x the MJX-JAX batch so that each of the 14 groups has ~9k drops)
+  step drops_warp 180 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
+    native_threads=$NT $DS levers=[warp,warp+stop99] compile_cache=$J out=$R/drops_warp
 else echo "no warp-lang: skip piles_warp"; fi
 step drops 170 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
   levers=[stream,stream+chunk10,stream+dt6ms,stream+tol2x,stream+maxt1.5,stream+ls4,base] compile_cache=$J out=$R/drops
