@@ -531,8 +531,46 @@ def _mjx_setup(scene: DropScene):
     return cfg, scene.mjx_template, gather, cfg.n_chunks, cfg.chunk_steps, cfg.chunk_steps * cfg.timestep, vstep
 
 
+def _settle_loop(cfg: DropConfig, d, advance, freeze, real=None):
+    """Chunked settle loop of a batch of B drops (inside jit), shared by the MJX-JAX and the Warp paths.
+
+    d: batched MJX Data (qpos (B, 7)). advance(d) -> (d after one chunk, None or (lin, ang) (B,) max speeds over
+    the chunk for settle_test="speed"). freeze(settled (B,), new, old) -> Data keeping old on settled rows.
+    real (B,) bool: rows counted by ``stop_fraction`` (None: all). Stops after ``n_chunks`` chunks or once the
+    fraction of settled or non-finite real drops reaches ``stop_fraction``. Returns (qpos (B, 7), settled (B,),
+    settle time (B,) s (NaN if never), lin (B,) m/s, ang (B,) rad/s of the last simulated chunk, finite (B,),
+    simulated time s)."""
+    b = d.qpos.shape[0]
+    chunk_time = cfg.chunk_steps * cfg.timestep
+    real = jnp.ones((b,), bool) if real is None else real
+    n_real = jnp.maximum(jnp.sum(real.astype(jnp.float32)), 1.0)
+
+    def body(carry):
+        d, settled, t_settle, k, lin_prev, ang_prev = carry
+        d_new, speeds = advance(d)
+        lin, ang = chunk_motion(d.qpos, d_new.qpos, chunk_time, jnp) if speeds is None else speeds
+        finite = jnp.all(jnp.isfinite(d_new.qpos), axis=1) & jnp.all(jnp.isfinite(d_new.qvel), axis=1)
+        now = (lin < cfg.lin_tol) & (ang < cfg.ang_tol) & finite
+        d = freeze(settled, d_new, d)  # settled drops are frozen: keep their state and last-chunk speeds
+        lin, ang = jnp.where(settled, lin_prev, lin), jnp.where(settled, ang_prev, ang)
+        t_now = (k + 1).astype(jnp.float32) * chunk_time
+        t_settle = jnp.where(now & ~settled, t_now, t_settle)
+        return d, settled | now, t_settle, k + 1, lin, ang
+
+    def cond(carry):
+        d, settled, _, k, _, _ = carry
+        done = (settled | ~jnp.all(jnp.isfinite(d.qpos), axis=1)) & real
+        return (k < cfg.n_chunks) & (jnp.sum(done.astype(jnp.float32)) / n_real < cfg.stop_fraction)
+
+    z = jnp.zeros((b,), jnp.float32)
+    init = (d, jnp.zeros((b,), bool), jnp.full((b,), jnp.nan, jnp.float32), jnp.int32(0), z, z)
+    d, settled, t_settle, k, lin, ang = jax.lax.while_loop(cond, body, init)
+    finite = jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
+    return d.qpos, settled, t_settle, lin, ang, finite, k.astype(jnp.float32) * chunk_time
+
+
 def _build_mjx_fn(scene: DropScene):
-    cfg, template, gather, n_chunks, chunk, chunk_time, vstep = _mjx_setup(scene)
+    cfg, template, gather, _, chunk, _, vstep = _mjx_setup(scene)
 
     def run(tables, cidx, quat, pos):
         # cidx (B,) int32 rows; quat (B,4); pos (B,3)
@@ -548,33 +586,12 @@ def _build_mjx_fn(scene: DropScene):
                 return d, None
             return d, (jnp.linalg.norm(d.qvel[:, :3], axis=1), jnp.linalg.norm(d.qvel[:, 3:6], axis=1))
 
-        def body(carry):
-            d, settled, t_settle, k, lin_prev, ang_prev = carry
+        def advance(d):  # one chunk; speeds (B,) each, max over the chunk (settle_test="speed"), else None
             d_new, speeds = jax.lax.scan(one_step, d, None, length=chunk)
-            if cfg.settle_test == "displacement":
-                lin, ang = chunk_motion(d.qpos, d_new.qpos, chunk_time, jnp)
-            else:
-                lin, ang = speeds[0].max(0), speeds[1].max(0)
-            finite = jnp.all(jnp.isfinite(d_new.qpos), axis=1) & jnp.all(jnp.isfinite(d_new.qvel), axis=1)
-            now = (lin < cfg.lin_tol) & (ang < cfg.ang_tol) & finite
-            # settled drops are frozen: keep their state and last-chunk speeds
-            d = jax.tree_util.tree_map(
-                lambda a, o: jnp.where(settled.reshape((b,) + (1,) * (a.ndim - 1)), o, a), d_new, d)
-            lin, ang = jnp.where(settled, lin_prev, lin), jnp.where(settled, ang_prev, ang)
-            t_now = (k + 1).astype(jnp.float32) * chunk_time
-            t_settle = jnp.where(now & ~settled, t_now, t_settle)
-            return d, settled | now, t_settle, k + 1, lin, ang
+            return d_new, None if speeds is None else (speeds[0].max(0), speeds[1].max(0))
 
-        def cond(carry):
-            d, settled, _, k, _, _ = carry
-            done = settled | ~jnp.all(jnp.isfinite(d.qpos), axis=1)
-            return (k < n_chunks) & (jnp.mean(done.astype(jnp.float32)) < cfg.stop_fraction)
-
-        z = jnp.zeros((b,), jnp.float32)
-        init = (d, jnp.zeros((b,), bool), jnp.full((b,), jnp.nan, jnp.float32), jnp.int32(0), z, z)
-        d, settled, t_settle, k, lin, ang = jax.lax.while_loop(cond, body, init)
-        finite = jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
-        return d.qpos, settled, t_settle, lin, ang, finite, k.astype(jnp.float32) * chunk_time
+        return _settle_loop(cfg, d, advance, lambda settled, new, old: jax.tree_util.tree_map(
+            lambda a, o: jnp.where(settled.reshape((b,) + (1,) * (a.ndim - 1)), o, a), new, old))
 
     return jax.jit(run)
 
@@ -651,8 +668,7 @@ def _warp_fn(scene: DropScene, c: int, bp: int):
 def _build_warp_fn(scene: DropScene, c: int, bp: int):
     wtypes = _require_warp()
     cfg = scene.config
-    n_chunks, chunk, chunk_time = cfg.n_chunks, cfg.chunk_steps, cfg.chunk_steps * cfg.timestep
-    wc = cfg.warp_contacts
+    chunk, wc = cfg.chunk_steps, cfg.warp_contacts
     d0 = mjx.make_data(scene.native_models[c], impl="warp", naconmax=bp * wc, njmax=cfg.efc_rows_per_contact * wc)
     # Warp keeps per-world fields (state, kinematics) and batch-global ones (the naconmax contact rows shared
     # by all worlds, counters): only the per-world fields get the batch axis (DataWarp's DATA_NON_VMAP stay
@@ -674,35 +690,16 @@ def _build_warp_fn(scene: DropScene, c: int, bp: int):
     def run(mx, d, qpos, real):
         # qpos (Bp, 7) = (pos, quat wxyz); real (Bp,) bool: False on padding rows (not counted by stop_fraction)
         d = d.replace(qpos=qpos.astype(d.qpos.dtype))
-        n_real = jnp.maximum(jnp.sum(real.astype(jnp.float32)), 1.0)
 
-        def body(carry):
-            d, settled, t_settle, k, lin_prev, ang_prev = carry
-            d_new, speeds = vchunk(mx, d)  # speeds: (Bp, chunk) each
-            if cfg.settle_test == "displacement":
-                lin, ang = chunk_motion(d.qpos, d_new.qpos, chunk_time, jnp)
-            else:
-                lin, ang = speeds[0].max(1), speeds[1].max(1)
-            finite = jnp.all(jnp.isfinite(d_new.qpos), axis=1) & jnp.all(jnp.isfinite(d_new.qvel), axis=1)
-            now = (lin < cfg.lin_tol) & (ang < cfg.ang_tol) & finite
-            # settled drops are frozen (per-world leaves only; the shared contact buffer is the new one)
-            d = jax.tree.map(lambda a, o, bt: jnp.where(settled.reshape((bp,) + (1,) * (a.ndim - 1)), o, a) if bt else a,
-                             d_new, d, batched)
-            lin, ang = jnp.where(settled, lin_prev, lin), jnp.where(settled, ang_prev, ang)
-            t_now = (k + 1).astype(jnp.float32) * chunk_time
-            t_settle = jnp.where(now & ~settled, t_now, t_settle)
-            return d, settled | now, t_settle, k + 1, lin, ang
+        def advance(d):  # speeds: (Bp, chunk) each -> max over the chunk
+            d_new, speeds = vchunk(mx, d)
+            return d_new, None if speeds is None else (speeds[0].max(1), speeds[1].max(1))
 
-        def cond(carry):
-            d, settled, _, k, _, _ = carry
-            done = (settled | ~jnp.all(jnp.isfinite(d.qpos), axis=1)) & real
-            return (k < n_chunks) & (jnp.sum(done.astype(jnp.float32)) / n_real < cfg.stop_fraction)
+        def freeze(settled, new, old):  # per-world leaves only; the shared contact buffer is the new one
+            return jax.tree.map(lambda a, o, bt: jnp.where(settled.reshape((bp,) + (1,) * (a.ndim - 1)), o, a)
+                                if bt else a, new, old, batched)
 
-        z = jnp.zeros((bp,), jnp.float32)
-        init = (d, jnp.zeros((bp,), bool), jnp.full((bp,), jnp.nan, jnp.float32), jnp.int32(0), z, z)
-        d, settled, t_settle, k, lin, ang = jax.lax.while_loop(cond, body, init)
-        finite = jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
-        return d.qpos, settled, t_settle, lin, ang, finite, k.astype(jnp.float32) * chunk_time
+        return _settle_loop(cfg, d, advance, freeze, real)
 
     return jax.jit(run), d_b
 
