@@ -46,15 +46,15 @@ if python3 -c "import warp" 2>/dev/null; then
 else echo "no warp-lang: skip piles_warp"; fi
 step drops 170 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
   levers=[stream,stream+chunk10,stream+dt6ms,stream+tol2x,stream+maxt1.5,stream+ls4,base] compile_cache=$J out=$R/drops
-if [ -d "$YCB_DIR" ]; then
-  step ycb 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] $BEST out=$R/ycb/bench_piles.json
-else echo "no YCB_DIR: skip ycb"; fi
 # pose network speed (issue "pose network"), random parameters (speed does not depend on them), 1 generated scene:
 # the reduced network that was trained on the device and the thesis' full-size one
 PN="python3 -m experiments.bench_posenet train_steps=20 infer_reps=20 e2e.reps=5 variants=[morefusion,densefusion] compile_cache=$J"
 [ -n "$SMOKE" ] && PN="python3 -m experiments.bench_posenet"
-step posenet_reduced 150 $PN out=$R/posenet_reduced model.image_size=128 model.grid_size=32 model.width_mult=0.5 \
+step posenet_reduced 120 $PN out=$R/posenet_reduced model.image_size=128 model.grid_size=32 model.width_mult=0.5 model.trunk_blocks=[2,2,2,2] \
   model.compute_dtype=bfloat16 batch_size=32 n_points=500 n_model_points=300
+if [ -d "$YCB_DIR" ]; then
+  step ycb 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] $BEST out=$R/ycb/bench_piles.json
+else echo "no YCB_DIR: skip ycb"; fi
 [ -z "$SMOKE" ] && step posenet_full 150 $PN out=$R/posenet_full model.image_size=256 model.grid_size=32 model.width_mult=1.0 \
   model.trunk_blocks=[2,2,2,2] model.compute_dtype=bfloat16 batch_size=16 n_points=1000 n_model_points=500 e2e.dataset=$R/posenet_reduced/dataset
 step piles_base 130 $P batches=[$PB] backends=[mjx,mujoco] out=$R/piles_base/bench_piles.json
