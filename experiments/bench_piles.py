@@ -34,6 +34,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import dataclasses
+import logging
 import pathlib
 import platform
 import sys
@@ -132,6 +133,9 @@ def main(argv=None) -> dict:
             raise ValueError(f"backends: unknown backend {b!r}; valid: mujoco, mjx")
     if not cfg.batches or min(cfg.batches) < 1:
         raise ValueError(f"batches must be a non-empty list of sizes >= 1, got {cfg.batches}")
+    # MJX compile times as they happen (sim.piles logs each program): a run cut off still shows where it was
+    logging.basicConfig(format="[%(name)s %(asctime)s] %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("sim.piles").setLevel(logging.INFO)
     if "mjx" in cfg.backends:
         piles._require_mjx()
         if cfg.jax_cache_dir:

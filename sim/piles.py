@@ -66,6 +66,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import logging
 import os
 import time
 from typing import Any, Sequence
@@ -74,6 +75,8 @@ import mujoco
 import numpy as np
 
 from sim import scene as scn
+
+log = logging.getLogger(__name__)  # compile times of the MJX programs (INFO)
 
 PARK_ORIGIN = np.array([3.0, 3.0])  # xy of the first parked slot (m); slot s at +s m in x
 MJX_COLLISION_MODES = ("grouped", "mjx", "warp")
@@ -783,6 +786,8 @@ class _MjxSim:
             self.trace_s += time.perf_counter() - t
             compiled = lowered.compile(compiler_options=self.copts or None)
             self.compile_s += time.perf_counter() - t
+            log.info("MJX program for %d piles x %d steps (%s collision): traced + compiled in %.1f s", self.B, nsteps,
+                     self.key[1], time.perf_counter() - t)
             _MJX_PROGRAMS[key] = (self.mx, compiled, self.plan)
             self.cost = _cost_per_env(compiled, self.B)
         return _MJX_PROGRAMS[key][1]

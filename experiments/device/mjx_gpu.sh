@@ -2,7 +2,8 @@
 # dev CPU (issue "GPU label generation", experiments/README.md "Lever table"). Each step has a timeout and packs
 # its results into $OUT/<step>.tgz as soon as it ends (bench_piles also rewrites its JSON after every row), so a call
 # cut off midway still returns the finished steps. Same scenes on both backends; native runs on all host cores.
-#   piles      primitives, 8 objects per pile, 2048 piles (per-batch composition), best CPU-measured settings:
+#   piles      primitives, 8 objects per pile, 2048 piles (per-batch composition), best CPU-measured settings (330 s:
+#              the MJX row did not finish in 200 s on the H100 in session 4; compile times are logged as they happen):
 #              grouped MJX collision + contact cap 96 + Newton 10 / line search 4 + phases stop at 98 % settled;
 #              native with the same solver settings, same scenes (the ratio and height agreement are in the JSON)
 #   drops      batched base vs streaming (refilled environments) + per-step levers, 65536 environments, vs native
@@ -33,7 +34,7 @@ else
 fi
 P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT jax_cache_dir=$J $PS"
 BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
-step piles 200 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
+step piles 330 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
 # MuJoCo Warp through MJX (impl="warp"), when warp-lang is installed (experiments/device/warp_parts.sh)
 if python3 -c "import warp" 2>/dev/null; then
   step piles_warp 200 $P batches=[$PB] backends=[mjx,mujoco] mjx_collision=warp out=$R/piles_warp/bench_piles.json
@@ -44,8 +45,12 @@ if python3 -c "import warp" 2>/dev/null; then
   step drops_warp 180 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
     native_threads=$NT $DS levers=[warp,warp+stop99] compile_cache=$J out=$R/drops_warp
 else echo "no warp-lang: skip piles_warp"; fi
-step drops 170 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
-  levers=[stream,stream+chunk10,stream+dt6ms,stream+tol2x,stream+maxt1.5,stream+ls4,base] compile_cache=$J out=$R/drops
+# (session 4, H100: stream 90.9k/s, +chunk10 98.2k, +dt6ms 103.5k, +tol2x 96.8k, +maxt1.5 98.9k, +ls4 88.8k, base 42.0k)
+step drops 120 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
+  levers=[stream+chunk10+dt6ms,stream+chunk10+dt6ms+maxt1.5,stream] compile_cache=$J out=$R/drops
+# is the GPU full at 65536 slots? the best streaming lever with twice the slots
+step drops_slots 90 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
+  native_threads=$NT $DS levers=[stream+chunk10+dt6ms] compile_cache=$J out=$R/drops_slots
 # pose network speed (issue "pose network"), random parameters (speed does not depend on them), 1 generated scene:
 # the reduced network that was trained on the device and the thesis' full-size one
 PN="python3 -m experiments.bench_posenet train_steps=20 infer_reps=20 e2e.reps=5 variants=[morefusion,densefusion] compile_cache=$J"
