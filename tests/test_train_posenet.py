@@ -190,6 +190,21 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     p2 = tr.load_params(CFG, tmp_path / "unpacked" / "params", prefix="morefusion")
     for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(p2)):
         np.testing.assert_array_equal(a, b)
+    # a new run started from the exported parameters (train.init_params, e.g. carried back from a device session)
+    # begins exactly at them: after one step at learning rate 0, its export is bit-identical, and its first loss is
+    # the trained network's, below the first loss of the random initialisation
+    out2 = tmp_path / "run_init"
+    train_posenet.main([
+        f"out={out2}", f"dataset={data}", "variants=[morefusion]", "progress=false", "gen.enabled=false",
+        "model.image_size=32", "model.grid_size=8", "model.width_mult=0.125", "model.trunk_blocks=[1,1,1,1]",
+        "data.n_points=32", "data.n_model_points=48", "train.batch_size=4", "train.max_steps=1", "train.lr=0.0",
+        "augment.enabled=false", f"train.init_params={out / 'params'}", "eval.enabled=false", "export.pack=false",
+    ])
+    first = json.loads((out2 / "morefusion" / "metrics.jsonl").read_text().splitlines()[0])
+    assert first["loss"] < lines[0]["loss"], (first["loss"], lines[0]["loss"])
+    p3 = tr.load_params(CFG, out2 / "params", prefix="morefusion")
+    for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(p3)):
+        np.testing.assert_array_equal(a, b)
     # bad input on the data side: too few points, a class outside the network's set
     from mf import data as mdata
 

@@ -3,7 +3,9 @@
 # evaluation. A rerun on the same warm machine reuses the dataset / cache and resumes each variant's checkpoint.
 #   TRAIN_MIN (default 3.5; auto = the rest of LIMIT less EVAL_RESERVE s) minutes of training per variant, EVAL_FRAMES (default 150) val frames, FRAMES (3000),
 #   REFINE_SCENES (default 0) val scenes of the full-size refinement experiment run in the background, NO_EVAL=1
-#   to stop after training (the evaluation then gets the next warm call).
+#   to stop after training (the evaluation then gets the next warm call). INIT=DIR starts each variant from exported
+#   parameters (<variant>.json + parts, e.g. the ones carried back from an earlier session) instead of random init
+#   (a fresh optimizer; a checkpoint of this machine's run still takes precedence on a rerun).
 # Measured on an H200 host (2026-12-13): dataset 79 s, train cache of 3000 frames 209 s, compile + first step ~80 s per
 # variant, then 0.044 s/step (morefusion, batch 32, 3 processes sharing the GPU). With LIMIT=420, TRAIN_MIN=2.5 no time
 # was left for the evaluation: give the evaluation its own warm call (same machine: dataset and params stay in /tmp).
@@ -43,7 +45,8 @@ for v in morefusion morefusion-occ densefusion; do
   mkdir -p $R/run_$v; ln -sfn $R/cache_run/cache $R/run_$v/cache
   XLA_PYTHON_CLIENT_MEM_FRACTION=0.26 python3 -m experiments.train_posenet out=$R/run_$v dataset=$DS gen.enabled=false \
     variants=[$v] $M $D train.batch_size=${BATCH:-32} train.lr=0.0003 train.max_steps=1000000 train.max_minutes=$TRAIN_MIN \
-    train.log_every=10 train.ckpt_minutes=1 eval.enabled=false export.pack=false progress=false compile_cache=/tmp/jc > $R/train_$v.log 2>&1 &
+    train.log_every=10 train.ckpt_minutes=1 eval.enabled=false export.pack=false progress=false compile_cache=/tmp/jc \
+    ${INIT:+train.init_params=$INIT} > $R/train_$v.log 2>&1 &
   TP="$TP $!"
 done
 [ -n "$TP" ] && wait $TP; echo "train done $(( $(date +%s) - T0 ))s"
