@@ -13,8 +13,8 @@ Wasserstein-1 distance, mm). Each lever's row is written to ``<out>/<lever>.json
 listed in ``<out>/manifest.json`` (resumable: a rerun skips finished levers); the table is printed and
 written to ``<out>/table.md`` and ``<out>/summary.json``.
 
-Lever ``warp`` (``impl="warp"``) runs one MuJoCo Warp batch per class (padded to a bucket of its group size),
-so its compile call uses the timed call's class ids (fresh poses): the timed call then reuses every program.
+Each lever's compile call uses the timed call's class ids with other poses: lever ``warp`` (``impl="warp"``) runs
+one MuJoCo Warp batch per class (padded to a bucket of its group size), so its programs depend on the class split.
 
 The ``layout_*`` levers are a fixed-step micro-benchmark (no settle detection) of the layout choice: one
 free body per environment with a class-batched model (ours) against one environment holding one body per
@@ -33,7 +33,7 @@ import time
 
 import numpy as np
 
-from experiments.config import combine_levers
+from experiments.config import combine_levers, lever_file
 
 # prediction for each lever, written before measuring (the outcome and why go in experiments/README.md)
 LEVERS: dict[str, tuple[dict, str]] = {
@@ -153,13 +153,16 @@ def quality(r, ref, r_release_xy, drift_limit: float = 1.0) -> dict:
     return out
 
 
-def requests(scene, n, seed, clearance, ids):
+def requests(scene, n, seed, clearance, ids, cid=None):
+    """n drops (class ids (n,), quat (n, 4), pos (n, 3)) of classes drawn uniformly from ``ids`` (or the given
+    ``cid``) with release poses of ``seed``."""
     import jax
 
     from sim import drops
 
-    rng = np.random.default_rng(seed)
-    cid = np.asarray(ids)[rng.integers(0, len(ids), n)]  # mixed classes, uniform
+    if cid is None:
+        rng = np.random.default_rng(seed)
+        cid = np.asarray(ids)[rng.integers(0, len(ids), n)]  # mixed classes, uniform
     quat, pos = drops.sample_release_poses(jax.random.key(seed), scene, cid, clearance=tuple(clearance))
     return cid, quat, pos
 
@@ -295,17 +298,12 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
         n = cfg.batch
         call = lambda c, q, p: drops.drop_mjx(scene, c, q, p)  # noqa: E731
         compiled = lambda: _n_compiled(scene)  # noqa: E731
-    cid1, q1, p1 = (x[:n] for x in ref_cache["warmup"])  # compile call: other poses, same shape
+    cid1, q1, p1 = (x[:n] for x in ref_cache["warmup"])  # compile call: same classes, other poses
     cid2, q2, p2 = (x[:n] for x in ref_cache["requests"])
-    if dcfg.impl == "warp":  # shape = the class split (one program per class group size bucket): same ids, other poses
-        import jax
-
-        cid1 = cid2
-        q1, p1 = drops.sample_release_poses(jax.random.key(cfg.seed + 2), ref_cache["scene"], cid1, clearance=tuple(cfg.clearance))
     t = time.perf_counter()
     call(cid1, q1, p1)
     t_first = time.perf_counter() - t
-    n_first = compiled()  # warp: one program per (class, bucket) the first call needed
+    n_first = compiled()  # programs the first call needed (warp: one per class group)
     runs = []
     for _ in range(max(1, cfg.repeats)):
         t = time.perf_counter()
@@ -316,8 +314,7 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
         batch=n, slots=cfg.batch, compile_s=max(0.0, t_first - t_run), run_s=t_run, sim_time_s=float(r.sim_time),
         env_s_per_drop=float(r.sim_time) * (cfg.batch if stream else n) / n,  # simulated env-seconds per drop
         rate=n / t_run, settled_rate=float(r.settled.sum()) / t_run,
-        # warp: the timed call's class split may need a bucket the first call did not (then it compiled)
-        recompiled=(compiled() != n_first) if dcfg.impl == "warp" else compiled() not in (1, None),
+        recompiled=compiled() != n_first,
     )
     # native, same settings, all cores
     nn = min(cfg.native_drops, n)
@@ -403,8 +400,9 @@ def main(argv=None) -> dict:
     base_scene = drops.make_drop_scene(classes, base, mjx_backend=False)
     n_stream = cfg.batch * cfg.stream_factor if any("_stream" in lever(lv)[0] for lv in levers if not lv.startswith("batch")) else 0
     n_max = max([cfg.batch, n_stream] + sweep)
-    req1 = requests(base_scene, n_max, cfg.seed, cfg.clearance, ids)
     req2 = requests(base_scene, n_max, cfg.seed + 1, cfg.clearance, ids)  # row i is the same for every batch size
+    # compile call: the same classes (impl="warp" compiles one program per class group size), other poses
+    req1 = requests(base_scene, n_max, cfg.seed, cfg.clearance, ids, cid=req2[0])
     nq = min(cfg.quality_drops, cfg.batch)
     ref_d = dataclasses.asdict(base)
     ref_d.update(cfg.reference.to_dict())
@@ -431,10 +429,10 @@ def main(argv=None) -> dict:
         except Exception as e:  # a lever that does not run (unsupported option, OOM) is a result too
             row = {"lever": name, "prediction": lever(name)[1], "error": f"{type(e).__name__}: {e}"[:500]}
         row["hardware"] = hw
-        atomic_write_json(pathlib.Path(cfg.out) / f"{name.replace('+', '_and_')}.json", row)  # "+": not a portable file name
+        atomic_write_json(lever_file(cfg.out, name), row)
         out.add(name, {k: row[k] for k in ("rate", "compile_s", "error") if k in row})
         tqdm.write(json.dumps({k: v for k, v in row.items() if k not in ("hardware", "overrides")}, default=float))
-    rows = [json.loads((pathlib.Path(cfg.out) / f"{n.replace('+', '_and_')}.json").read_text()) for n in out.items]
+    rows = [json.loads(lever_file(cfg.out, n).read_text()) for n in out.items]
     table = fmt_table(rows, hw)
     print(table)
     atomic_write_bytes(pathlib.Path(cfg.out) / "table.md", (table + "\n").encode())

@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from experiments.config import combine_levers
+from experiments.config import combine_levers, lever_file
 
 LEVERS: dict[str, tuple[dict, str]] = {
     "base": ({}, "reference: sim.scene.SceneOptions defaults (dt 4 ms, implicitfast, Newton 20/10), grouped collision (bucket)"),
@@ -237,10 +237,10 @@ def main(argv=None) -> dict:
         except Exception as e:  # a lever that does not run (unsupported option, OOM) is a result too
             row = {"lever": name, "prediction": lever(name)[1], "error": f"{type(e).__name__}: {e}"[:500]}
         row["hardware"] = hw
-        atomic_write_json(pathlib.Path(cfg.out) / f"{name.replace('+', '_and_')}.json", row)  # "+": not a portable file name
+        atomic_write_json(lever_file(cfg.out, name), row)
         out.add(name, {"piles_per_s": row.get("piles_per_s"), "pass": row.get("quality", {}).get("pass"), "error": row.get("error")})
         tqdm.write(json.dumps({k: v for k, v in row.items() if k not in ("hardware",)}, default=float))
-    rows = [json.loads((pathlib.Path(cfg.out) / f"{n.replace('+', '_and_')}.json").read_text()) for n in out.items]
+    rows = [json.loads(lever_file(cfg.out, n).read_text()) for n in out.items]
     table = fmt_table(rows, hw)
     print(table)
     atomic_write_bytes(pathlib.Path(cfg.out) / "table.md", (table + "\n").encode())

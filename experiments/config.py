@@ -151,3 +151,9 @@ def combine_levers(table: Mapping[str, tuple[dict, str]], name: str) -> tuple[di
     for p in parts:
         _merge(over, table[p][0])
     return over, "combination of " + ", ".join(parts)
+
+
+def lever_file(out: str | pathlib.Path, name: str) -> pathlib.Path:
+    """``<out>/<lever>.json`` of a lever benchmark row; "+" of combined levers becomes "_and_" (the device refused
+    to return a file named with "+")."""
+    return pathlib.Path(out) / f"{name.replace('+', '_and_')}.json"

@@ -58,6 +58,7 @@ import numpy as np
 from mujoco import mjx
 from scipy.spatial import ConvexHull
 
+from sim._warp import batch_data, require_warp
 from sim.scene import hull_mass_properties
 
 __all__ = [
@@ -623,21 +624,10 @@ def drop_mjx(scene: DropScene, class_ids, quat, pos, pad_to: int | None = None) 
 # ----------------------------------------------------------------------------------------------------
 
 
-def _require_warp():
-    try:
-        import warp  # noqa: F401
-    except ImportError as e:
-        raise RuntimeError("DropConfig.impl='warp' needs the warp-lang package (pip install 'clutterbot[warp]', "
-                           "i.e. warp-lang==1.19.0)") from e
-    from mujoco.mjx.warp import types as wtypes
-
-    return wtypes
-
-
 def _warp_model(model: mujoco.MjModel):
     """MJX model of one class with impl="warp". Solver-limit overflow prints are off (iterations /
     ls_iterations are meant to be small and hit their limit every step); buffer overflows still print."""
-    _require_warp()
+    require_warp("DropConfig.impl='warp'")
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
 
     mx = mjx.put_model(model, impl="warp")
@@ -666,15 +656,11 @@ def _warp_fn(scene: DropScene, c: int, bp: int):
 
 
 def _build_warp_fn(scene: DropScene, c: int, bp: int):
-    wtypes = _require_warp()
+    require_warp("DropConfig.impl='warp'")
     cfg = scene.config
     chunk, wc = cfg.chunk_steps, cfg.warp_contacts
     d0 = mjx.make_data(scene.native_models[c], impl="warp", naconmax=bp * wc, njmax=cfg.efc_rows_per_contact * wc)
-    # Warp keeps per-world fields (state, kinematics) and batch-global ones (the naconmax contact rows shared
-    # by all worlds, counters): only the per-world fields get the batch axis (DataWarp's DATA_NON_VMAP stay
-    # unbatched through vmap) and only those may be frozen with jnp.where
-    batched = jax.tree_util.tree_map_with_path(lambda path, x: getattr(path[-1], "name", None) not in wtypes.DATA_NON_VMAP, d0)
-    d_b = jax.tree.map(lambda x, bt: jnp.broadcast_to(x, (bp,) + x.shape) if bt else x, d0, batched)
+    d_b, batched = batch_data(d0, bp)  # only per-world leaves are batched, and only those may be frozen
 
     def chunk_env(mx, d):  # one environment (under vmap): chunk steps, per-step speeds for settle_test="speed"
         def one_step(d, _):

@@ -75,6 +75,7 @@ import mujoco
 import numpy as np
 
 from sim import scene as scn
+from sim._warp import batch_data, require_warp
 
 log = logging.getLogger(__name__)  # compile times of the MJX programs (INFO)
 
@@ -731,35 +732,21 @@ class _MjxSim:
         hit = next((v for k, v in _MJX_PROGRAMS.items() if k[0] == self.key), None)
         if hit is not None:
             self.mx, self.plan = hit[0], hit[2]
-        elif collision == "warp":  # MuJoCo Warp through MJX (needs warp-lang); its own collision and broadphase
-            try:
-                import warp  # noqa: F401
-            except ImportError as e:
-                raise RuntimeError("mjx_collision='warp' needs the warp-lang package (pip install "
-                                   "'clutterbot[warp]', i.e. warp-lang==1.19.0)") from e
+        elif collision == "warp":  # MuJoCo Warp through MJX; its own collision and broadphase
+            require_warp("mjx_collision='warp'")
             self.mx = mjx.put_model(model, impl="warp")
             self.plan = None
         else:
             self.mx = mjx.put_model(model)
             self.plan = _GroupedCollision(model, self.mx, pad) if collision == "grouped" else None
-        if collision == "warp":
+        if collision == "warp":  # only per-world leaves get the batch axis (sim/_warp.py)
             d0 = mjx.make_data(model, impl="warp", naconmax=B * warp_contacts, njmax=4 * warp_contacts)
+            self.d, self.batched = batch_data(d0, B)
         else:
             with _patched_collision(self.plan):
                 d0 = mjx.make_data(self.mx)
-        if collision == "warp":
-            # Warp keeps per-world fields (state, kinematics) and batch-global ones (contact buffer of naconmax
-            # rows shared by all worlds, index tables): only the per-world fields get the batch axis
-            # (MJX's DataWarp vmaps itself: its DATA_NON_VMAP fields stay unbatched)
-            from mujoco.mjx.warp import types as wtypes
-
-            def batched(path, x):
-                return getattr(path[-1], "name", None) not in wtypes.DATA_NON_VMAP
-        else:
-            def batched(path, x):
-                return True
-        self.batched = jax.tree_util.tree_map_with_path(batched, d0)
-        self.d = jax.tree.map(lambda x, b: jnp.broadcast_to(x, (B,) + x.shape) if b else x, d0, self.batched)
+            self.d = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), d0)
+            self.batched = jax.tree.map(lambda x: True, d0)
         self.raw_steps = 0
         self.compile_s = 0.0
         self.trace_s = 0.0

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from experiments.config import ConfigError, combine_levers, load_config, parse_overrides
+from experiments.config import ConfigError, combine_levers, lever_file, load_config, parse_overrides
 from sim import io as sio
 
 DEFAULTS = {"n": 4, "lr": 0.001, "name": "a", "flag": False, "sizes": [1, 2], "opt": {"iters": 30, "lr": 0.01}, "maybe": None}
@@ -87,3 +87,4 @@ def test_combine_levers_merges_in_order_and_names_unknown_ones():
     assert table["a"][0] == {"x": 1, "opts": {"p": 1, "q": 2}}  # the table is not modified
     with pytest.raises(ValueError, match=r"unknown levers \['c'\]"):
         combine_levers(table, "a+c")
+    assert lever_file("out/x", "stream+dt6ms").as_posix() == "out/x/stream_and_dt6ms.json"

@@ -1,0 +1,29 @@
+"""MuJoCo Warp through MJX (``impl="warp"``): what the pile (sim/piles.py) and drop (sim/drops.py) simulators share.
+
+Warp keeps per-world Data fields (state, kinematics) and batch-global ones (the ``naconmax`` contact rows shared by
+all worlds, counters, index tables). MJX's DataWarp vmaps itself: its ``DATA_NON_VMAP`` fields stay unbatched, so
+only the per-world fields get the batch axis, and only those may be selected per world (``jnp.where``).
+"""
+
+from __future__ import annotations
+
+
+def require_warp(what: str) -> None:
+    """RuntimeError naming the package if warp-lang is missing; ``what`` names the option that needs it."""
+    try:
+        import warp  # noqa: F401
+    except ImportError as e:
+        raise RuntimeError(f"{what} needs the warp-lang package (pip install 'clutterbot[warp]', "
+                           "i.e. warp-lang==1.19.0)") from e
+
+
+def batch_data(d0, batch: int):
+    """(Data with a leading (batch,) axis on its per-world leaves, same-structure tree of bools: per-world leaf)."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco.mjx.warp import types as wtypes
+
+    per_world = jax.tree_util.tree_map_with_path(
+        lambda path, x: getattr(path[-1], "name", None) not in wtypes.DATA_NON_VMAP, d0)
+    d = jax.tree.map(lambda x, w: jnp.broadcast_to(x, (batch,) + x.shape) if w else x, d0, per_world)
+    return d, per_world
