@@ -12,6 +12,7 @@ batches: [4]                # piles per batch; every backend runs the same scene
 seed: 0
 jax_cache_dir: ""          # if set: JAX persistent compilation cache folder (skips MJX recompiles across runs)
 nthread: 0                  # mujoco threads; 0 = all CPU cores
+native_piles: 0             # > 0: native settles only the first N piles of each batch (its per-pile rate; 0 = all)
 time_budget_s: 420          # skip (and report) runs whose estimated time would exceed this total
 xla_fast_compile: false     # XLA -O0 (about halves MJX compile time on CPU; slower programs)
 height_tolerance: 0.01      # m, backends "agree" if their mean object heights differ by less
@@ -26,6 +27,7 @@ settle_steps: 1500
 speed_threshold: 0.01
 max_retries: 2
 timestep: 0.004
+cone: pyramidal           # friction cone: pyramidal | elliptic
 render_size: 128
 # solver / MJX settings (same physics on both backends; mjx_* only change how MJX computes it)
 iterations: 20              # solver iterations (SceneOptions.iterations)

@@ -5,7 +5,9 @@ objects: primitives       # object set: primitives | ycb
 objects_dir: null         # folder of the set's models (ycb: <dir>/<class>/textured_simple.obj); null = default
 cache_dir: null           # hull cache folder; null = sim.objects default
 classes: []               # restrict to these class names or ids (empty = the whole set)
-backend: mujoco           # mujoco (native, all CPU cores) | mjx (jit + vmap, GPU)
+backend: auto             # auto (measured faster here: mjx on MuJoCo Warp with a GPU + warp-lang, else mujoco) |
+                          # mujoco (native, all CPU cores) | mjx (jit + vmap, GPU)
+mjx_collision: auto       # mjx: auto (warp if warp-lang imports, else grouped) | grouped | mjx | warp
 seed: 0
 objects_per_pile: 5
 composition: per_pile     # per_pile: any classes per pile (model with one slot per class, unused parked)
@@ -26,4 +28,5 @@ settle_steps: 1500        # max steps after removing the bin
 speed_threshold: 0.01     # m/s
 max_retries: 5            # re-samplings of objects that end outside the region
 timestep: 0.004           # s
+cone: pyramidal           # friction cone: pyramidal | elliptic
 render_size: 128          # px, visibility renders

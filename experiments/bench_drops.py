@@ -373,7 +373,11 @@ def main(argv=None) -> dict:
     from tqdm import tqdm
 
     from sim import drops, objects
+    from sim._warp import leave_gpu_memory_for_warp
     from sim.piles import enable_jax_compilation_cache
+
+    if any("warp" in lv for lv in cfg.levers) or cfg.drop.impl == "warp":
+        leave_gpu_memory_for_warp()  # before JAX's first device use: Warp allocates beside JAX
 
     if cfg.compile_cache:  # persistent XLA cache: a rerun of the same scene size skips compilation
         enable_jax_compilation_cache(cfg.compile_cache)

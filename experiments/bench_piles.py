@@ -13,14 +13,21 @@ For every batch size B the SAME B pile specs (seed) are settled with the same cr
 * ``good_piles_per_s``: piles that end stable with every object inside, per second;
 * quality at the end, so speed is compared at equal quality: fraction finite, fraction stable, fraction of
   piles with all objects inside, max object speed (m/s), max and p99 penetration, mean object-centre
-  height (m), mean replaced objects per pile;
-* per B, the ratio ``mjx / mujoco`` of piles/s (and good piles/s), whether the mean heights agree within
-  ``height_tolerance`` (the issue's statistical agreement check; run it with B >= 32) and the per-class
-  Wasserstein-1 distance of the final heights (mm, same piles);
+  height (m; ``mean_height_inside``: of the objects inside the region), mean replaced objects per pile;
+* per B, the ratio ``mjx / mujoco`` of piles/s (and good piles/s), whether the mean heights of the objects
+  inside the region agree within ``height_tolerance`` (the issue's statistical agreement check; run it with
+  B >= 32) and the per-class Wasserstein-1 distance of those heights (mm, same piles). Objects outside are left
+  out because one object launched off the floor (native YCB piles with the pyramidal cone, 5 of 1024 piles on
+  the H100 host) moves the mean of thousands of heights by centimetres;
 * MJX rows: ``trace_s`` (part of ``compile_s``), the grouped collision plan and XLA's cost estimate.
 
 Solver and MJX settings (``iterations``, ``ls_iterations``, ``stop_fraction``, ``mjx_collision``, ``mjx_pad``,
 ``max_contact_points``, ``max_geom_pairs``) are config keys; both backends get the same physics settings.
+
+``native_piles`` (> 0) settles only the first ``native_piles`` piles of each batch on the native backend: its
+piles/s does not depend on the batch (threads take piles one by one), so large MJX batches are compared with a
+native rate measured on a prefix of the same piles without waiting minutes for native on all of them; the height
+agreement uses that prefix on both backends.
 
 Runs whose estimated time (previous batch size of that backend: its compile time + its run time scaled
 linearly in B) would exceed ``time_budget_s`` are skipped and listed as such. Each batch size compiles
@@ -39,6 +46,7 @@ import pathlib
 import platform
 import sys
 import time
+import types
 
 import numpy as np
 
@@ -47,6 +55,7 @@ from experiments import gen_piles
 from experiments.config import load_config
 from sim import io as sio
 from sim import piles
+from sim._warp import leave_gpu_memory_for_warp
 
 FAST_XLA = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
@@ -98,6 +107,7 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         pen_p99_mm=float(np.percentile(np.nan_to_num(res.max_penetration, nan=1.0), 99) * 1e3),
         finite_fraction=float((np.isfinite(res.pos).all((1, 2)) & np.isfinite(res.quat).all((1, 2))).mean()),
         mean_height=float(res.height.mean()),
+        mean_height_inside=float(res.height[res.inside].mean()) if res.inside.any() else float("nan"),
         replaced_mean=float(res.replaced.mean()),
         nthread=(sim.nthread if backend == "mujoco" else None),
     )
@@ -137,6 +147,8 @@ def main(argv=None) -> dict:
     logging.basicConfig(format="[%(name)s %(asctime)s] %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("sim.piles").setLevel(logging.INFO)
     if "mjx" in cfg.backends:
+        if cfg.mjx_collision == "warp":
+            leave_gpu_memory_for_warp()  # before JAX's first device use (4096 piles ran out of memory without it)
         piles._require_mjx()
         if cfg.jax_cache_dir:
             piles.enable_jax_compilation_cache(cfg.jax_cache_dir)
@@ -153,34 +165,45 @@ def main(argv=None) -> dict:
         spec = piles.sample_pile_specs(oset, B, cfg.seed, params)
         by_backend, results = {}, {}
         for backend in cfg.backends:
+            # native on a prefix of the same piles when native_piles caps it (its per-pile rate does not need the batch)
+            n_run = min(B, cfg.native_piles) if backend == "mujoco" and cfg.native_piles > 0 else B
             elapsed = time.perf_counter() - t_start
             if backend in last:
                 pb, pt, pc = last[backend]
-                est = pc + pt * B / pb  # a new batch size compiles again (MJX)
+                est = pc + pt * n_run / pb  # a new batch size compiles again (MJX)
                 if elapsed + est > cfg.time_budget_s:
                     rows.append({"backend": backend, "batch": B, "skipped": f"estimated {est:.0f} s exceeds the time budget"})
                     print(f"skip {backend} B={B}: estimated {est:.0f} s, {elapsed:.0f} s of {cfg.time_budget_s} s used", flush=True)
                     continue
             print(f"run {backend} B={B} ...", flush=True)
-            row, res = run_one(gen, spec, backend, cfg)
+            row, res = run_one(gen, spec if n_run == B else spec.take(np.arange(n_run)), backend, cfg)
+            row.update(batch=B, piles=n_run)
             results[backend] = res
-            last[backend] = (B, row["wall_s"], row["compile_s"] + row["put_model_s"])
+            last[backend] = (n_run, row["wall_s"], row["compile_s"] + row["put_model_s"])
             rows.append(row)
             by_backend[backend] = row
             print(format_table({"rows": [row], "ratios": []}).splitlines()[-1], flush=True)
             sio.atomic_write_json(pathlib.Path(cfg.out), {"config": cfg.to_dict(), "rows": rows, "partial": True})
         if "mujoco" in by_backend and "mjx" in by_backend:
             a, b = by_backend["mjx"], by_backend["mujoco"]
-            dh = abs(a["mean_height"] - b["mean_height"])
+            # heights compared on the piles both backends settled (the first n), objects inside the region only: an
+            # object that left the bin can roll or (native YCB, pyramidal cone) be launched far away, and one such
+            # outlier moves the mean of 8k heights by centimetres
+            n = b["piles"]
+            ra, rb = results["mjx"], results["mujoco"]
+            ha, hb = ra.height[:n][ra.inside[:n]], rb.height[rb.inside]
+            dh = abs(float(ha.mean()) - float(hb.mean())) if ha.size and hb.size else float("nan")
             ratios.append(
                 {
                     "batch": B,
                     "piles_per_s_mjx_over_mujoco": a["piles_per_s"] / b["piles_per_s"],
-                    "good_piles_per_s_mjx_over_mujoco": a["good_piles_per_s"] / max(b["good_piles_per_s"], 1e-12),
+                    "good_piles_per_s_mjx_over_mujoco": (a["good_piles_per_s"] / b["good_piles_per_s"] if b["good_piles_per_s"] > 0 else float("nan")),
                     "env_steps_per_s_mjx_over_mujoco": a["env_steps_per_s"] / b["env_steps_per_s"],
                     "mean_height_diff_m": dh,
-                    "height_w1_mm": heights_w1(results["mjx"], results["mujoco"]),  # per-class, same piles
-                    "heights_agree": bool(dh < cfg.height_tolerance),
+                    "height_w1_mm": heights_w1(types.SimpleNamespace(height=ha, class_ids=ra.class_ids[:n][ra.inside[:n]]),
+                                               types.SimpleNamespace(height=hb, class_ids=rb.class_ids[rb.inside])),
+                    "native_piles": n,
+                    "heights_agree": bool(dh < cfg.height_tolerance),  # NaN (nothing inside) does not agree
                 }
             )
     result = {
@@ -201,7 +224,7 @@ def main(argv=None) -> dict:
 
 def format_table(result: dict) -> str:
     cols = [
-        ("backend", "{}"), ("batch", "{}"), ("piles_per_s", "{:.2f}"), ("good_piles_per_s", "{:.2f}"), ("env_steps_per_s", "{:.0f}"),
+        ("backend", "{}"), ("batch", "{}"), ("piles", "{}"), ("piles_per_s", "{:.2f}"), ("good_piles_per_s", "{:.2f}"), ("env_steps_per_s", "{:.0f}"),
         ("raw_env_steps_per_s", "{:.0f}"), ("compile_s", "{:.1f}"), ("trace_s", "{:.1f}"), ("wall_s", "{:.1f}"),
         ("stable_fraction", "{:.2f}"),
         ("inside_fraction", "{:.2f}"), ("max_speed", "{:.1e}"), ("max_penetration", "{:.1e}"), ("mean_height", "{:.4f}"),

@@ -67,8 +67,8 @@ def check_config(cfg: dict) -> None:
         raise ValueError(f"workers must be >= 1, got {cfg['workers']}")
     if not 0 <= int(cfg["compress_level"]) <= 9:
         raise ValueError(f"compress_level must be in 0..9, got {cfg['compress_level']}")
-    if cfg["pile_backend"] not in ("mujoco", "mjx"):
-        raise ValueError(f"pile_backend must be 'mujoco' or 'mjx', got {cfg['pile_backend']!r}")
+    if cfg["pile_backend"] not in ("auto", "mujoco", "mjx"):
+        raise ValueError(f"pile_backend must be auto, mujoco or mjx, got {cfg['pile_backend']!r}")
     sr = cfg.get("scene_range")
     if sr is not None and (len(sr) != 2 or not (0 <= int(sr[0]) < int(sr[1]) <= int(cfg["scenes"]))):
         raise ValueError(f"scene_range must be null or START,STOP with 0 <= START < STOP <= scenes "
@@ -125,9 +125,11 @@ def make_piles(cfg: dict, object_set, progress: bool = True) -> dict[str, np.nda
         "inside": np.zeros((S, hi), bool),
     }
     nthread = int(cfg["pile_threads"]) or None
+    backend, collision, _ = piles.resolve_backend(cfg["pile_backend"])
     for N in sorted(set(n_obj.tolist())):
         rows = np.nonzero(n_obj == N)[0]
-        params = dataclasses.replace(piles.PileParams(), objects_per_pile=int(N), collision=cfg["pile_collision"])
+        params = dataclasses.replace(piles.PileParams(), objects_per_pile=int(N), collision=cfg["pile_collision"],
+                                     mjx_collision=collision)
         specs = [piles.sample_pile_specs(object_set, 1, int(cfg["seed"]), params, start=int(r)) for r in rows]
         spec = piles.PileSpec(
             int(cfg["seed"]),
@@ -138,7 +140,7 @@ def make_piles(cfg: dict, object_set, progress: bool = True) -> dict[str, np.nda
             np.concatenate([s.layer_z for s in specs]),
         )
         t0 = time.perf_counter()
-        res = piles.PileGenerator(object_set, params).run(spec, backend=cfg["pile_backend"], render=False, nthread=nthread)
+        res = piles.PileGenerator(object_set, params).run(spec, backend=backend, render=False, nthread=nthread)
         if progress:
             print(f"piles: {len(rows)} piles of {N} objects settled in {time.perf_counter() - t0:.1f} s", flush=True)
         out["class_ids"][rows, :N] = res.class_ids

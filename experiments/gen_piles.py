@@ -1,5 +1,9 @@
 """Generate settled piles: ``python -m experiments.gen_piles out=DIR n=INT objects=primitives|ycb
-objects_dir=PATH backend=mjx|mujoco seed=INT objects_per_pile=INT batch=INT ...`` (configs/gen_piles.yaml).
+objects_dir=PATH backend=auto|mjx|mujoco seed=INT objects_per_pile=INT batch=INT ...`` (configs/gen_piles.yaml).
+
+``backend=auto`` (default) runs the measured faster backend of this machine (:func:`sim.piles.resolve_backend`): MJX
+on MuJoCo Warp where JAX has a GPU and warp-lang is installed (2.2x native MuJoCo on all 16 cores of an H100 host at
+2048 piles), else native MuJoCo on all CPU cores. The backend each shard ran on is in its manifest record.
 
 Output folder ``out``:
 * ``piles_{k:05d}.npz``: shard ``k`` = piles ``k*batch .. (k+1)*batch-1`` (the last one may be shorter),
@@ -15,6 +19,7 @@ Output folder ``out``:
 
 from __future__ import annotations
 
+import dataclasses
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -31,6 +36,7 @@ from experiments.config import load_config
 from sim import io as sio
 from sim import objects as sobj
 from sim import piles, scene
+from sim._warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
 _NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir")
@@ -67,7 +73,7 @@ def pile_params(cfg) -> piles.PileParams:
         speed_threshold=cfg.speed_threshold,
         max_retries=cfg.max_retries,
         collision=cfg.collision,
-        options=scene.SceneOptions(timestep=cfg.timestep),
+        options=scene.SceneOptions(timestep=cfg.timestep, cone=cfg.cone),
         render_size=cfg.render_size,
     )
 
@@ -97,16 +103,18 @@ def main(argv=None) -> dict:
     cfg = load_config("gen_piles", sys.argv[1:] if argv is None else argv)
     if cfg.n < 1 or cfg.batch < 1:
         raise ValueError(f"n and batch must be >= 1, got n={cfg.n}, batch={cfg.batch}")
-    if cfg.backend not in ("mujoco", "mjx"):
-        raise ValueError(f"backend={cfg.backend!r} unknown; valid: mujoco, mjx")
-    if cfg.backend == "mjx":
+    if cfg.backend in ("auto", "mjx") and cfg.mjx_collision in ("auto", "warp"):
+        leave_gpu_memory_for_warp()  # before JAX's first device use
+    backend, collision, why = piles.resolve_backend(cfg.backend, cfg.mjx_collision)
+    print(f"backend: {backend}" + (f" ({collision} collision)" if backend == "mjx" else "") + f" [{why}]", flush=True)
+    if backend == "mjx":
         piles._require_mjx()
         if cfg.jax_cache_dir:
             piles.enable_jax_compilation_cache(cfg.jax_cache_dir)
     if cfg.composition not in ("per_pile", "per_batch"):
         raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
     oset = load_objects(cfg)
-    params = pile_params(cfg)
+    params = dataclasses.replace(pile_params(cfg), mjx_collision=collision)
     gens: dict[tuple, piles.PileGenerator] = {}
 
     def generator(k: int) -> piles.PileGenerator:
@@ -139,7 +147,7 @@ def main(argv=None) -> dict:
             ts = time.perf_counter()
             gen = generator(k)
             spec = piles.sample_pile_specs(gen.object_set, b, cfg.seed, params, start=start)
-            res = gen.run(spec, backend=cfg.backend, render=cfg.render, nthread=nthread)
+            res = gen.run(spec, backend=backend, render=cfg.render, nthread=nthread)
             sio.atomic_save_npz(out / keys[k], **res.arrays())
             shards.add(
                 keys[k],
@@ -151,6 +159,7 @@ def main(argv=None) -> dict:
                     "replaced": int(res.replaced.sum()),
                     "max_penetration_m": float(res.max_penetration.max()),
                     "seconds": round(time.perf_counter() - ts, 3),
+                    "backend": backend if backend == "mujoco" else f"mjx/{collision}",
                 },
             )
             bar.update(b)

@@ -27,3 +27,33 @@ def batch_data(d0, batch: int):
         lambda path, x: getattr(path[-1], "name", None) not in wtypes.DATA_NON_VMAP, d0)
     d = jax.tree.map(lambda x, w: jnp.broadcast_to(x, (batch,) + x.shape) if w else x, d0, per_world)
     return d, per_world
+
+
+def warp_available() -> bool:
+    """True when warp-lang imports (MJX's ``impl="warp"`` can run)."""
+    try:
+        import warp  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def leave_gpu_memory_for_warp() -> None:
+    """Make JAX allocate GPU memory on demand instead of taking 75 % of it at start.
+
+    MuJoCo Warp allocates its own GPU buffers beside JAX's; with JAX's default preallocation 4096 eight-object piles
+    failed with "Failed to allocate ... on device 'cuda:0'" on an 80 GB H100 (2048 ran). Only takes effect if it runs
+    before JAX's first device use; an explicit ``XLA_PYTHON_CLIENT_PREALLOCATE`` / ``_MEM_FRACTION`` is kept."""
+    import os
+
+    if "XLA_PYTHON_CLIENT_MEM_FRACTION" not in os.environ:
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+
+def out_of_memory(e: BaseException, what: str) -> BaseException:
+    """A MemoryError naming the fix for a GPU allocation failure inside a Warp call; ``e`` unchanged otherwise."""
+    if "Failed to allocate" not in str(e):
+        return e
+    return MemoryError(f"{what}: MuJoCo Warp ran out of GPU memory ({str(e).splitlines()[0][:200]}). Use a smaller "
+                       "batch, or start the process with XLA_PYTHON_CLIENT_PREALLOCATE=false (JAX otherwise takes 75 % "
+                       "of the GPU before Warp allocates; the experiments scripts set it when they use Warp)")

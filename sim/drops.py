@@ -58,7 +58,7 @@ import numpy as np
 from mujoco import mjx
 from scipy.spatial import ConvexHull
 
-from sim._warp import batch_data, require_warp
+from sim._warp import batch_data, out_of_memory, require_warp
 from sim.scene import hull_mass_properties
 
 __all__ = [
@@ -710,8 +710,14 @@ def _drop_warp(scene: DropScene, cidx: np.ndarray, quat: np.ndarray, pos: np.nda
         take = np.concatenate([rows, np.repeat(rows[:1], bp - n)])  # (bp,)
         fn, d = _warp_fn(scene, c, bp)
         real = np.arange(bp) < n
-        res = fn(scene.warp_models[c], d, jnp.asarray(qpos[take], jnp.float32), jnp.asarray(real))
-        q, st, ts, ln, an, fin, t = (np.asarray(x) for x in jax.block_until_ready(res))
+        try:
+            res = jax.block_until_ready(fn(scene.warp_models[c], d, jnp.asarray(qpos[take], jnp.float32), jnp.asarray(real)))
+        except Exception as e:  # noqa: BLE001 - re-raised, as MemoryError (with the fix) when Warp ran out of GPU memory
+            err = out_of_memory(e, f"{bp} drops of class row {c}")
+            if err is e:
+                raise
+            raise err from e
+        q, st, ts, ln, an, fin, t = (np.asarray(x) for x in res)
         out_q[rows] = q[:n]
         settled[rows], t_settle[rows], lin[rows], ang[rows], finite[rows] = st[:n], ts[:n], ln[:n], an[:n], fin[:n]
         sim_time = max(sim_time, float(t))

@@ -75,7 +75,7 @@ import mujoco
 import numpy as np
 
 from sim import scene as scn
-from sim._warp import batch_data, require_warp
+from sim._warp import batch_data, leave_gpu_memory_for_warp, out_of_memory, require_warp, warp_available
 
 log = logging.getLogger(__name__)  # compile times of the MJX programs (INFO)
 
@@ -382,6 +382,42 @@ class _MujocoSim:
 
     def close(self):
         self.roll.close()
+
+
+BACKENDS = ("auto", "mujoco", "mjx")
+
+
+def resolve_backend(backend: str, mjx_collision: str = "auto") -> tuple[str, str, str]:
+    """(backend, mjx_collision, reason): the pile backend to run, with "auto" resolved to the measured faster one.
+
+    backend: "auto" | "mujoco" | "mjx"; mjx_collision: "auto" | one of ``MJX_COLLISION_MODES``.
+    Measured on one H100 host, 16 Xeon cores, 8 primitives per pile, same piles (experiments/README.md, session 5):
+    MJX on MuJoCo Warp 44.7 piles/s at 1024 piles and 77.8 at 2048 against native MuJoCo's 35.1 on all 16 cores
+    (1.27x / 2.2x); MJX-JAX (grouped collision, best levers) 9.8 against 36.6 (0.27x). So "auto" is MJX on Warp
+    when JAX has a GPU and warp-lang imports, else native MuJoCo (MJX-JAX is slower than native on every device
+    measured). An "auto" collision under an explicit backend="mjx" is "warp" when warp-lang imports, else
+    "grouped". Raises ValueError for an unknown name."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r} unknown; valid: {', '.join(BACKENDS)}")
+    if mjx_collision not in ("auto",) + MJX_COLLISION_MODES:
+        raise ValueError(f"mjx_collision={mjx_collision!r} unknown; valid: auto, {', '.join(MJX_COLLISION_MODES)}")
+    coll = mjx_collision if mjx_collision != "auto" else ("warp" if warp_available() else "grouped")
+    if backend == "mujoco":
+        return "mujoco", coll, "requested"
+    if backend == "mjx":
+        return "mjx", coll, "requested"
+    try:
+        import jax
+
+        platform = jax.default_backend()
+    except Exception as e:  # noqa: BLE001 - no working JAX: native
+        return "mujoco", coll, f"auto: no working JAX ({type(e).__name__})"
+    if platform != "gpu":
+        return "mujoco", coll, f"auto: JAX runs on {platform}, native MuJoCo is faster there"
+    if mjx_collision not in ("auto", "warp") or not warp_available():
+        why = "warp-lang is not installed" if mjx_collision == "auto" else f"mjx_collision={mjx_collision}"
+        return "mujoco", coll, f"auto: GPU but {why}; MJX-JAX piles ran at 0.27x native on the H100"
+    return "mjx", "warp", "auto: GPU + warp-lang (MJX on MuJoCo Warp ran 1.3-2.2x native on the H100)"
 
 
 def _require_mjx():
@@ -792,7 +828,15 @@ class _MjxSim:
         )
 
     def advance(self, nsteps: int, active: np.ndarray):
-        self.d = self._program(nsteps)(self.mx, self.d, self.jnp.asarray(active))
+        try:
+            self.d = self._program(nsteps)(self.mx, self.d, self.jnp.asarray(active))
+            if self.key[1] == "warp":  # surface Warp's allocation failures here, with the fix, not at a later read
+                self.jax.block_until_ready(self.d.qpos)
+        except Exception as e:  # noqa: BLE001 - re-raised (as MemoryError when it is Warp running out of GPU memory)
+            err = out_of_memory(e, f"{self.B} piles") if self.key[1] == "warp" else e
+            if err is e:
+                raise
+            raise err from e
         self.raw_steps += self.B * nsteps
 
     def get(self):
@@ -1104,9 +1148,15 @@ def generate_piles(
     render: bool = True,
     nthread: int | None = None,
 ) -> PileResult:
-    """Piles ``start..start+n-1`` of job ``seed``: sample specs, settle on ``backend``, measure."""
-    if backend not in ("mujoco", "mjx"):
-        raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
+    """Piles ``start..start+n-1`` of job ``seed``: sample specs, settle on ``backend``, measure.
+
+    backend: "mujoco" | "mjx" (with ``params.mjx_collision``) | "auto" (:func:`resolve_backend`: the measured
+    faster one here; then MJX runs on MuJoCo Warp)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(repr(b) for b in BACKENDS)}")
+    if backend == "auto":
+        backend, coll, _ = resolve_backend("auto")
+        params = dataclasses.replace(params, mjx_collision=coll) if backend == "mjx" else params
     if backend == "mjx":
         _require_mjx()
     gen = PileGenerator(object_set, params)

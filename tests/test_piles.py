@@ -394,6 +394,11 @@ def test_bench_piles_smoke(tmp_path):
     assert res["rows"][0]["mean_height"] == pytest.approx(row["mean_height"])
     with pytest.raises(ValueError, match="unknown backend"):
         bench_piles.main(["backends=[bullet]", f"out={out}"])
+    # native_piles: native settles a prefix of the batch; its rate is per pile, the row keeps the batch size
+    res = bench_piles.main(["backends=[mujoco]", "batches=[3]", "native_piles=1", "classes=[2,3,7]", "objects_per_pile=2",
+                            "nthread=2", f"out={out}"])
+    (row,) = res["rows"]
+    assert row["batch"] == 3 and row["piles"] == 1 and row["piles_per_s"] == pytest.approx(1 / row["wall_s"])
 
 
 def test_gen_piles_per_batch_composition(tmp_path):
@@ -410,3 +415,27 @@ def test_gen_piles_per_batch_composition(tmp_path):
         three = objects.ObjectSet("three", tuple(prims.by_id(i) for i in (2, 3, 7)))
         assert sets == {tuple(piles.batch_composition(three, 2, 0, k).ids)}
         assert np.all(a["stable"]) and np.all(a["inside"])
+
+
+def test_resolve_backend():
+    """"auto" picks the measured faster backend: native MuJoCo on a CPU-only JAX; explicit names are kept."""
+    import jax
+
+    from sim._warp import out_of_memory, warp_available
+
+    b, coll, why = piles.resolve_backend("auto")
+    if jax.default_backend() == "cpu":
+        assert b == "mujoco" and "cpu" in why
+    assert piles.resolve_backend("mujoco", "grouped") == ("mujoco", "grouped", "requested")
+    assert piles.resolve_backend("mjx", "mjx")[:2] == ("mjx", "mjx")
+    assert piles.resolve_backend("mjx")[1] == ("warp" if warp_available() else "grouped")
+    with pytest.raises(ValueError, match="backend='bullet' unknown; valid: auto, mujoco, mjx"):
+        piles.resolve_backend("bullet")
+    with pytest.raises(ValueError, match="mjx_collision='gjk' unknown"):
+        piles.resolve_backend("auto", "gjk")
+    # a Warp allocation failure becomes a MemoryError that names the fix; other errors pass through unchanged
+    e = RuntimeError("UNKNOWN: FFI callback error: RuntimeError: Failed to allocate 75497472 bytes on device 'cuda:0'")
+    m = out_of_memory(e, "4096 piles")
+    assert isinstance(m, MemoryError) and "4096 piles" in str(m) and "XLA_PYTHON_CLIENT_PREALLOCATE=false" in str(m)
+    other = ValueError("bad shape")
+    assert out_of_memory(other, "x") is other

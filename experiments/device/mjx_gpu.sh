@@ -10,7 +10,9 @@
 #   ycb        YCB set (YCB_DIR from setup.sh), 8 objects, 1024 piles, best settings, both backends
 #   piles_base the same 2048 piles with the exact defaults (grouped collision, no caps, 20/10 iterations)
 #   piles_warp / ycb_warp  the piles / YCB steps on MuJoCo Warp (mjx_collision=warp) with the default solver,
-#              only where warp-lang is installed (its wheel comes in parts: experiments/device/warp_parts.sh)
+#              only where warp-lang is installed (it comes in 2 parts: experiments/device/warp_parts.sh); the first
+#              call compiles Warp's kernels (177 s for the primitives piles in session 5; cached on the machine)
+#   piles_warp_scale  Warp piles at 4x and 8x the batch, native on the first PILES_B piles of each
 #   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
 # STEPS="piles_warp ycb_warp" runs only the named steps (e.g. the last call of a lease, once warp is installed).
 # Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
@@ -30,7 +32,7 @@ if [ -n "$SMOKE" ]; then  # tiny sizes for the CPU check
   PB=4; PY=2; DB=8; DN=8; DQ=8; OBJ=3; NT=2; YCB_DIR=${YCB_DIR:-/tmp/ycb/models}
   PS="drop_steps=100 settle_steps=100 max_retries=0"; DS="drop.max_time=0.2 stream_factor=2"
 else
-  PB=2048; PY=1024; DB=65536; DN=8192; DQ=2048; OBJ=8; NT=0; PS=""; DS="stream_factor=8"
+  PB=${PILES_B:-1024}; PY=${YCB_B:-1024}; DB=65536; DN=8192; DQ=2048; OBJ=8; NT=0; PS=""; DS="stream_factor=8"
 fi
 P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT jax_cache_dir=$J $PS"
 BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
@@ -38,6 +40,10 @@ step piles 330 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_p
 # MuJoCo Warp through MJX (impl="warp"), when warp-lang is installed (experiments/device/warp_parts.sh)
 if python3 -c "import warp" 2>/dev/null; then
   step piles_warp 200 $P batches=[$PB] backends=[mjx,mujoco] mjx_collision=warp out=$R/piles_warp/bench_piles.json
+  # does Warp keep scaling past 2048 piles (session 5: 44.7 piles/s at 1024, 77.8 at 2048; 4096 ran out of memory
+  # under JAX's preallocation, now off for Warp)? native on the first 1024 piles of each batch (its rate is per pile)
+  step piles_warp_scale 200 $P batches=[$(( PB * 4 )),$(( PB * 8 ))] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
+    out=$R/piles_warp_scale/bench_piles.json
   [ -d "$YCB_DIR" ] && step ycb_warp 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] \
     mjx_collision=warp out=$R/ycb_warp/bench_piles.json
   # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
