@@ -33,6 +33,7 @@ render_size: 128
 iterations: 20              # solver iterations (SceneOptions.iterations)
 ls_iterations: 10           # line-search iterations
 stop_fraction: 1.0          # a phase ends once this fraction of its piles is settled (1: wait for all)
+mjx_slots: 0                # > 0: MJX streams each batch through this many worlds (finished piles refilled; 0 = batch mode)
 mjx_collision: grouped      # grouped (pairs grouped by padded mesh shape: few collision functions) | mjx (MJX's driver) | warp (MuJoCo Warp, needs warp-lang)
 warp_contacts: 256          # warp: contact rows per pile (naconmax = batch x this)
 mjx_pad: bucket             # grouped: exact | ebucket (edge-count buckets) | bucket (vertex-count) | max (one shape)

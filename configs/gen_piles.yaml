@@ -13,6 +13,7 @@ objects_per_pile: 5
 composition: per_pile     # per_pile: any classes per pile (model with one slot per class, unused parked)
                           # per_batch: one class combination per shard (model with only those: faster MJX)
 batch: 32                 # piles per shard = per backend call
+slots: 0                  # > 0: stream each shard through this many simulated worlds (same piles; MJX: no frozen worlds)
 jax_cache_dir: ""          # if set: JAX persistent compilation cache folder (skips MJX recompiles across runs)
 nthread: 0                # mujoco backend threads; 0 = all CPU cores
 render: true              # compute top-down visibility

@@ -24,6 +24,8 @@ For every batch size B the SAME B pile specs (seed) are settled with the same cr
 Solver and MJX settings (``iterations``, ``ls_iterations``, ``stop_fraction``, ``mjx_collision``, ``mjx_pad``,
 ``max_contact_points``, ``max_geom_pairs``) are config keys; both backends get the same physics settings.
 
+``mjx_slots`` (> 0) streams each MJX batch through that many worlds (``PileGenerator.simulate_stream``: a world
+whose pile has finished takes the next one, so MJX does not keep stepping frozen piles; same per-pile results).
 ``native_piles`` (> 0) settles only the first ``native_piles`` piles of each batch on the native backend: its
 piles/s does not depend on the batch (threads take piles one by one), so large MJX batches are compared with a
 native rate measured on a prefix of the same piles without waiting minutes for native on all of them; the height
@@ -74,9 +76,10 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
     B = len(spec)
     row = {"backend": backend, "batch": B}
     compile_s = put_s = 0.0
+    slots = min(cfg.mjx_slots, B) if backend == "mjx" and cfg.mjx_slots > 0 else None  # stream through fewer worlds
     if backend == "mjx":
         t = time.perf_counter()
-        sim = gen.make_sim("mjx", B, compiler_options=FAST_XLA if cfg.xla_fast_compile else None)
+        sim = gen.make_sim("mjx", slots or B, compiler_options=FAST_XLA if cfg.xla_fast_compile else None)
         put_s = time.perf_counter() - t
         sim._program(gen.params.chunk_steps)  # compile once, outside the timed run
         compile_s = sim.compile_s
@@ -85,7 +88,7 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         sim = gen.make_sim("mujoco", B, nthread=cfg.nthread or None)
     try:
         t = time.perf_counter()
-        spec_f, qpos, diag = gen.simulate(spec, backend=backend, sim=sim)  # timed: physics incl. retries
+        spec_f, qpos, diag = gen.simulate(spec, backend=backend, sim=sim, slots=slots)  # timed: physics incl. retries
         wall = time.perf_counter() - t
         raw = sim.raw_steps
     finally:
@@ -110,6 +113,7 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         mean_height_inside=float(res.height[res.inside].mean()) if res.inside.any() else float("nan"),
         replaced_mean=float(res.replaced.mean()),
         nthread=(sim.nthread if backend == "mujoco" else None),
+        slots=slots,
     )
     return row, res
 

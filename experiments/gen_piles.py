@@ -39,7 +39,7 @@ from sim import piles, scene
 from sim._warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
-_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir")
+_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir", "slots")  # do not change piles
 
 
 def load_objects(cfg):
@@ -147,7 +147,7 @@ def main(argv=None) -> dict:
             ts = time.perf_counter()
             gen = generator(k)
             spec = piles.sample_pile_specs(gen.object_set, b, cfg.seed, params, start=start)
-            res = gen.run(spec, backend=backend, render=cfg.render, nthread=nthread)
+            res = gen.run(spec, backend=backend, render=cfg.render, nthread=nthread, slots=cfg.slots or None)
             sio.atomic_save_npz(out / keys[k], **res.arrays())
             shards.add(
                 keys[k],

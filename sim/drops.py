@@ -41,7 +41,7 @@ object frame in the world; the table is the plane z = ``table_z`` with +z up; sp
 
     scene = make_drop_scene(load_object_set("primitives").classes, DropConfig())
     quat, pos = sample_release_poses(key, scene, class_ids)
-    res = drop(scene, class_ids, quat, pos, backend="mjx")   # DropResult, numpy arrays (B, ...)
+    res = drop(scene, class_ids, quat, pos)   # DropResult, numpy arrays (B, ...); backend "auto": MJX on a GPU
 """
 
 from __future__ import annotations
@@ -990,14 +990,37 @@ def _result(scene, cidx, qpos, settled, t_settle, lin, ang, finite, sim_time) ->
     )
 
 
-def drop(scene: DropScene, class_ids, quat, pos, backend: str = "mjx", **kw) -> DropResult:
+def resolve_backend(scene: DropScene, backend: str = "auto") -> str:
+    """The drop backend to run: ``backend`` itself, or for "auto" the measured faster one for ``scene`` here.
+
+    Measured on one H100 host with 16 Xeon cores (experiments/README.md): MJX-JAX streaming 90.9k-103.5k drops/s
+    (9.8-11.1x native on all 16 cores), MJX on MuJoCo Warp 34.5k-44.5k (4.6-6.3x); on a CPU-only JAX native
+    MuJoCo is hundreds of times faster than MJX. So "auto" is "mjx" when JAX has a GPU and the scene has MJX
+    tables or Warp models (``make_drop_scene(mjx_backend=True)``), else "mujoco"."""
+    if backend not in ("auto", "mjx", "mujoco"):
+        raise ValueError(f"backend must be 'auto', 'mjx' or 'mujoco', got {backend!r}")
+    if backend != "auto":
+        return backend
+    has_mjx = scene.mjx_template is not None or bool(scene.warp_models)
+    return "mjx" if has_mjx and jax.default_backend() == "gpu" else "mujoco"
+
+
+def drop(scene: DropScene, class_ids, quat, pos, backend: str = "auto", **kw) -> DropResult:
     """Release B objects and settle them on the table.
 
     class_ids (B,) int: object-set class ids (mixed classes allowed). quat (B,4) wxyz unit, pos (B,3) m:
-    release pose of the object frame in the world (must not penetrate the table). backend: "mjx" |
-    "mujoco". ``slots=S`` (mjx): stream the drops through S refilled environments (:func:`drop_mjx_stream`).
-    Returns a :class:`DropResult`. Raises ValueError on bad shapes, NaN poses, unknown ids.
+    release pose of the object frame in the world (must not penetrate the table). backend: "auto" (the
+    measured faster one here, :func:`resolve_backend`) | "mjx" | "mujoco". ``slots=S`` (mjx): stream the
+    drops through S refilled environments (:func:`drop_mjx_stream`; the fastest on the H100); ignored by
+    native. ``nthread`` (native): threads. Returns a :class:`DropResult`. Raises ValueError on bad shapes,
+    NaN poses, unknown ids.
     """
+    backend = resolve_backend(scene, backend)
+    if backend == "mujoco":
+        kw.pop("slots", None)
+        kw.pop("pad_to", None)
+    else:
+        kw.pop("nthread", None)
     if backend == "mjx":
         if kw.get("slots") is not None:
             return drop_mjx_stream(scene, class_ids, quat, pos, **kw)
@@ -1005,7 +1028,7 @@ def drop(scene: DropScene, class_ids, quat, pos, backend: str = "mjx", **kw) -> 
         return drop_mjx(scene, class_ids, quat, pos, **kw)
     if backend == "mujoco":
         return drop_native(scene, class_ids, quat, pos, **kw)
-    raise ValueError(f"backend must be 'mjx' or 'mujoco', got {backend!r}")
+    raise AssertionError(backend)  # resolve_backend admits only these
 
 
 def sample_release_poses(key: jax.Array, scene: DropScene, class_ids, clearance: tuple[float, float] = (0.02, 0.10),

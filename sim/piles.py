@@ -58,6 +58,11 @@ Backends (same function, ``backend=``)
   ``PileParams.mjx_collision="warp"`` runs the same loop on MJX's MuJoCo Warp implementation
   (``impl="warp"``: MuJoCo's own algorithms with a dynamic broadphase; needs ``warp-lang``). On the
   dev CPU it reproduced the native piles (same settle steps, heights within 1e-7 m), where MJX-JAX differs.
+* ``"auto"`` (:func:`resolve_backend`, the CLIs' default): the measured faster of the two here. On one H100
+  host with 16 cores, MJX on Warp ran 1.27x native at 1024 piles and 2.2x at 2048; MJX-JAX ran 0.27x.
+* ``slots=S`` (:meth:`PileGenerator.simulate_stream`, either backend): the piles stream through S worlds, each
+  pile through its own phases, with the same per-pile results. In batch mode MJX computed 2.7x the env-steps
+  the piles needed (frozen piles, phase boundaries that wait for the slowest pile).
 
 Units: metres, seconds, radians; quaternions (w, x, y, z), poses ``T_world_obj`` of the object frame.
 """
@@ -974,11 +979,15 @@ class PileGenerator:
         return speed
 
     def simulate(
-        self, spec: PileSpec, backend: str = "mujoco", nthread: int | None = None, sim=None, compiler_options: dict | None = None
+        self, spec: PileSpec, backend: str = "mujoco", nthread: int | None = None, sim=None, compiler_options: dict | None = None,
+        slots: int | None = None,
     ):
         """Drop + settle + region retries. Returns (spec_final, qpos (B,nq), dict of per-pile diagnostics).
 
-        ``sim``: a simulator from :meth:`make_sim` for ``len(spec)`` piles to reuse (else one is made)."""
+        ``sim``: a simulator from :meth:`make_sim` for ``len(spec)`` piles to reuse (else one is made).
+        ``slots``: stream the piles through that many worlds instead (:meth:`simulate_stream`, same results)."""
+        if slots is not None:
+            return self.simulate_stream(spec, slots, backend, nthread, compiler_options, sim=sim)
         p = self.params
         B, N = spec.class_ids.shape
         if N != p.objects_per_pile:
@@ -1030,6 +1039,108 @@ class PileGenerator:
             if own:
                 sim.close()
         return spec, qpos, {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": speed}
+
+    def simulate_stream(self, spec: PileSpec, slots: int, backend: str = "mujoco", nthread: int | None = None,
+                        compiler_options: dict | None = None, sim=None):
+        """:meth:`simulate` with the piles streamed through ``slots`` simulated worlds; same returns.
+
+        A world whose pile has finished (settled or out of steps after its last retry) takes the next pile of
+        ``spec`` at the next chunk, and each pile moves through its own phases (drop with the bin, bin removed,
+        settle, region retry) instead of waiting for the whole batch at every phase boundary. MJX steps every world
+        of its batch each chunk (settled ones frozen), so in batch mode it computes up to all ``drop_steps +
+        settle_steps`` per attempt for every pile; streaming keeps its worlds busy with unfinished piles.
+        Per pile this is the same computation as :meth:`simulate` (same chunks, phase limits, retries and
+        resampling; worlds are independent), so the results equal batch mode's (test: native, bit for bit).
+        ``stop_fraction`` does not apply (nothing waits for the slowest pile). ``sim``: a simulator from
+        :meth:`make_sim` for ``min(slots, len(spec))`` worlds to reuse (else one is made and closed)."""
+        p = self.params
+        B, N = spec.class_ids.shape
+        if N != p.objects_per_pile:
+            raise ValueError(f"spec has {N} objects per pile, params say {p.objects_per_pile}")
+        if not (np.all(np.isfinite(spec.quat)) and np.all(np.isfinite(spec.pos))):
+            raise ValueError("pile spec has NaN/inf poses")
+        if slots < 1:
+            raise ValueError(f"slots must be >= 1, got {slots}")
+        S = min(int(slots), B)
+        own = sim is None
+        if not own and sim.B != S:
+            raise ValueError(f"simulator was made for {sim.B} worlds, streaming {B} piles through {slots} slots needs {S}")
+        if own:
+            sim = self.make_sim(backend, S, nthread, compiler_options)
+        t0 = time.perf_counter()
+        nv, nm = self.physics.nv, self.physics.nmocap
+        bin_in = np.zeros((nm, 3))
+        bin_in[self.info.bin_mocap_id, :2] = p.bin.center
+        bin_out = np.zeros((nm, 3))
+        bin_out[self.info.bin_mocap_id] = scn.BIN_AWAY
+        steps, replaced, retries = np.zeros(B, np.int64), np.zeros(B, np.int32), np.zeros(B, np.int32)
+        final_q, final_speed = np.zeros((B, self.physics.nq)), np.zeros(B)
+        pile = np.full(S, -1)  # pile of each world (-1: idle)
+        phase = np.zeros(S, np.int8)  # 0: drop with the bin, 1: settle without it
+        done_steps = np.zeros(S, np.int64)  # steps of the current phase
+        nxt = 0
+
+        def start(worlds: np.ndarray, piles_: np.ndarray):  # (re)drop piles_ in worlds
+            sim.set_state(worlds, self.full_qpos(spec.class_ids[piles_], spec.quat[piles_], spec.pos[piles_]),
+                          np.zeros((len(worlds), nv)), np.repeat(bin_in[None], len(worlds), 0))
+            pile[worlds], phase[worlds], done_steps[worlds] = piles_, 0, 0
+
+        try:
+            take = min(S, B)
+            start(np.arange(take), np.arange(take))
+            nxt = take
+            while (pile >= 0).any():
+                active = pile >= 0
+                sim.advance(p.chunk_steps, active)
+                w = np.flatnonzero(active)
+                steps[pile[w]] += p.chunk_steps
+                done_steps[w] += p.chunk_steps
+                qpos, qvel = sim.get()
+                sp = self.object_speeds(qvel[w], spec.class_ids[pile[w]]).max(1)
+                limit = np.where(phase[w] == 0, p.drop_steps, p.settle_steps)
+                ended = w[(sp < p.speed_threshold) | (done_steps[w] >= limit)]
+                dropped = ended[phase[ended] == 0]  # bin away, keep the velocities
+                if dropped.size:
+                    sim.set_state(dropped, qpos[dropped], qvel[dropped], np.repeat(bin_out[None], dropped.size, 0))
+                    phase[dropped], done_steps[dropped] = 1, 0
+                settled = ended[phase[ended] == 1]
+                settled = settled[~np.isin(settled, dropped)]
+                if not settled.size:
+                    continue
+                pl = pile[settled]
+                quat, pos = self.object_poses(qpos[settled], spec.class_ids[pl])
+                outside = ~self.inside(self.centers(quat, pos, spec.class_ids[pl]))
+                again = outside.any(1) & (retries[pl] < p.max_retries)
+                if again.any():  # resample the outside objects and drop the whole pile again in the same world
+                    ra = pl[again]
+                    mask = np.zeros(spec.class_ids.shape, bool)
+                    mask[ra] = outside[again]
+                    replaced[ra] += outside[again].sum(1).astype(np.int32)
+                    retries[ra] += 1
+                    for r in np.unique(retries[ra]):  # resampling is seeded by (seed, pile, retry)
+                        rows = ra[retries[ra] == r]
+                        spec = _resample(spec, rows, mask, int(r), self.object_set, p)
+                    start(settled[again], ra)
+                fin, fw = pl[~again], settled[~again]
+                if not fin.size:
+                    continue
+                final_q[fin] = qpos[fw]
+                final_speed[fin] = self.object_speeds(qvel[fw], spec.class_ids[fin]).max(1)
+                pile[fw] = -1
+                k = min(len(fw), B - nxt)
+                if k:
+                    start(fw[:k], np.arange(nxt, nxt + k))
+                    nxt += k
+            self.stats = {"sim_s": time.perf_counter() - t0, "raw_steps": float(sim.raw_steps),
+                          "compile_s": float(getattr(sim, "compile_s", 0.0)), "trace_s": float(getattr(sim, "trace_s", 0.0)),
+                          "slots": S}
+            if getattr(sim, "plan", None) is not None:
+                self.stats["collision_plan"] = sim.plan.summary()
+            self.stats.update(getattr(sim, "cost", {}) or {})
+        finally:
+            if own:
+                sim.close()
+        return spec, final_q, {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": final_speed}
 
     def penetration(self, qpos: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
         """(B,) deepest penetration (m, >= 0) of contacts touching a pile object, bin removed."""
@@ -1094,9 +1205,11 @@ class PileGenerator:
         nthread: int | None = None,
         sim=None,
         compiler_options: dict | None = None,
+        slots: int | None = None,
     ) -> PileResult:
         """Simulate the piles of ``spec`` and measure them (see :meth:`simulate` for the arguments)."""
-        spec, qpos, diag = self.simulate(spec, backend=backend, nthread=nthread, sim=sim, compiler_options=compiler_options)
+        spec, qpos, diag = self.simulate(spec, backend=backend, nthread=nthread, sim=sim, compiler_options=compiler_options,
+                                         slots=slots)
         return self.measure(spec, qpos, diag, render=render)
 
     def measure(self, spec: PileSpec, qpos: np.ndarray, diag: dict, render: bool = True) -> PileResult:

@@ -305,3 +305,18 @@ def test_warp_matches_native(oset):
     with pytest.raises(ValueError, match="warp_contacts"):
         drops.DropConfig(impl="warp", warp_contacts=0)
     assert [drops._warp_bucket(n) for n in (1, 3, 5, 16, 17, 100, 4369)] == [1, 4, 8, 16, 18, 104, 4608]
+
+
+def test_auto_backend(scene, batch, res_native):
+    """backend="auto" (the default) runs the measured faster backend: native MuJoCo on a CPU-only JAX."""
+    import jax
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("checks the CPU choice")
+    assert drops.resolve_backend(scene) == "mujoco"
+    assert drops.resolve_backend(scene, "mjx") == "mjx"
+    r = drops.drop(scene, *batch, nthread=2, slots=4)  # auto -> native; slots is MJX's and ignored there
+    np.testing.assert_array_equal(r.pos, res_native.pos)
+    np.testing.assert_array_equal(r.settled, res_native.settled)
+    with pytest.raises(ValueError, match="backend must be 'auto', 'mjx' or 'mujoco', got 'gpu'"):
+        drops.resolve_backend(scene, "gpu")

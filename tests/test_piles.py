@@ -211,6 +211,10 @@ def test_warp_backend_reproduces_native(mjx_case):
     np.testing.assert_allclose(r.pos, r_mj.pos[:2], atol=1e-3)
     dots = np.abs(np.sum(r.quat * r_mj.quat[:2], axis=-1))
     assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(1.0))
+    # streamed through one world (MJX batch of 1, piles one after the other): the same piles
+    rs = piles.PileGenerator(two, pw).run(sub, backend="mjx", render=False, slots=1)
+    np.testing.assert_array_equal(rs.steps, r.steps)
+    np.testing.assert_allclose(rs.pos, r.pos, atol=1e-5)
     with pytest.raises(ValueError, match="warp_contacts must be >= 1"):
         dataclasses.replace(p, mjx_collision="warp", warp_contacts=0)
 
@@ -329,6 +333,11 @@ def test_gen_piles_cli_resume(tmp_path):
     a0 = dict(np.load(out / "piles_00000.npz"))
     assert a0["class_ids"].shape == (2, 2) and a0["quat"].shape == (2, 2, 4) and a0["visibility"].shape == (2, 2)
     assert np.all(a0["stable"]) and np.all(a0["max_penetration"] < 5e-3)
+    # slots=1 streams each shard through one world: the same piles
+    gen_piles.main(_cli_args(tmp_path / "streamed", 2, slots=1, contact_sheet=0))
+    s0 = dict(np.load(tmp_path / "streamed" / "piles_00000.npz"))
+    for k in ("class_ids", "quat", "pos", "steps", "visibility"):
+        np.testing.assert_array_equal(s0[k], a0[k], err_msg=k)
     # interruption: shard 0 written but not recorded, a crashed temp file left; then extend to n=5:
     # shard 0 is redone (identically), the short shard 1 is redone with 2 piles, shard 2 is new
     old = [dict(np.load(out / f"piles_{k:05d}.npz")) for k in range(2)]
@@ -439,3 +448,21 @@ def test_resolve_backend():
     assert isinstance(m, MemoryError) and "4096 piles" in str(m) and "XLA_PYTHON_CLIENT_PREALLOCATE=false" in str(m)
     other = ValueError("bad shape")
     assert out_of_memory(other, "x") is other
+
+
+def test_streamed_piles_equal_batch(prims):
+    """Streaming piles through fewer worlds (``slots``) gives every pile exactly the batch-mode result: same
+    steps, retries, replaced objects and final poses (native MuJoCo is deterministic per pile), including piles
+    that spill out of a small bin and are re-dropped."""
+    p = piles.PileParams(objects_per_pile=7, bin=scene.BinSpec(half_size=(0.15, 0.15), height=0.3), max_retries=2,
+                         drop_steps=600, settle_steps=600, render_size=32)
+    gen = piles.PileGenerator(prims, p)
+    spec = piles.sample_pile_specs(prims, 7, seed=5, params=p)
+    batch = gen.run(spec, backend="mujoco", render=False, nthread=2)
+    assert batch.retries.sum() > 0  # the retry path is exercised
+    stream = gen.run(spec, backend="mujoco", render=False, nthread=2, slots=3)
+    assert gen.stats["slots"] == 3
+    for f in ("steps", "retries", "replaced", "class_ids", "quat", "pos", "stable", "inside", "max_speed"):
+        np.testing.assert_array_equal(getattr(stream, f), getattr(batch, f), err_msg=f)
+    with pytest.raises(ValueError, match="slots must be >= 1"):
+        gen.simulate(spec, backend="mujoco", slots=0)

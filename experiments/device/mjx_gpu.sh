@@ -13,6 +13,8 @@
 #              only where warp-lang is installed (it comes in 2 parts: experiments/device/warp_parts.sh); the first
 #              call compiles Warp's kernels (177 s for the primitives piles in session 5; cached on the machine)
 #   piles_warp_scale  Warp piles at 4x and 8x the batch, native on the first PILES_B piles of each
+#   piles_warp_stream Warp piles streamed: 8x the batch through 2x the batch worlds (bench_piles mjx_slots=)
+#   piles_warp_best   Warp piles at 2x the batch with Newton 10 / line search 4 and phases ending at 98 % settled
 #   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
 # STEPS="piles_warp ycb_warp" runs only the named steps (e.g. the last call of a lease, once warp is installed).
 # Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
@@ -39,17 +41,28 @@ BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
 step piles 330 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
 # MuJoCo Warp through MJX (impl="warp"), when warp-lang is installed (experiments/device/warp_parts.sh)
 if python3 -c "import warp" 2>/dev/null; then
-  step piles_warp 200 $P batches=[$PB] backends=[mjx,mujoco] mjx_collision=warp out=$R/piles_warp/bench_piles.json
+  step piles_warp 260 $P batches=[$PB] backends=[mjx,mujoco] mjx_collision=warp out=$R/piles_warp/bench_piles.json
   # does Warp keep scaling past 2048 piles (session 5: 44.7 piles/s at 1024, 77.8 at 2048; 4096 ran out of memory
   # under JAX's preallocation, now off for Warp)? native on the first 1024 piles of each batch (its rate is per pile)
   step piles_warp_scale 200 $P batches=[$(( PB * 4 )),$(( PB * 8 ))] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
     out=$R/piles_warp_scale/bench_piles.json
+  # streaming: 8x the batch through 2x the batch worlds, finished piles refilled (session 5: MJX computed 2.7x the
+  # env-steps the piles needed, frozen piles included)
+  step piles_warp_stream 200 $P batches=[$(( PB * 8 ))] mjx_slots=$(( PB * 2 )) backends=[mjx,mujoco] native_piles=$PB \
+    mjx_collision=warp out=$R/piles_warp_stream/bench_piles.json
+  # the MJX-JAX solver levers on Warp (Newton 10 / ls 4, phases stop at 98 % settled), same batch as piles_warp
+  step piles_warp_best 150 $P batches=[$(( PB * 2 ))] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
+    iterations=10 ls_iterations=4 stop_fraction=0.98 out=$R/piles_warp_best/bench_piles.json
   [ -d "$YCB_DIR" ] && step ycb_warp 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] \
     mjx_collision=warp out=$R/ycb_warp/bench_piles.json
   # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
   # (per-class groups of a mixed batch: 2x the MJX-JAX batch so that each of the 14 groups has ~9k drops)
   step drops_warp 180 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
     native_threads=$NT $DS levers=[warp,warp+stop99] compile_cache=$J out=$R/drops_warp
+  # Warp's compiled CUDA kernels (177 s to build for the piles in session 5): brought back so that a later session can
+  # carry them (setup.sh unpacks .warp/kernels.tgz into ~/.cache/warp)
+  if [ -d ~/.cache/warp ]; then tar czf /tmp/warp_kernels.tgz -C ~/.cache warp && \
+    [ $(stat -c %s /tmp/warp_kernels.tgz) -lt 16000000 ] && cp /tmp/warp_kernels.tgz $OUT/warp_kernels.tgz; fi
 else echo "no warp-lang: skip piles_warp"; fi
 # (session 4, H100: stream 90.9k/s, +chunk10 98.2k, +dt6ms 103.5k, +tol2x 96.8k, +maxt1.5 98.9k, +ls4 88.8k, base 42.0k)
 step drops 120 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \

@@ -18,6 +18,8 @@ if [ ! -d /tmp/site/warp ] && [ -f experiments/device/warp_parts.sha256 ]; then
     else echo "warp-lang parts do not match experiments/device/warp_parts.sha256"; fi
   else echo "warp-lang: $(ls /tmp/warp_parts | wc -l) of $N parts here"; fi
 fi
+# Warp's kernel cache from an earlier lease (mjx_gpu.sh brings it back as warp_kernels.tgz; keep it as .warp/kernels.tgz)
+[ -f .warp/kernels.tgz ] && [ ! -d ~/.cache/warp ] && mkdir -p ~/.cache && tar xzf .warp/kernels.tgz -C ~/.cache
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1 CLUTTERBOT_CACHE=/tmp/cb_cache
 mkdir -p /tmp/cb_cache; [ -d .cache/clutterbot ] && cp -rn .cache/clutterbot/. /tmp/cb_cache/
 if ! python3 -c "import mujoco; mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8)" 2>/dev/null; then
