@@ -748,6 +748,16 @@ def _patched_collision(plan: "_GroupedCollision | None"):
         cd.collision, cd.make_condim = orig
 
 
+def _sim_stats(sim, t0: float) -> dict:
+    """Timing / cost record of a finished simulation (``PileGenerator.stats``)."""
+    st = {"sim_s": time.perf_counter() - t0, "raw_steps": float(sim.raw_steps), "compile_s": float(getattr(sim, "compile_s", 0.0)),
+          "trace_s": float(getattr(sim, "trace_s", 0.0))}
+    if getattr(sim, "plan", None) is not None:
+        st["collision_plan"] = sim.plan.summary()
+    st.update(getattr(sim, "cost", {}) or {})
+    return st
+
+
 class _MjxSim:
     """MJX batch: ``jit(vmap(chunk))`` with ``chunk = lax.scan(mjx.step, nsteps)`` over the whole batch.
 
@@ -978,6 +988,23 @@ class PileGenerator:
                 break
         return speed
 
+    def _sim_for(self, sim, n: int, backend: str, nthread, compiler_options, need: str):
+        """(simulator for ``n`` worlds, whether it is ours to close): ``sim`` checked, or a new one."""
+        if sim is None:
+            return self.make_sim(backend, n, nthread, compiler_options), True
+        if sim.B != n:
+            raise ValueError(f"simulator was made for {sim.B} worlds, {need}")
+        return sim, False
+
+    def _check_spec(self, spec: PileSpec) -> tuple[int, int]:
+        """(B, N) of ``spec``; ValueError for a wrong object count or NaN/inf poses."""
+        B, N = spec.class_ids.shape
+        if N != self.params.objects_per_pile:
+            raise ValueError(f"spec has {N} objects per pile, params say {self.params.objects_per_pile}")
+        if not (np.all(np.isfinite(spec.quat)) and np.all(np.isfinite(spec.pos))):
+            raise ValueError("pile spec has NaN/inf poses")
+        return B, N
+
     def simulate(
         self, spec: PileSpec, backend: str = "mujoco", nthread: int | None = None, sim=None, compiler_options: dict | None = None,
         slots: int | None = None,
@@ -989,16 +1016,8 @@ class PileGenerator:
         if slots is not None:
             return self.simulate_stream(spec, slots, backend, nthread, compiler_options, sim=sim)
         p = self.params
-        B, N = spec.class_ids.shape
-        if N != p.objects_per_pile:
-            raise ValueError(f"spec has {N} objects per pile, params say {p.objects_per_pile}")
-        if not (np.all(np.isfinite(spec.quat)) and np.all(np.isfinite(spec.pos))):
-            raise ValueError("pile spec has NaN/inf poses")
-        own = sim is None
-        if not own and sim.B != B:
-            raise ValueError(f"simulator was made for {sim.B} piles, spec has {B}")
-        if own:
-            sim = self.make_sim(backend, B, nthread, compiler_options)
+        B, N = self._check_spec(spec)
+        sim, own = self._sim_for(sim, B, backend, nthread, compiler_options, f"spec has {B} piles")
         t0 = time.perf_counter()
         steps = np.zeros(B, np.int64)
         replaced = np.zeros(B, np.int32)
@@ -1030,11 +1049,7 @@ class PileGenerator:
                 spec = _resample(spec, np.nonzero(need)[0], outside, attempt + 1, self.object_set, p)
             qpos, qvel = sim.get()
             speed = self.object_speeds(qvel, spec.class_ids).max(1)
-            self.stats = {"sim_s": time.perf_counter() - t0, "raw_steps": float(sim.raw_steps), "compile_s": float(getattr(sim, "compile_s", 0.0)),
-                          "trace_s": float(getattr(sim, "trace_s", 0.0))}
-            if getattr(sim, "plan", None) is not None:
-                self.stats["collision_plan"] = sim.plan.summary()
-            self.stats.update(getattr(sim, "cost", {}) or {})
+            self.stats = _sim_stats(sim, t0)
         finally:
             if own:
                 sim.close()
@@ -1054,19 +1069,11 @@ class PileGenerator:
         ``stop_fraction`` does not apply (nothing waits for the slowest pile). ``sim``: a simulator from
         :meth:`make_sim` for ``min(slots, len(spec))`` worlds to reuse (else one is made and closed)."""
         p = self.params
-        B, N = spec.class_ids.shape
-        if N != p.objects_per_pile:
-            raise ValueError(f"spec has {N} objects per pile, params say {p.objects_per_pile}")
-        if not (np.all(np.isfinite(spec.quat)) and np.all(np.isfinite(spec.pos))):
-            raise ValueError("pile spec has NaN/inf poses")
+        B, N = self._check_spec(spec)
         if slots < 1:
             raise ValueError(f"slots must be >= 1, got {slots}")
         S = min(int(slots), B)
-        own = sim is None
-        if not own and sim.B != S:
-            raise ValueError(f"simulator was made for {sim.B} worlds, streaming {B} piles through {slots} slots needs {S}")
-        if own:
-            sim = self.make_sim(backend, S, nthread, compiler_options)
+        sim, own = self._sim_for(sim, S, backend, nthread, compiler_options, f"streaming {B} piles through {slots} slots needs {S}")
         t0 = time.perf_counter()
         nv, nm = self.physics.nv, self.physics.nmocap
         bin_in = np.zeros((nm, 3))
@@ -1131,12 +1138,7 @@ class PileGenerator:
                 if k:
                     start(fw[:k], np.arange(nxt, nxt + k))
                     nxt += k
-            self.stats = {"sim_s": time.perf_counter() - t0, "raw_steps": float(sim.raw_steps),
-                          "compile_s": float(getattr(sim, "compile_s", 0.0)), "trace_s": float(getattr(sim, "trace_s", 0.0)),
-                          "slots": S}
-            if getattr(sim, "plan", None) is not None:
-                self.stats["collision_plan"] = sim.plan.summary()
-            self.stats.update(getattr(sim, "cost", {}) or {})
+            self.stats = {**_sim_stats(sim, t0), "slots": S}
         finally:
             if own:
                 sim.close()
