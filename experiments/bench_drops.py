@@ -376,14 +376,13 @@ def main(argv=None) -> dict:
     from sim._warp import leave_gpu_memory_for_warp
     from sim.piles import enable_jax_compilation_cache
 
-    if any("warp" in lv for lv in cfg.levers) or cfg.drop.impl == "warp":
-        leave_gpu_memory_for_warp()  # before JAX's first device use: Warp allocates beside JAX
-
+    levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)
+    if any("warp" in lv for lv in levers) or cfg.drop.impl == "warp":
+        leave_gpu_memory_for_warp()  # before JAX's first device use (the compile cache below starts JAX)
     if cfg.compile_cache:  # persistent XLA cache: a rerun of the same scene size skips compilation
         enable_jax_compilation_cache(cfg.compile_cache)
     from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json
 
-    levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)
     for lv in levers:
         if not lv.startswith("batch"):
             lever(lv)  # raises ValueError naming unknown levers

@@ -75,19 +75,9 @@ def hardware() -> dict:
     return hw()
 
 
-def heights_w1(res, ref) -> float:
-    from scipy.stats import wasserstein_distance
-
-    w = []
-    for c in np.unique(ref.class_ids):
-        a = res.height[(res.class_ids == c) & np.isfinite(res.height)]
-        b = ref.height[(ref.class_ids == c) & np.isfinite(ref.height)]
-        if len(a) and len(b):
-            w.append(wasserstein_distance(a, b))
-    return float(np.mean(w) * 1e3) if w else float("nan")
-
-
 def quality(res, ref) -> dict:
+    from experiments.bench_piles import heights_w1
+
     n = len(ref.index)
     sub = dataclasses.replace(res, **{f.name: getattr(res, f.name)[:n] for f in dataclasses.fields(res)})
     finite = np.isfinite(res.pos).all((1, 2)) & np.isfinite(res.quat).all((1, 2))
@@ -97,7 +87,7 @@ def quality(res, ref) -> dict:
         "stable": float(res.stable.mean()),
         "inside": float(res.inside.mean()),
         "pen_p99_mm": float(np.percentile(pen, 99) * 1e3),
-        "height_w1_mm": heights_w1(sub, ref),
+        "height_w1_mm": heights_w1(sub.height, sub.class_ids, ref.height, ref.class_ids),
         "retries_mean": float(res.retries.mean()),
         "ref_stable": float(ref.stable.mean()),
     }

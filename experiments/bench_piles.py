@@ -48,7 +48,6 @@ import pathlib
 import platform
 import sys
 import time
-import types
 
 import numpy as np
 
@@ -118,13 +117,14 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
     return row, res
 
 
-def heights_w1(a, b) -> float:
-    """Mean over classes of the Wasserstein-1 distance (mm) between the final object heights of two results."""
+def heights_w1(h_a, c_a, h_b, c_b) -> float:
+    """Mean over the classes of b of the Wasserstein-1 distance (mm) between the object heights h_a (m) of
+    classes c_a and h_b of classes c_b (same-shape arrays each; NaN heights left out)."""
     from scipy.stats import wasserstein_distance
 
     w = []
-    for c in np.unique(b.class_ids):
-        x, y = a.height[(a.class_ids == c) & np.isfinite(a.height)], b.height[(b.class_ids == c) & np.isfinite(b.height)]
+    for c in np.unique(c_b):
+        x, y = h_a[(c_a == c) & np.isfinite(h_a)], h_b[(c_b == c) & np.isfinite(h_b)]
         if len(x) and len(y):
             w.append(wasserstein_distance(x, y))
     return float(np.mean(w) * 1e3) if w else float("nan")
@@ -195,7 +195,8 @@ def main(argv=None) -> dict:
             # outlier moves the mean of 8k heights by centimetres
             n = b["piles"]
             ra, rb = results["mjx"], results["mujoco"]
-            ha, hb = ra.height[:n][ra.inside[:n]], rb.height[rb.inside]
+            ia, ib = ra.inside[:n], rb.inside
+            ha, hb = ra.height[:n][ia], rb.height[ib]
             dh = abs(float(ha.mean()) - float(hb.mean())) if ha.size and hb.size else float("nan")
             ratios.append(
                 {
@@ -204,8 +205,7 @@ def main(argv=None) -> dict:
                     "good_piles_per_s_mjx_over_mujoco": (a["good_piles_per_s"] / b["good_piles_per_s"] if b["good_piles_per_s"] > 0 else float("nan")),
                     "env_steps_per_s_mjx_over_mujoco": a["env_steps_per_s"] / b["env_steps_per_s"],
                     "mean_height_diff_m": dh,
-                    "height_w1_mm": heights_w1(types.SimpleNamespace(height=ha, class_ids=ra.class_ids[:n][ra.inside[:n]]),
-                                               types.SimpleNamespace(height=hb, class_ids=rb.class_ids[rb.inside])),
+                    "height_w1_mm": heights_w1(ha, ra.class_ids[:n][ia], hb, rb.class_ids[ib]),
                     "native_piles": n,
                     "heights_agree": bool(dh < cfg.height_tolerance),  # NaN (nothing inside) does not agree
                 }

@@ -7,14 +7,13 @@ only the per-world fields get the batch axis, and only those may be selected per
 
 from __future__ import annotations
 
+import contextlib
+
 
 def require_warp(what: str) -> None:
     """RuntimeError naming the package if warp-lang is missing; ``what`` names the option that needs it."""
-    try:
-        import warp  # noqa: F401
-    except ImportError as e:
-        raise RuntimeError(f"{what} needs the warp-lang package (pip install 'clutterbot[warp]', "
-                           "i.e. warp-lang==1.19.0)") from e
+    if not warp_available():
+        raise RuntimeError(f"{what} needs the warp-lang package (pip install 'clutterbot[warp]', i.e. warp-lang==1.19.0)")
 
 
 def batch_data(d0, batch: int):
@@ -57,3 +56,16 @@ def out_of_memory(e: BaseException, what: str) -> BaseException:
     return MemoryError(f"{what}: MuJoCo Warp ran out of GPU memory ({str(e).splitlines()[0][:200]}). Use a smaller "
                        "batch, or start the process with XLA_PYTHON_CLIENT_PREALLOCATE=false (JAX otherwise takes 75 % "
                        "of the GPU before Warp allocates; the experiments scripts set it when they use Warp)")
+
+
+@contextlib.contextmanager
+def warp_memory_errors(what: str):
+    """Re-raise a GPU allocation failure inside the block as the MemoryError of :func:`out_of_memory`; other errors
+    pass unchanged. ``what`` names the batch (e.g. "4096 piles")."""
+    try:
+        yield
+    except Exception as e:  # noqa: BLE001 - re-raised
+        err = out_of_memory(e, what)
+        if err is e:
+            raise
+        raise err from e

@@ -58,7 +58,7 @@ import numpy as np
 from mujoco import mjx
 from scipy.spatial import ConvexHull
 
-from sim._warp import batch_data, out_of_memory, require_warp
+from sim._warp import batch_data, require_warp, warp_memory_errors
 from sim.scene import hull_mass_properties
 
 __all__ = [
@@ -710,13 +710,8 @@ def _drop_warp(scene: DropScene, cidx: np.ndarray, quat: np.ndarray, pos: np.nda
         take = np.concatenate([rows, np.repeat(rows[:1], bp - n)])  # (bp,)
         fn, d = _warp_fn(scene, c, bp)
         real = np.arange(bp) < n
-        try:
+        with warp_memory_errors(f"{bp} drops of class row {c}"):
             res = jax.block_until_ready(fn(scene.warp_models[c], d, jnp.asarray(qpos[take], jnp.float32), jnp.asarray(real)))
-        except Exception as e:  # noqa: BLE001 - re-raised, as MemoryError (with the fix) when Warp ran out of GPU memory
-            err = out_of_memory(e, f"{bp} drops of class row {c}")
-            if err is e:
-                raise
-            raise err from e
         q, st, ts, ln, an, fin, t = (np.asarray(x) for x in res)
         out_q[rows] = q[:n]
         settled[rows], t_settle[rows], lin[rows], ang[rows], finite[rows] = st[:n], ts[:n], ln[:n], an[:n], fin[:n]
@@ -1015,20 +1010,13 @@ def drop(scene: DropScene, class_ids, quat, pos, backend: str = "auto", **kw) ->
     native. ``nthread`` (native): threads. Returns a :class:`DropResult`. Raises ValueError on bad shapes,
     NaN poses, unknown ids.
     """
-    backend = resolve_backend(scene, backend)
-    if backend == "mujoco":
-        kw.pop("slots", None)
-        kw.pop("pad_to", None)
-    else:
-        kw.pop("nthread", None)
-    if backend == "mjx":
-        if kw.get("slots") is not None:
-            return drop_mjx_stream(scene, class_ids, quat, pos, **kw)
-        kw.pop("slots", None)
-        return drop_mjx(scene, class_ids, quat, pos, **kw)
-    if backend == "mujoco":
-        return drop_native(scene, class_ids, quat, pos, **kw)
-    raise AssertionError(backend)  # resolve_backend admits only these
+    slots, nthread = kw.pop("slots", None), kw.pop("nthread", None)  # one backend's options, ignored by the other
+    if resolve_backend(scene, backend) == "mujoco":
+        kw.pop("pad_to", None), kw.pop("carry", None)
+        return drop_native(scene, class_ids, quat, pos, nthread=nthread, **kw)
+    if slots is not None:
+        return drop_mjx_stream(scene, class_ids, quat, pos, slots=slots, **kw)
+    return drop_mjx(scene, class_ids, quat, pos, **kw)
 
 
 def sample_release_poses(key: jax.Array, scene: DropScene, class_ids, clearance: tuple[float, float] = (0.02, 0.10),

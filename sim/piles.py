@@ -80,7 +80,7 @@ import mujoco
 import numpy as np
 
 from sim import scene as scn
-from sim._warp import batch_data, leave_gpu_memory_for_warp, out_of_memory, require_warp, warp_available
+from sim._warp import batch_data, require_warp, warp_available, warp_memory_errors
 
 log = logging.getLogger(__name__)  # compile times of the MJX programs (INFO)
 
@@ -843,15 +843,11 @@ class _MjxSim:
         )
 
     def advance(self, nsteps: int, active: np.ndarray):
-        try:
+        warp = self.key[1] == "warp"
+        with warp_memory_errors(f"{self.B} piles") if warp else contextlib.nullcontext():
             self.d = self._program(nsteps)(self.mx, self.d, self.jnp.asarray(active))
-            if self.key[1] == "warp":  # surface Warp's allocation failures here, with the fix, not at a later read
+            if warp:  # Warp's allocation failures surface here, with the fix, not at the next read
                 self.jax.block_until_ready(self.d.qpos)
-        except Exception as e:  # noqa: BLE001 - re-raised (as MemoryError when it is Warp running out of GPU memory)
-            err = out_of_memory(e, f"{self.B} piles") if self.key[1] == "warp" else e
-            if err is e:
-                raise
-            raise err from e
         self.raw_steps += self.B * nsteps
 
     def get(self):
@@ -1085,7 +1081,6 @@ class PileGenerator:
         pile = np.full(S, -1)  # pile of each world (-1: idle)
         phase = np.zeros(S, np.int8)  # 0: drop with the bin, 1: settle without it
         done_steps = np.zeros(S, np.int64)  # steps of the current phase
-        nxt = 0
 
         def start(worlds: np.ndarray, piles_: np.ndarray):  # (re)drop piles_ in worlds
             sim.set_state(worlds, self.full_qpos(spec.class_ids[piles_], spec.quat[piles_], spec.pos[piles_]),
@@ -1093,9 +1088,8 @@ class PileGenerator:
             pile[worlds], phase[worlds], done_steps[worlds] = piles_, 0, 0
 
         try:
-            take = min(S, B)
-            start(np.arange(take), np.arange(take))
-            nxt = take
+            start(np.arange(S), np.arange(S))
+            nxt = S  # next pile of spec to start
             while (pile >= 0).any():
                 active = pile >= 0
                 sim.advance(p.chunk_steps, active)
@@ -1106,12 +1100,11 @@ class PileGenerator:
                 sp = self.object_speeds(qvel[w], spec.class_ids[pile[w]]).max(1)
                 limit = np.where(phase[w] == 0, p.drop_steps, p.settle_steps)
                 ended = w[(sp < p.speed_threshold) | (done_steps[w] >= limit)]
-                dropped = ended[phase[ended] == 0]  # bin away, keep the velocities
-                if dropped.size:
+                in_drop = phase[ended] == 0
+                dropped, settled = ended[in_drop], ended[~in_drop]
+                if dropped.size:  # bin away, keep the velocities
                     sim.set_state(dropped, qpos[dropped], qvel[dropped], np.repeat(bin_out[None], dropped.size, 0))
                     phase[dropped], done_steps[dropped] = 1, 0
-                settled = ended[phase[ended] == 1]
-                settled = settled[~np.isin(settled, dropped)]
                 if not settled.size:
                     continue
                 pl = pile[settled]
