@@ -35,7 +35,8 @@ ls_iterations: 10           # line-search iterations
 stop_fraction: 1.0          # a phase ends once this fraction of its piles is settled (1: wait for all)
 mjx_slots: 0                # > 0: MJX streams each batch through this many worlds (finished piles refilled; 0 = batch mode)
 mjx_collision: grouped      # grouped (pairs grouped by padded mesh shape: few collision functions) | mjx (MJX's driver) | warp (MuJoCo Warp, needs warp-lang)
-warp_contacts: 256          # warp: contact rows per pile (naconmax = batch x this)
+warp_contacts: 0            # warp: contacts per pile (naconmax = batch x this; 0: 12 per object); an overflow raises
+count_contacts: 0           # > 0: native records each pile's peak contacts / constraint rows every N steps (slow; sizes warp_contacts)
 mjx_pad: bucket             # grouped: exact | ebucket (edge-count buckets) | bucket (vertex-count) | max (one shape)
 max_contact_points: -1      # MJX: keep the N deepest contacts per condim (-1: all; native ignores it)
 max_geom_pairs: -1          # MJX: bounding-sphere top-N pairs per collision group (-1: all; native ignores it)

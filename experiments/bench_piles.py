@@ -24,6 +24,10 @@ For every batch size B the SAME B pile specs (seed) are settled with the same cr
 Solver and MJX settings (``iterations``, ``ls_iterations``, ``stop_fraction``, ``mjx_collision``, ``mjx_pad``,
 ``max_contact_points``, ``max_geom_pairs``) are config keys; both backends get the same physics settings.
 
+``count_contacts`` (> 0) records on the native backend, every that many steps, each pile's peak number of
+contacts and constraint rows (``peak_contacts_max`` / ``_p99``, ``peak_rows_max``): what MuJoCo Warp's fixed
+buffers must hold (``warp_contacts``). It makes the native row slow, so its timing is marked ``timing_valid: false``.
+
 ``mjx_slots`` (> 0) streams each MJX batch through that many worlds (``PileGenerator.simulate_stream``: a world
 whose pile has finished takes the next one, so MJX does not keep stepping frozen piles; same per-pile results).
 ``native_piles`` (> 0) settles only the first ``native_piles`` piles of each batch on the native backend: its
@@ -84,7 +88,7 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         compile_s = sim.compile_s
         row.update(trace_s=sim.trace_s, collision_plan=sim.plan.summary() if sim.plan is not None else None, **sim.cost)
     else:
-        sim = gen.make_sim("mujoco", B, nthread=cfg.nthread or None)
+        sim = gen.make_sim("mujoco", B, nthread=cfg.nthread or None, contacts_every=cfg.count_contacts)
     try:
         t = time.perf_counter()
         spec_f, qpos, diag = gen.simulate(spec, backend=backend, sim=sim, slots=slots)  # timed: physics incl. retries
@@ -114,6 +118,9 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         nthread=(sim.nthread if backend == "mujoco" else None),
         slots=slots,
     )
+    if backend == "mujoco" and cfg.count_contacts:  # sizes Warp's buffers (PileParams.warp_contacts); timing is off
+        row.update(peak_contacts_max=int(sim.peak_contacts.max()), peak_contacts_p99=float(np.percentile(sim.peak_contacts, 99)),
+                   peak_rows_max=int(sim.peak_rows.max()), timing_valid=False)
     return row, res
 
 
@@ -208,6 +215,9 @@ def main(argv=None) -> dict:
                     "height_w1_mm": heights_w1(ha, ra.class_ids[:n][ia], hb, rb.class_ids[ib]),
                     "native_piles": n,
                     "heights_agree": bool(dh < cfg.height_tolerance),  # NaN (nothing inside) does not agree
+                    # quality on the same piles (native may have run only the first n of the batch)
+                    "stable_same_piles": [float(ra.stable[:n].mean()), float(rb.stable.mean())],
+                    "inside_same_piles": [float(ra.inside[:n].all(1).mean()), float(rb.inside.all(1).mean())],
                 }
             )
     result = {
@@ -246,6 +256,9 @@ def format_table(result: dict) -> str:
             f"{q['env_steps_per_s_mjx_over_mujoco']:.3f}, |mean height diff| = {q['mean_height_diff_m'] * 100:.2f} cm, "
             f"height W1 {q['height_w1_mm']:.2f} mm "
             f"({'agree' if q['heights_agree'] else 'DISAGREE'})"
+            + (f"; same {q['native_piles']} piles: stable {q['stable_same_piles'][0]:.3f} / {q['stable_same_piles'][1]:.3f}, "
+               f"all inside {q['inside_same_piles'][0]:.3f} / {q['inside_same_piles'][1]:.3f} (mjx / mujoco)"
+               if "stable_same_piles" in q else "")
         )
     return "\n".join(lines)
 

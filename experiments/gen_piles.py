@@ -2,8 +2,10 @@
 objects_dir=PATH backend=auto|mjx|mujoco seed=INT objects_per_pile=INT batch=INT ...`` (configs/gen_piles.yaml).
 
 ``backend=auto`` (default) runs the measured faster backend of this machine (:func:`sim.piles.resolve_backend`): MJX
-on MuJoCo Warp where JAX has a GPU and warp-lang is installed (2.2x native MuJoCo on all 16 cores of an H100 host at
-2048 piles), else native MuJoCo on all CPU cores. The backend each shard ran on is in its manifest record.
+on MuJoCo Warp where JAX has a GPU and warp-lang is installed (3x native MuJoCo on all 16 cores of an H100 host at
+6144 eight-primitive piles, 5x for YCB piles), else native MuJoCo on all CPU cores. The backend each shard ran on is
+in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: 6144
+piles per call on Warp, 32 on native) or, when resuming, the job's own.
 
 Output folder ``out``:
 * ``piles_{k:05d}.npz``: shard ``k`` = piles ``k*batch .. (k+1)*batch-1`` (the last one may be shorter),
@@ -24,6 +26,7 @@ import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+import json
 import pathlib
 import sys
 import time
@@ -32,7 +35,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from experiments.config import load_config
+from experiments.config import Config, load_config
 from sim import io as sio
 from sim import objects as sobj
 from sim import piles, scene
@@ -62,6 +65,18 @@ def load_objects(cfg):
     return oset
 
 
+def resume_batch(out: pathlib.Path) -> int:
+    """The batch of the job already in folder ``out`` (its manifest), 0 if none: batch=0 resumes a job with the
+    batch it started with, whatever the backend of this machine prefers (shard k holds piles k*batch ...)."""
+    m = out / "manifest.json"
+    if not m.exists():
+        return 0
+    try:
+        return int(json.loads(m.read_text()).get("meta", {}).get("batch") or 0)
+    except (ValueError, TypeError, AttributeError) as e:
+        raise ValueError(f"{m}: unreadable manifest ({e}); use a new out folder") from None
+
+
 def pile_params(cfg) -> piles.PileParams:
     return piles.PileParams(
         objects_per_pile=cfg.objects_per_pile,
@@ -75,6 +90,7 @@ def pile_params(cfg) -> piles.PileParams:
         collision=cfg.collision,
         options=scene.SceneOptions(timestep=cfg.timestep, cone=cfg.cone),
         render_size=cfg.render_size,
+        warp_contacts=cfg.warp_contacts,
     )
 
 
@@ -101,8 +117,8 @@ def read_shards(out: pathlib.Path, keys) -> dict[str, np.ndarray]:
 
 def main(argv=None) -> dict:
     cfg = load_config("gen_piles", sys.argv[1:] if argv is None else argv)
-    if cfg.n < 1 or cfg.batch < 1:
-        raise ValueError(f"n and batch must be >= 1, got n={cfg.n}, batch={cfg.batch}")
+    if cfg.n < 1 or cfg.batch < 0:
+        raise ValueError(f"n must be >= 1 and batch >= 1 (or 0: by backend), got n={cfg.n}, batch={cfg.batch}")
     if cfg.backend in ("auto", "mjx") and cfg.mjx_collision in ("auto", "warp"):
         leave_gpu_memory_for_warp()  # before JAX's first device use
     backend, collision, why = piles.resolve_backend(cfg.backend, cfg.mjx_collision)
@@ -126,6 +142,10 @@ def main(argv=None) -> dict:
 
     generator(0)  # validates the set / params before any output is written
     out = pathlib.Path(cfg.out)
+    batch = cfg.batch or resume_batch(out) or piles.default_batch(backend, collision)
+    if not cfg.batch:
+        print(f"batch: {batch} piles per shard (batch=0: the job's own, or the measured best for {backend})", flush=True)
+    cfg = Config({**cfg.to_dict(), "batch": batch})  # the manifest records the resolved batch
     meta = {k: v for k, v in cfg.to_dict().items() if k not in _NOT_IN_META}
     meta["object_set"] = {"name": oset.name, "ids": list(oset.ids), "names": list(oset.names)}
     shards = sio.ShardedOutput(out, meta)

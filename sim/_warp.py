@@ -51,11 +51,49 @@ def leave_gpu_memory_for_warp() -> None:
 
 def out_of_memory(e: BaseException, what: str) -> BaseException:
     """A MemoryError naming the fix for a GPU allocation failure inside a Warp call; ``e`` unchanged otherwise."""
+    import os
+
     if "Failed to allocate" not in str(e):
         return e
-    return MemoryError(f"{what}: MuJoCo Warp ran out of GPU memory ({str(e).splitlines()[0][:200]}). Use a smaller "
-                       "batch, or start the process with XLA_PYTHON_CLIENT_PREALLOCATE=false (JAX otherwise takes 75 % "
-                       "of the GPU before Warp allocates; the experiments scripts set it when they use Warp)")
+    fix = "Use a smaller batch or smaller contact buffers (warp_contacts)"
+    if os.environ.get("XLA_PYTHON_CLIENT_PREALLOCATE", "").lower() != "false":
+        fix += (", and start the process with XLA_PYTHON_CLIENT_PREALLOCATE=false (JAX otherwise takes 75 % of the GPU "
+                "before Warp allocates; the experiments scripts set it when they use Warp)")
+    else:  # measured: 8192 eight-object piles failed this way with ~8 GB of the 80 GB in use, 7168 ran
+        fix += " (Warp's batch limit is not the GPU's memory: 7168 eight-object piles ran on an 80 GB H100, 8192 did not)"
+    return MemoryError(f"{what}: MuJoCo Warp ran out of GPU memory ({str(e).splitlines()[0][:200]}). {fix}")
+
+
+def quiet_solver_limits(mx):
+    """MJX Warp model ``mx`` without Warp's per-world prints when the solver or line search reaches its iteration
+    limit (a normal event, silent in native MuJoCo; tens of thousands of lines per pile job). Buffer overflows still
+    print, and every overflow is still recorded in ``Data.overflow`` (:func:`buffer_overflows`)."""
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    quiet = int(mx.opt._impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    return mx.tree_replace({"opt._impl.warn_overflow": quiet})  # static field: part of the treedef
+
+
+def buffer_overflows(d) -> tuple[int, list[str]]:
+    """(number of worlds, names) of MuJoCo Warp buffer overflows recorded in MJX Warp Data ``d`` (batched).
+
+    Warp drops the contacts or constraint rows that do not fit its fixed buffers (``naconmax`` contacts shared by the
+    batch, ``njmax`` rows per world) and sets a sticky per-world bit in ``d.overflow``; those worlds computed wrong
+    physics. Solver iteration limits are not buffer overflows and are left out."""
+    import numpy as np
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    bits = {"contacts (naconmax)": OverflowType.BROADPHASE | OverflowType.NARROWPHASE,
+            "CCD contacts (naccdmax)": OverflowType.CCD, "constraint rows (njmax)": OverflowType.NEFC}
+    ov = np.asarray(d._impl.overflow).astype(np.int64).reshape(-1)
+    hit = np.zeros(ov.shape, bool)
+    names = []
+    for name, b in bits.items():
+        m = (ov & int(b)) != 0
+        if m.any():
+            names.append(name)
+            hit |= m
+    return int(hit.sum()), names
 
 
 @contextlib.contextmanager

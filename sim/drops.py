@@ -58,7 +58,7 @@ import numpy as np
 from mujoco import mjx
 from scipy.spatial import ConvexHull
 
-from sim._warp import batch_data, require_warp, warp_memory_errors
+from sim._warp import batch_data, quiet_solver_limits, require_warp, warp_memory_errors
 from sim.scene import hull_mass_properties
 
 __all__ = [
@@ -628,11 +628,7 @@ def _warp_model(model: mujoco.MjModel):
     """MJX model of one class with impl="warp". Solver-limit overflow prints are off (iterations /
     ls_iterations are meant to be small and hit their limit every step); buffer overflows still print."""
     require_warp("DropConfig.impl='warp'")
-    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
-
-    mx = mjx.put_model(model, impl="warp")
-    quiet = int(mx.opt._impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
-    return mx.tree_replace({"opt._impl.warn_overflow": quiet})  # static field: part of the treedef
+    return quiet_solver_limits(mjx.put_model(model, impl="warp"))
 
 
 def _warp_bucket(n: int) -> int:

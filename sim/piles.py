@@ -58,8 +58,11 @@ Backends (same function, ``backend=``)
   ``PileParams.mjx_collision="warp"`` runs the same loop on MJX's MuJoCo Warp implementation
   (``impl="warp"``: MuJoCo's own algorithms with a dynamic broadphase; needs ``warp-lang``). On the
   dev CPU it reproduced the native piles (same settle steps, heights within 1e-7 m), where MJX-JAX differs.
+  Warp has fixed buffers: ``PileParams.warp_contacts`` contacts per pile (default 12 per object); a pile that
+  overflows them raises. Warp is fast only in large batches (:func:`default_batch`).
 * ``"auto"`` (:func:`resolve_backend`, the CLIs' default): the measured faster of the two here. On one H100
-  host with 16 cores, MJX on Warp ran 1.27x native at 1024 piles and 2.2x at 2048; MJX-JAX ran 0.27x.
+  host with 16 cores, MJX on Warp ran 1.27x native at 1024 piles, 2.5x at 4096 and 3.0x at 6144-7168 (YCB
+  piles: 5x); MJX-JAX ran 0.27x.
 * ``slots=S`` (:meth:`PileGenerator.simulate_stream`, either backend): the piles stream through S worlds, each
   pile through its own phases, with the same per-pile results. In batch mode MJX computed 2.7x the env-steps
   the piles needed (frozen piles, phase boundaries that wait for the slowest pile).
@@ -80,13 +83,18 @@ import mujoco
 import numpy as np
 
 from sim import scene as scn
-from sim._warp import batch_data, require_warp, warp_available, warp_memory_errors
+from sim._warp import batch_data, buffer_overflows, quiet_solver_limits, require_warp, warp_available, warp_memory_errors
 
 log = logging.getLogger(__name__)  # compile times of the MJX programs (INFO)
 
 PARK_ORIGIN = np.array([3.0, 3.0])  # xy of the first parked slot (m); slot s at +s m in x
 MJX_COLLISION_MODES = ("grouped", "mjx", "warp")
 PAD_MODES = ("exact", "ebucket", "bucket", "max")  # padding of meshes for the grouped MJX collision
+# MuJoCo Warp's fixed contact buffer per pile object. Native MuJoCo peaks at 44 contacts / 176 constraint rows per
+# 8-object pile (128 piles each of the primitives and the YCB set, sampled every 5 steps): 96 per pile leaves 2.2x.
+# Smaller buffers let a batch grow: on an 80 GB H100, 4096 piles ran out of memory at 256 contacts and ran at 96.
+# A pile that overflows the buffer raises (sim._warp.buffer_overflows), it is never silently wrong.
+WARP_CONTACTS_PER_OBJECT = 12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -110,9 +118,15 @@ class PileParams:
     render_size: int = 128  # px, square top-down visibility renders
     mjx_collision: str = "grouped"  # MJX backend: "grouped" (pairs grouped by padded mesh shape) | "mjx" (MJX's driver)
     # | "warp" (MuJoCo Warp through MJX, impl="warp": its own broadphase / collision / solver; needs warp-lang)
-    warp_contacts: int = 256  # "warp": contact rows per pile (the batch shares naconmax = B x this), njmax = 4 x this
+    warp_contacts: int = 0  # "warp": contacts per pile (the batch shares naconmax = B x this), njmax = 4 x this rows;
+    # 0: WARP_CONTACTS_PER_OBJECT x objects_per_pile (see warp_contacts_per_pile)
     mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "ebucket" (edge-count buckets 12/24/48/96/..) |
     # "bucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
+
+    @property
+    def warp_contacts_per_pile(self) -> int:
+        """Contacts per pile in MuJoCo Warp's buffer: ``warp_contacts`` or, if 0, WARP_CONTACTS_PER_OBJECT per object."""
+        return self.warp_contacts or WARP_CONTACTS_PER_OBJECT * self.objects_per_pile
 
     def __post_init__(self):
         if self.objects_per_pile < 1:
@@ -131,8 +145,8 @@ class PileParams:
             raise ValueError(f"collision must be 'hulls' or 'convex', got {self.collision!r}")
         if self.mjx_collision not in MJX_COLLISION_MODES:
             raise ValueError(f"mjx_collision must be one of {MJX_COLLISION_MODES}, got {self.mjx_collision!r}")
-        if self.warp_contacts < 1:
-            raise ValueError(f"warp_contacts must be >= 1, got {self.warp_contacts}")
+        if self.warp_contacts < 0:
+            raise ValueError(f"warp_contacts must be >= 1 (or 0: {WARP_CONTACTS_PER_OBJECT} per object), got {self.warp_contacts}")
         if self.mjx_pad not in PAD_MODES:
             raise ValueError(f"mjx_pad must be one of {PAD_MODES}, got {self.mjx_pad!r}")
 
@@ -337,11 +351,20 @@ def _resample(spec: PileSpec, rows: np.ndarray, mask: np.ndarray, retry: int, ob
 
 
 class _MujocoSim:
-    """Native MuJoCo batch: states kept on the host, stepped with mujoco.rollout on all cores."""
+    """Native MuJoCo batch: states kept on the host, stepped with mujoco.rollout on all cores.
 
-    def __init__(self, model: mujoco.MjModel, B: int, nthread: int | None = None, max_rollout: int = 256):
+    ``contacts_every`` > 0 also records, per pile, the largest number of contacts (``peak_contacts`` (B,)) and
+    constraint rows (``peak_rows`` (B,)) seen at every ``contacts_every``-th step (one ``mj_forward`` each on the
+    host; slow): the numbers that size MuJoCo Warp's fixed buffers (``PileParams.warp_contacts``)."""
+
+    def __init__(self, model: mujoco.MjModel, B: int, nthread: int | None = None, max_rollout: int = 256,
+                 contacts_every: int = 0):
         import mujoco.rollout as mjr
 
+        if contacts_every < 0:
+            raise ValueError(f"contacts_every must be >= 0, got {contacts_every}")
+        self.contacts_every = contacts_every
+        self.peak_contacts, self.peak_rows = np.zeros(B, np.int64), np.zeros(B, np.int64)
         self.m, self.B = model, B
         self.nthread = int(nthread or os.cpu_count() or 1)
         self.datas = [mujoco.MjData(model) for _ in range(self.nthread)]
@@ -381,6 +404,19 @@ class _MujocoSim:
             )
             self.state[r] = out[:, -1]
             self.raw_steps += len(r) * nsteps
+            if self.contacts_every:
+                self._count_contacts(r, out)
+
+    def _count_contacts(self, rows: np.ndarray, traj: np.ndarray):
+        """Peak contacts / rows of piles ``rows`` over states ``traj`` (len(rows), nsteps, nstate)."""
+        d = self.datas[0]
+        for i, b in enumerate(rows):
+            for t in range(self.contacts_every - 1, traj.shape[1], self.contacts_every):
+                mujoco.mj_setState(self.m, d, traj[i, t], self.spec)
+                d.mocap_pos[:] = self.mocap[b].reshape(-1, 3)
+                mujoco.mj_forward(self.m, d)
+                self.peak_contacts[b] = max(self.peak_contacts[b], d.ncon)
+                self.peak_rows[b] = max(self.peak_rows[b], d.nefc)
 
     def get(self):
         return self.state[:, self._sl("mjSTATE_QPOS")].copy(), self.state[:, self._sl("mjSTATE_QVEL")].copy()
@@ -396,12 +432,13 @@ def resolve_backend(backend: str, mjx_collision: str = "auto") -> tuple[str, str
     """(backend, mjx_collision, reason): the pile backend to run, with "auto" resolved to the measured faster one.
 
     backend: "auto" | "mujoco" | "mjx"; mjx_collision: "auto" | one of ``MJX_COLLISION_MODES``.
-    Measured on one H100 host, 16 Xeon cores, 8 primitives per pile, same piles (experiments/README.md, session 5):
-    MJX on MuJoCo Warp 44.7 piles/s at 1024 piles and 77.8 at 2048 against native MuJoCo's 35.1 on all 16 cores
-    (1.27x / 2.2x); MJX-JAX (grouped collision, best levers) 9.8 against 36.6 (0.27x). So "auto" is MJX on Warp
-    when JAX has a GPU and warp-lang imports, else native MuJoCo (MJX-JAX is slower than native on every device
-    measured). An "auto" collision under an explicit backend="mjx" is "warp" when warp-lang imports, else
-    "grouped". Raises ValueError for an unknown name."""
+    Measured on one H100 host, 16 Xeon cores, 8 objects per pile, same piles (experiments/README.md, sessions 5-6):
+    MJX on MuJoCo Warp (96 contacts per pile) 114-118 piles/s at 6144-7168 piles against native MuJoCo's 37-40 on
+    all 16 cores (3.0-3.1x) for primitives, and 98-105 against 20 (4.9-5.1x) for the YCB set; MJX-JAX (grouped
+    collision, best levers) 9.8 against 36.6 (0.27x). So "auto" is MJX on Warp when JAX has a GPU and warp-lang
+    imports, else native MuJoCo (MJX-JAX is slower than native on every device measured). An "auto" collision under
+    an explicit backend="mjx" is "warp" when warp-lang imports, else "grouped". Raises ValueError for an unknown
+    name. Warp needs large batches to be fast (1.3x native at 1024 piles): see :func:`default_batch`."""
     if backend not in BACKENDS:
         raise ValueError(f"backend={backend!r} unknown; valid: {', '.join(BACKENDS)}")
     if mjx_collision not in ("auto",) + MJX_COLLISION_MODES:
@@ -422,7 +459,21 @@ def resolve_backend(backend: str, mjx_collision: str = "auto") -> tuple[str, str
     if mjx_collision not in ("auto", "warp") or not warp_available():
         why = "warp-lang is not installed" if mjx_collision == "auto" else f"mjx_collision={mjx_collision}"
         return "mujoco", coll, f"auto: GPU but {why}; MJX-JAX piles ran at 0.27x native on the H100"
-    return "mjx", "warp", "auto: GPU + warp-lang (MJX on MuJoCo Warp ran 1.3-2.2x native on the H100)"
+    return "mjx", "warp", "auto: GPU + warp-lang (MJX on MuJoCo Warp ran 3-5x native on the H100 at 6144 piles)"
+
+
+def default_batch(backend: str, mjx_collision: str) -> int:
+    """Piles per backend call that the measurements favour (resolved backend names, see :func:`resolve_backend`).
+
+    MuJoCo Warp on the H100 (8 objects per pile): 44.7 piles/s at 1024, 103 at 4096, 114 at 6144, 117 at 7168 (rate
+    flat from 6144); 8192 failed to allocate. Native MuJoCo's rate does not depend on the batch (it runs rollouts of
+    at most 256 piles over its threads), so its shards stay small (finished work is saved often); MJX-JAX's rate was
+    flat from 1024 on the H100 (session 1)."""
+    if backend == "mujoco":
+        return 32
+    if backend != "mjx":
+        raise ValueError(f"backend={backend!r}: expected a resolved backend, 'mujoco' or 'mjx'")
+    return 6144 if mjx_collision == "warp" else 1024
 
 
 def _require_mjx():
@@ -766,11 +817,12 @@ class _MjxSim:
     the time spent tracing + compiling by this instance (``trace_s`` of it tracing). ``compiler_options``
     go to XLA (e.g. ``{"xla_backend_optimization_level": 0}`` halves CPU compile time, for tests).
     ``collision``: ``"grouped"`` (:class:`_GroupedCollision`, padding ``pad``) or ``"mjx"`` (MJX's own
-    collision driver: one collision function per distinct mesh pair).
+    collision driver: one collision function per distinct mesh pair) or ``"warp"`` (MuJoCo Warp, ``warp_contacts``
+    contacts per pile in its fixed buffers; a pile that overflows them raises instead of running on without contacts).
     """
 
     def __init__(self, model: mujoco.MjModel, B: int, compiler_options: dict | None = None, collision: str = "grouped",
-                 pad: str = "bucket", warp_contacts: int = 256):
+                 pad: str = "bucket", warp_contacts: int = WARP_CONTACTS_PER_OBJECT * 8):
         jax, mjx = _require_mjx()
         import jax.numpy as jnp
 
@@ -785,7 +837,7 @@ class _MjxSim:
             self.mx, self.plan = hit[0], hit[2]
         elif collision == "warp":  # MuJoCo Warp through MJX; its own collision and broadphase
             require_warp("mjx_collision='warp'")
-            self.mx = mjx.put_model(model, impl="warp")
+            self.mx = quiet_solver_limits(mjx.put_model(model, impl="warp"))
             self.plan = None
         else:
             self.mx = mjx.put_model(model)
@@ -798,10 +850,12 @@ class _MjxSim:
                 d0 = mjx.make_data(self.mx)
             self.d = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), d0)
             self.batched = jax.tree.map(lambda x: True, d0)
+        self.warp_contacts = warp_contacts
         self.raw_steps = 0
         self.compile_s = 0.0
         self.trace_s = 0.0
         self.cost: dict = {}
+        self._set = None
 
     def _program(self, nsteps: int):
         key = (self.key, self.B, nsteps, tuple(sorted(self.copts.items())))
@@ -824,6 +878,12 @@ class _MjxSim:
             self.trace_s += time.perf_counter() - t
             compiled = lowered.compile(compiler_options=self.copts or None)
             self.compile_s += time.perf_counter() - t
+            if self.key[1] == "warp":  # Warp builds (or loads from its disk cache) its CUDA kernels on the first run:
+                # 177 s on a fresh machine for the pile kernels; part of compiling, not of the first timed chunk
+                tw = time.perf_counter()
+                with warp_memory_errors(f"{self.B} piles"):
+                    jax.block_until_ready(compiled(self.mx, self.d, jnp.zeros(self.B, bool)).qpos)
+                self.compile_s += time.perf_counter() - tw
             log.info("MJX program for %d piles x %d steps (%s collision): traced + compiled in %.1f s", self.B, nsteps,
                      self.key[1], time.perf_counter() - t)
             _MJX_PROGRAMS[key] = (self.mx, compiled, self.plan)
@@ -831,16 +891,31 @@ class _MjxSim:
         return _MJX_PROGRAMS[key][1]
 
     def set_state(self, rows, qpos, qvel, mocap_pos):
-        jnp = self.jnp
-        r = jnp.asarray(rows)
-        d = self.d
-        self.d = d.replace(
-            qpos=d.qpos.at[r].set(jnp.asarray(qpos, d.qpos.dtype)),
-            qvel=d.qvel.at[r].set(jnp.asarray(qvel, d.qvel.dtype)),
-            mocap_pos=d.mocap_pos.at[r].set(jnp.asarray(mocap_pos, d.mocap_pos.dtype)),
-            qacc_warmstart=d.qacc_warmstart.at[r].set(0.0),
-            time=d.time.at[r].set(0.0),
-        )
+        """Restart worlds ``rows`` (n,) at qpos (n, nq), qvel (n, nv), mocap_pos (n, nmocap, 3), at rest in time.
+
+        One full-batch masked update, compiled once: a scatter per row count would compile again for every new
+        count (streaming refills a different number of worlds each chunk)."""
+        jax, jnp, d = self.jax, self.jnp, self.d
+        rows = np.asarray(rows, np.int64).reshape(-1)
+        mask = np.zeros(self.B, bool)
+        mask[rows] = True
+        full = []
+        for x, new in ((d.qpos, qpos), (d.qvel, qvel), (d.mocap_pos, mocap_pos)):
+            a = np.zeros(x.shape, x.dtype)
+            a[rows] = np.asarray(new, np.float64).reshape((len(rows),) + tuple(x.shape[1:]))
+            full.append(a)
+        if self._set is None:  # only the five fields go through it (a whole-Data program copies every buffer)
+            def put(mask, new, old):
+                def sel(n, o):
+                    return jnp.where(mask.reshape((-1,) + (1,) * (o.ndim - 1)), n, o)
+
+                return tuple(sel(n, o) for n, o in zip(new, old))
+
+            self._set = jax.jit(put)
+        old = (d.qpos, d.qvel, d.mocap_pos, d.qacc_warmstart, d.time)
+        new = (*full, np.zeros(d.qacc_warmstart.shape, d.qacc_warmstart.dtype), np.zeros(d.time.shape, d.time.dtype))
+        qpos, qvel, mocap_pos, warm, t = self._set(mask, new, old)
+        self.d = d.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos, qacc_warmstart=warm, time=t)
 
     def advance(self, nsteps: int, active: np.ndarray):
         warp = self.key[1] == "warp"
@@ -848,6 +923,13 @@ class _MjxSim:
             self.d = self._program(nsteps)(self.mx, self.d, self.jnp.asarray(active))
             if warp:  # Warp's allocation failures surface here, with the fix, not at the next read
                 self.jax.block_until_ready(self.d.qpos)
+        if warp:
+            n, names = buffer_overflows(self.d)
+            if n:
+                raise RuntimeError(
+                    f"MuJoCo Warp overflowed its {' and '.join(names)} buffers in {n} of {self.B} piles: it dropped "
+                    f"contacts, so those piles are wrong. Raise PileParams.warp_contacts (now {self.warp_contacts} "
+                    "contacts per pile; config key warp_contacts of gen_piles / bench_piles)")
         self.raw_steps += self.B * nsteps
 
     def get(self):
@@ -956,13 +1038,17 @@ class PileGenerator:
         return np.all(rel <= lim, axis=-1) & (centers[..., 2] > -0.01) & np.all(np.isfinite(centers), -1)
 
     # -- simulation
-    def make_sim(self, backend: str, B: int, nthread: int | None = None, compiler_options: dict | None = None):
-        """Batch simulator of B piles: ``mujoco`` (``nthread`` threads, default all cores) or ``mjx``."""
+    def make_sim(self, backend: str, B: int, nthread: int | None = None, compiler_options: dict | None = None,
+                 contacts_every: int = 0):
+        """Batch simulator of B piles: ``mujoco`` (``nthread`` threads, default all cores; ``contacts_every``: see
+        :class:`_MujocoSim`) or ``mjx``."""
         if backend == "mujoco":
-            return _MujocoSim(self.physics, B, nthread=nthread)
+            return _MujocoSim(self.physics, B, nthread=nthread, contacts_every=contacts_every)
+        if contacts_every:
+            raise ValueError("contacts_every is a native-backend (mujoco) option")
         if backend == "mjx":
             return _MjxSim(self.physics, B, compiler_options=compiler_options, collision=self.params.mjx_collision,
-                           pad=self.params.mjx_pad, warp_contacts=self.params.warp_contacts)
+                           pad=self.params.mjx_pad, warp_contacts=self.params.warp_contacts_per_pile)
         raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
 
     def _phase(self, sim, active: np.ndarray, class_ids, max_steps: int, steps: np.ndarray):

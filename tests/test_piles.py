@@ -216,7 +216,13 @@ def test_warp_backend_reproduces_native(mjx_case):
     np.testing.assert_array_equal(rs.steps, r.steps)
     np.testing.assert_allclose(rs.pos, r.pos, atol=1e-5)
     with pytest.raises(ValueError, match="warp_contacts must be >= 1"):
-        dataclasses.replace(p, mjx_collision="warp", warp_contacts=0)
+        dataclasses.replace(p, mjx_collision="warp", warp_contacts=-1)
+    assert p.warp_contacts_per_pile == piles.WARP_CONTACTS_PER_OBJECT * 2 and pw.warp_contacts_per_pile == 64
+    # a buffer too small for the flat pile (two objects resting on faces: >= 3 floor contacts each) raises, naming
+    # the key, instead of settling piles without their contacts
+    tiny = dataclasses.replace(pw, warp_contacts=2)
+    with pytest.raises(RuntimeError, match=r"overflowed its contacts \(naconmax\).* in 1 of 1 piles.*warp_contacts \(now 2"):
+        piles.PileGenerator(two, tiny).run(sub.take(np.arange(1)), backend="mjx", render=False)
 
 
 def test_mjx_same_seed_same_pile(mjx_case):
@@ -356,6 +362,12 @@ def test_gen_piles_cli_resume(tmp_path):
     bytes0 = (out / "piles_00000.npz").read_bytes()
     assert gen_piles.main(_cli_args(out, 5, contact_sheet=0))["new_shards"] == 0
     assert (out / "piles_00000.npz").read_bytes() == bytes0
+    # batch=0 resumes with the job's own batch (2), not the backend's default
+    assert gen_piles.main(_cli_args(out, 5, contact_sheet=0, batch=0))["new_shards"] == 0
+    # a new job with batch=0: the backend's measured best (native: 32 piles per shard), recorded in the manifest
+    s4 = gen_piles.main(_cli_args(tmp_path / "auto", 3, contact_sheet=0, batch=0, backend="mujoco"))
+    assert s4["shards"] == 1 and s4["piles"] == 3
+    assert json.loads((tmp_path / "auto" / "manifest.json").read_text())["meta"]["batch"] == piles.default_batch("mujoco", "grouped") == 32
     # a smaller n reads the first piles only, rewriting nothing
     s3 = gen_piles.main(_cli_args(out, 3, contact_sheet=0))
     assert s3["new_shards"] == 0 and s3["piles"] == 3
@@ -408,6 +420,13 @@ def test_bench_piles_smoke(tmp_path):
                             "nthread=2", f"out={out}"])
     (row,) = res["rows"]
     assert row["batch"] == 3 and row["piles"] == 1 and row["piles_per_s"] == pytest.approx(1 / row["wall_s"])
+    # count_contacts: peak contacts of the 2-object piles (each object ends resting on a face: >= 3 contacts) and
+    # rows (pyramidal cone, condim 3: 4 rows per contact, so the peak rows hold at least 4x the peak contacts)
+    res = bench_piles.main(["backends=[mujoco]", "batches=[2]", "count_contacts=5", "classes=[2,3,7]", "objects_per_pile=2",
+                            "nthread=2", f"out={out}"])
+    (row,) = res["rows"]
+    assert 6 <= row["peak_contacts_max"] <= 40 and row["peak_rows_max"] >= 4 * row["peak_contacts_max"]
+    assert row["timing_valid"] is False
 
 
 def test_gen_piles_per_batch_composition(tmp_path):
@@ -426,7 +445,7 @@ def test_gen_piles_per_batch_composition(tmp_path):
         assert np.all(a["stable"]) and np.all(a["inside"])
 
 
-def test_resolve_backend():
+def test_resolve_backend(monkeypatch):
     """"auto" picks the measured faster backend: native MuJoCo on a CPU-only JAX; explicit names are kept."""
     import jax
 
@@ -440,12 +459,20 @@ def test_resolve_backend():
     assert piles.resolve_backend("mjx")[1] == ("warp" if warp_available() else "grouped")
     with pytest.raises(ValueError, match="backend='bullet' unknown; valid: auto, mujoco, mjx"):
         piles.resolve_backend("bullet")
+    assert piles.default_batch("mjx", "warp") == 6144 and piles.default_batch("mjx", "grouped") == 1024
+    with pytest.raises(ValueError, match="resolved backend"):
+        piles.default_batch("auto", "warp")
     with pytest.raises(ValueError, match="mjx_collision='gjk' unknown"):
         piles.resolve_backend("auto", "gjk")
     # a Warp allocation failure becomes a MemoryError that names the fix; other errors pass through unchanged
     e = RuntimeError("UNKNOWN: FFI callback error: RuntimeError: Failed to allocate 75497472 bytes on device 'cuda:0'")
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)
     m = out_of_memory(e, "4096 piles")
     assert isinstance(m, MemoryError) and "4096 piles" in str(m) and "XLA_PYTHON_CLIENT_PREALLOCATE=false" in str(m)
+    assert "warp_contacts" in str(m)
+    monkeypatch.setenv("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # already off: the message does not ask for it
+    m = out_of_memory(e, "8192 piles")
+    assert "XLA_PYTHON_CLIENT_PREALLOCATE" not in str(m) and "7168" in str(m)
     other = ValueError("bad shape")
     assert out_of_memory(other, "x") is other
 

@@ -9,12 +9,14 @@
 #   drops      batched base vs streaming (refilled environments) + per-step levers, 65536 environments, vs native
 #   ycb        YCB set (YCB_DIR from setup.sh), 8 objects, 1024 piles, best settings, both backends
 #   piles_base the same 2048 piles with the exact defaults (grouped collision, no caps, 20/10 iterations)
-#   piles_warp / ycb_warp  the piles / YCB steps on MuJoCo Warp (mjx_collision=warp) with the default solver,
-#              only where warp-lang is installed (it comes in 2 parts: experiments/device/warp_parts.sh); the first
-#              call compiles Warp's kernels (177 s for the primitives piles in session 5; cached on the machine)
-#   piles_warp_scale  Warp piles at 4x and 8x the batch, native on the first PILES_B piles of each
-#   piles_warp_stream Warp piles streamed: 8x the batch through 2x the batch worlds (bench_piles mjx_slots=)
-#   piles_warp_best   Warp piles at 2x the batch with Newton 10 / line search 4 and phases ending at 98 % settled
+#   piles_warp / ycb_warp  the piles / YCB sets on MuJoCo Warp (mjx_collision=warp, default solver, 12 contacts per
+#              object) at WB piles (default 6144: 3.0x / 5.0x native in session 6), native on the first PILES_B piles;
+#              only where warp-lang is installed (2 parts: experiments/device/warp_parts.sh). Warp builds its kernels on
+#              the first run (177 s on a fresh machine, outside the timing; .warp/kernels.tgz carries them)
+#   piles_warp_stream Warp piles streamed: 2x WB piles through WB worlds (bench_piles mjx_slots=; session 6 streamed
+#              before set_state was one fixed-shape program and ran at 0.4x batch mode's world-steps)
+#   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend and batch, per-pile classes,
+#              visibility renders) on WB piles of 8 primitives
 #   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
 # STEPS="piles_warp ycb_warp" runs only the named steps (e.g. the last call of a lease, once warp is installed).
 # Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
@@ -31,30 +33,25 @@ step() { name=$1; t=$(( $2 * TS )); shift 2; [ -n "$STEPS" ] && [[ " $STEPS " !=
   tar czf $OUT/$name.tgz -C $R $(ls $R | grep "^$name") 2>/dev/null; }
 J=/tmp/jc
 if [ -n "$SMOKE" ]; then  # tiny sizes for the CPU check
-  PB=4; PY=2; DB=8; DN=8; DQ=8; OBJ=3; NT=2; YCB_DIR=${YCB_DIR:-/tmp/ycb/models}
+  PB=4; PY=2; WB=4; DB=8; DN=8; DQ=8; OBJ=3; NT=2; YCB_DIR=${YCB_DIR:-/tmp/ycb/models}
   PS="drop_steps=100 settle_steps=100 max_retries=0"; DS="drop.max_time=0.2 stream_factor=2"
+  GS="drop_steps=100 settle_steps=100 max_retries=0 backend=mujoco contact_sheet=2 render_size=32"
 else
-  PB=${PILES_B:-1024}; PY=${YCB_B:-1024}; DB=65536; DN=8192; DQ=2048; OBJ=8; NT=0; PS=""; DS="stream_factor=8"
+  PB=${PILES_B:-1024}; PY=${YCB_B:-1024}; WB=${WARP_B:-6144}; DB=65536; DN=8192; DQ=2048; OBJ=8; NT=0; PS=""; GS=""
+  DS="stream_factor=8"
 fi
 P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT jax_cache_dir=$J $PS"
 BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
 step piles 330 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
 # MuJoCo Warp through MJX (impl="warp"), when warp-lang is installed (experiments/device/warp_parts.sh)
 if python3 -c "import warp" 2>/dev/null; then
-  step piles_warp 260 $P batches=[$PB] backends=[mjx,mujoco] mjx_collision=warp out=$R/piles_warp/bench_piles.json
-  # does Warp keep scaling past 2048 piles (session 5: 44.7 piles/s at 1024, 77.8 at 2048; 4096 ran out of memory
-  # under JAX's preallocation, now off for Warp)? native on the first 1024 piles of each batch (its rate is per pile)
-  step piles_warp_scale 200 $P batches=[$(( PB * 4 )),$(( PB * 8 ))] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
-    out=$R/piles_warp_scale/bench_piles.json
-  # streaming: 8x the batch through 2x the batch worlds, finished piles refilled (session 5: MJX computed 2.7x the
-  # env-steps the piles needed, frozen piles included)
-  step piles_warp_stream 200 $P batches=[$(( PB * 8 ))] mjx_slots=$(( PB * 2 )) backends=[mjx,mujoco] native_piles=$PB \
+  step piles_warp 400 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp out=$R/piles_warp/bench_piles.json
+  [ -d "$YCB_DIR" ] && step ycb_warp 200 $P objects=ycb objects_dir=$YCB_DIR batches=[$WB] backends=[mjx,mujoco] \
+    native_piles=$PY mjx_collision=warp out=$R/ycb_warp/bench_piles.json
+  step piles_warp_stream 200 $P batches=[$(( WB * 2 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
     mjx_collision=warp out=$R/piles_warp_stream/bench_piles.json
-  # the MJX-JAX solver levers on Warp (Newton 10 / ls 4, phases stop at 98 % settled), same batch as piles_warp
-  step piles_warp_best 150 $P batches=[$(( PB * 2 ))] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
-    iterations=10 ls_iterations=4 stop_fraction=0.98 out=$R/piles_warp_best/bench_piles.json
-  [ -d "$YCB_DIR" ] && step ycb_warp 150 $P objects=ycb objects_dir=$YCB_DIR batches=[$PY] backends=[mjx,mujoco] \
-    mjx_collision=warp out=$R/ycb_warp/bench_piles.json
+  step gen_piles_warp 200 python3 -m experiments.gen_piles out=$R/gen_piles_warp n=$WB objects_per_pile=$OBJ nthread=$NT \
+    jax_cache_dir=$J $GS
   # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
   # (per-class groups of a mixed batch: 2x the MJX-JAX batch so that each of the 14 groups has ~9k drops)
   step drops_warp 180 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
