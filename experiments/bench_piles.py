@@ -144,7 +144,8 @@ def physics_params(cfg):
     opts = dataclasses.replace(p.options, iterations=cfg.iterations, ls_iterations=cfg.ls_iterations,
                                max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs)
     return dataclasses.replace(p, options=opts, stop_fraction=cfg.stop_fraction, mjx_collision=cfg.mjx_collision,
-                               mjx_pad=cfg.mjx_pad, warp_contacts=cfg.warp_contacts)
+                               mjx_pad=cfg.mjx_pad, warp_contacts=cfg.warp_contacts,
+                               warp_graph_mode=cfg.warp_graph_mode)
 
 
 def main(argv=None) -> dict:

@@ -95,6 +95,11 @@ PAD_MODES = ("exact", "ebucket", "bucket", "max")  # padding of meshes for the g
 # Smaller buffers let a batch grow: on an 80 GB H100, 4096 piles ran out of memory at 256 contacts and ran at 96.
 # A pile that overflows the buffer raises (sim._warp.buffer_overflows), it is never silently wrong.
 WARP_CONTACTS_PER_OBJECT = 12
+# How MuJoCo Warp runs inside JAX (MJX's graph_mode): "warp" (MJX's GPU default: Warp captures a CUDA graph and
+# replays it for matching buffer addresses) | "warp_staged" / "warp_staged_ex" (one graph on staging buffers, copies
+# inside / outside it) | "none" (no graph, kernels launched one by one) | "default" (MJX's choice: "warp" on a GPU,
+# JAX's capture on a CPU). A lever to measure on the GPU (experiments/README.md, session 6).
+WARP_GRAPH_MODES = ("default", "warp", "warp_staged", "warp_staged_ex", "none")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -120,6 +125,7 @@ class PileParams:
     # | "warp" (MuJoCo Warp through MJX, impl="warp": its own broadphase / collision / solver; needs warp-lang)
     warp_contacts: int = 0  # "warp": contacts per pile (the batch shares naconmax = B x this), njmax = 4 x this rows;
     # 0: WARP_CONTACTS_PER_OBJECT x objects_per_pile (see warp_contacts_per_pile)
+    warp_graph_mode: str = "default"  # "warp": one of WARP_GRAPH_MODES
     mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "ebucket" (edge-count buckets 12/24/48/96/..) |
     # "bucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
 
@@ -147,6 +153,8 @@ class PileParams:
             raise ValueError(f"mjx_collision must be one of {MJX_COLLISION_MODES}, got {self.mjx_collision!r}")
         if self.warp_contacts < 0:
             raise ValueError(f"warp_contacts must be >= 1 (or 0: {WARP_CONTACTS_PER_OBJECT} per object), got {self.warp_contacts}")
+        if self.warp_graph_mode not in WARP_GRAPH_MODES:
+            raise ValueError(f"warp_graph_mode must be one of {WARP_GRAPH_MODES}, got {self.warp_graph_mode!r}")
         if self.mjx_pad not in PAD_MODES:
             raise ValueError(f"mjx_pad must be one of {PAD_MODES}, got {self.mjx_pad!r}")
 
@@ -822,22 +830,29 @@ class _MjxSim:
     """
 
     def __init__(self, model: mujoco.MjModel, B: int, compiler_options: dict | None = None, collision: str = "grouped",
-                 pad: str = "bucket", warp_contacts: int = WARP_CONTACTS_PER_OBJECT * 8):
+                 pad: str = "bucket", warp_contacts: int = WARP_CONTACTS_PER_OBJECT * 8, warp_graph_mode: str = "default"):
         jax, mjx = _require_mjx()
         import jax.numpy as jnp
 
         if collision not in MJX_COLLISION_MODES:
             raise ValueError(f"mjx_collision={collision!r} unknown; valid: {MJX_COLLISION_MODES}")
         self.jax, self.jnp, self.mjx, self.B = jax, jnp, mjx, B
+        if warp_graph_mode not in WARP_GRAPH_MODES:
+            raise ValueError(f"warp_graph_mode={warp_graph_mode!r} unknown; valid: {WARP_GRAPH_MODES}")
         self.key = (_model_key(model), collision, pad if collision == "grouped" else "",
-                    B * warp_contacts if collision == "warp" else 0)
+                    (B * warp_contacts, warp_graph_mode) if collision == "warp" else 0)
         self.copts = dict(compiler_options or {})
         hit = next((v for k, v in _MJX_PROGRAMS.items() if k[0] == self.key), None)
         if hit is not None:
             self.mx, self.plan = hit[0], hit[2]
         elif collision == "warp":  # MuJoCo Warp through MJX; its own collision and broadphase
             require_warp("mjx_collision='warp'")
-            self.mx = quiet_solver_limits(mjx.put_model(model, impl="warp"))
+            gm = None
+            if warp_graph_mode != "default":
+                from mujoco.mjx.warp import types as wtypes
+
+                gm = getattr(wtypes.GraphMode, warp_graph_mode.upper())
+            self.mx = quiet_solver_limits(mjx.put_model(model, impl="warp", graph_mode=gm))
             self.plan = None
         else:
             self.mx = mjx.put_model(model)
@@ -1048,7 +1063,8 @@ class PileGenerator:
             raise ValueError("contacts_every is a native-backend (mujoco) option")
         if backend == "mjx":
             return _MjxSim(self.physics, B, compiler_options=compiler_options, collision=self.params.mjx_collision,
-                           pad=self.params.mjx_pad, warp_contacts=self.params.warp_contacts_per_pile)
+                           pad=self.params.mjx_pad, warp_contacts=self.params.warp_contacts_per_pile,
+                           warp_graph_mode=self.params.warp_graph_mode)
         raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
 
     def _phase(self, sim, active: np.ndarray, class_ids, max_steps: int, steps: np.ndarray):

@@ -215,6 +215,12 @@ def test_warp_backend_reproduces_native(mjx_case):
     rs = piles.PileGenerator(two, pw).run(sub, backend="mjx", render=False, slots=1)
     np.testing.assert_array_equal(rs.steps, r.steps)
     np.testing.assert_allclose(rs.pos, r.pos, atol=1e-5)
+    # graph capture mode is how Warp is launched, not what it computes: no graph (kernels one by one) == default
+    rn = piles.PileGenerator(two, dataclasses.replace(pw, warp_graph_mode="none")).run(sub, backend="mjx", render=False)
+    np.testing.assert_array_equal(rn.steps, r.steps)
+    np.testing.assert_allclose(rn.pos, r.pos, atol=1e-6)
+    with pytest.raises(ValueError, match="warp_graph_mode must be one of"):
+        dataclasses.replace(p, warp_graph_mode="cuda")
     with pytest.raises(ValueError, match="warp_contacts must be >= 1"):
         dataclasses.replace(p, mjx_collision="warp", warp_contacts=-1)
     assert p.warp_contacts_per_pile == piles.WARP_CONTACTS_PER_OBJECT * 2 and pw.warp_contacts_per_pile == 64

@@ -15,6 +15,8 @@
 #              the first run (177 s on a fresh machine, outside the timing; .warp/kernels.tgz carries them)
 #   piles_warp_stream Warp piles streamed: 2x WB piles through WB worlds (bench_piles mjx_slots=; session 6 streamed
 #              before set_state was one fixed-shape program and ran at 0.4x batch mode's world-steps)
+#   piles_warp_staged / piles_warp_nograph  Warp's CUDA graph mode: staged (one graph on fixed staging buffers) at
+#              WB and 8192 piles; none (kernels launched one by one) at WB
 #   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend and batch, per-pile classes,
 #              visibility renders) on WB piles of 8 primitives
 #   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
@@ -50,6 +52,12 @@ if python3 -c "import warp" 2>/dev/null; then
     native_piles=$PY mjx_collision=warp out=$R/ycb_warp/bench_piles.json
   step piles_warp_stream 200 $P batches=[$(( WB * 2 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
     mjx_collision=warp out=$R/piles_warp_stream/bench_piles.json
+  # Warp's CUDA graph mode (MJX default "warp": a graph per set of buffer addresses), at WB piles and at 8192 (4/3 WB),
+  # which failed to allocate in session 6 with at most 7.4 GB of the GPU in use
+  step piles_warp_staged 300 $P batches=[$WB,$(( WB * 4 / 3 ))] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
+    warp_graph_mode=warp_staged out=$R/piles_warp_staged/bench_piles.json
+  step piles_warp_nograph 200 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
+    warp_graph_mode=none out=$R/piles_warp_nograph/bench_piles.json
   step gen_piles_warp 200 python3 -m experiments.gen_piles out=$R/gen_piles_warp n=$WB objects_per_pile=$OBJ nthread=$NT \
     jax_cache_dir=$J $GS
   # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
