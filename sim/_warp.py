@@ -74,18 +74,19 @@ def quiet_solver_limits(mx):
     return mx.tree_replace({"opt._impl.warn_overflow": quiet})  # static field: part of the treedef
 
 
-def buffer_overflows(d) -> tuple[int, list[str]]:
-    """(number of worlds, names) of MuJoCo Warp buffer overflows recorded in MJX Warp Data ``d`` (batched).
+def buffer_overflows(overflow) -> tuple[int, list[str]]:
+    """(number of worlds, names) of the MuJoCo Warp buffer overflows in ``overflow`` (B,) int: the per-world bits
+    of MJX Warp Data (``d._impl.overflow``).
 
     Warp drops the contacts or constraint rows that do not fit its fixed buffers (``naconmax`` contacts shared by the
-    batch, ``njmax`` rows per world) and sets a sticky per-world bit in ``d.overflow``; those worlds computed wrong
-    physics. Solver iteration limits are not buffer overflows and are left out."""
+    batch, ``njmax`` rows per world) and sets a sticky per-world bit; those worlds computed wrong physics. Solver
+    iteration limits are not buffer overflows and are left out."""
     import numpy as np
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
 
     bits = {"contacts (naconmax)": OverflowType.BROADPHASE | OverflowType.NARROWPHASE,
             "CCD contacts (naccdmax)": OverflowType.CCD, "constraint rows (njmax)": OverflowType.NEFC}
-    ov = np.asarray(d._impl.overflow).astype(np.int64).reshape(-1)
+    ov = np.asarray(overflow).astype(np.int64).reshape(-1)
     hit = np.zeros(ov.shape, bool)
     names = []
     for name, b in bits.items():

@@ -58,7 +58,7 @@ import numpy as np
 from mujoco import mjx
 from scipy.spatial import ConvexHull
 
-from sim._warp import batch_data, quiet_solver_limits, require_warp, warp_memory_errors
+from sim._warp import batch_data, buffer_overflows, quiet_solver_limits, require_warp, warp_memory_errors
 from sim.scene import hull_mass_properties
 
 __all__ = [
@@ -532,7 +532,7 @@ def _mjx_setup(scene: DropScene):
     return cfg, scene.mjx_template, gather, cfg.n_chunks, cfg.chunk_steps, cfg.chunk_steps * cfg.timestep, vstep
 
 
-def _settle_loop(cfg: DropConfig, d, advance, freeze, real=None):
+def _settle_loop(cfg: DropConfig, d, advance, freeze, real=None, extra=None):
     """Chunked settle loop of a batch of B drops (inside jit), shared by the MJX-JAX and the Warp paths.
 
     d: batched MJX Data (qpos (B, 7)). advance(d) -> (d after one chunk, None or (lin, ang) (B,) max speeds over
@@ -540,7 +540,7 @@ def _settle_loop(cfg: DropConfig, d, advance, freeze, real=None):
     real (B,) bool: rows counted by ``stop_fraction`` (None: all). Stops after ``n_chunks`` chunks or once the
     fraction of settled or non-finite real drops reaches ``stop_fraction``. Returns (qpos (B, 7), settled (B,),
     settle time (B,) s (NaN if never), lin (B,) m/s, ang (B,) rad/s of the last simulated chunk, finite (B,),
-    simulated time s)."""
+    simulated time s), plus ``extra(final Data)`` when given."""
     b = d.qpos.shape[0]
     chunk_time = cfg.chunk_steps * cfg.timestep
     real = jnp.ones((b,), bool) if real is None else real
@@ -567,7 +567,8 @@ def _settle_loop(cfg: DropConfig, d, advance, freeze, real=None):
     init = (d, jnp.zeros((b,), bool), jnp.full((b,), jnp.nan, jnp.float32), jnp.int32(0), z, z)
     d, settled, t_settle, k, lin, ang = jax.lax.while_loop(cond, body, init)
     finite = jnp.all(jnp.isfinite(d.qpos), axis=1) & jnp.all(jnp.isfinite(d.qvel), axis=1)
-    return d.qpos, settled, t_settle, lin, ang, finite, k.astype(jnp.float32) * chunk_time
+    out = (d.qpos, settled, t_settle, lin, ang, finite, k.astype(jnp.float32) * chunk_time)
+    return out if extra is None else out + (extra(d),)
 
 
 def _build_mjx_fn(scene: DropScene):
@@ -681,7 +682,7 @@ def _build_warp_fn(scene: DropScene, c: int, bp: int):
             return jax.tree.map(lambda a, o, bt: jnp.where(settled.reshape((bp,) + (1,) * (a.ndim - 1)), o, a)
                                 if bt else a, new, old, batched)
 
-        return _settle_loop(cfg, d, advance, freeze, real)
+        return _settle_loop(cfg, d, advance, freeze, real, extra=lambda d: d._impl.overflow)  # + Warp's overflow bits
 
     return jax.jit(run), d_b
 
@@ -708,7 +709,13 @@ def _drop_warp(scene: DropScene, cidx: np.ndarray, quat: np.ndarray, pos: np.nda
         real = np.arange(bp) < n
         with warp_memory_errors(f"{bp} drops of class row {c}"):
             res = jax.block_until_ready(fn(scene.warp_models[c], d, jnp.asarray(qpos[take], jnp.float32), jnp.asarray(real)))
-        q, st, ts, ln, an, fin, t = (np.asarray(x) for x in res)
+        q, st, ts, ln, an, fin, t, ov = (np.asarray(x) for x in res)
+        bad, names = buffer_overflows(ov[:n])
+        if bad:
+            raise RuntimeError(
+                f"MuJoCo Warp overflowed its {' and '.join(names)} buffers in {bad} of {n} drops of class row {c}: it "
+                f"dropped contacts, so those drops are wrong. Raise DropConfig.warp_contacts (now "
+                f"{scene.config.warp_contacts} per drop)")
         out_q[rows] = q[:n]
         settled[rows], t_settle[rows], lin[rows], ang[rows], finite[rows] = st[:n], ts[:n], ln[:n], an[:n], fin[:n]
         sim_time = max(sim_time, float(t))

@@ -939,7 +939,7 @@ class _MjxSim:
             if warp:  # Warp's allocation failures surface here, with the fix, not at the next read
                 self.jax.block_until_ready(self.d.qpos)
         if warp:
-            n, names = buffer_overflows(self.d)
+            n, names = buffer_overflows(self.d._impl.overflow)
             if n:
                 raise RuntimeError(
                     f"MuJoCo Warp overflowed its {' and '.join(names)} buffers in {n} of {self.B} piles: it dropped "

@@ -304,6 +304,10 @@ def test_warp_matches_native(oset):
         drops.drop(sc, cid, q, pos, backend="mjx", slots=4)
     with pytest.raises(ValueError, match="warp_contacts"):
         drops.DropConfig(impl="warp", warp_contacts=0)
+    # a box resting flat touches the table at 4 points: a 1-contact buffer overflows, and that raises
+    tiny = drops.make_drop_scene([oset.by_id(2)], dataclasses.replace(cfg, warp_contacts=1, max_time=0.1))
+    with pytest.raises(RuntimeError, match=r"overflowed its contacts \(naconmax\).* in 1 of 1 drops.*warp_contacts \(now 1"):
+        drops.drop(tiny, cid[:1], q[:1], pos[:1], backend="mjx")
     assert [drops._warp_bucket(n) for n in (1, 3, 5, 16, 17, 100, 4369)] == [1, 4, 8, 16, 18, 104, 4608]
 
 
