@@ -142,7 +142,12 @@ def main(argv=None) -> dict:
 
     generator(0)  # validates the set / params before any output is written
     out = pathlib.Path(cfg.out)
-    batch = cfg.batch or resume_batch(out) or piles.default_batch(backend, collision)
+    platform = "cpu"
+    if backend == "mjx":  # a working JAX was checked above
+        import jax
+
+        platform = jax.default_backend()
+    batch = cfg.batch or resume_batch(out) or piles.default_batch(backend, collision, platform)
     if not cfg.batch:
         print(f"batch: {batch} piles per shard (batch=0: the job's own, or the measured best for {backend})", flush=True)
     cfg = Config({**cfg.to_dict(), "batch": batch})  # the manifest records the resolved batch

@@ -470,17 +470,18 @@ def resolve_backend(backend: str, mjx_collision: str = "auto") -> tuple[str, str
     return "mjx", "warp", "auto: GPU + warp-lang (MJX on MuJoCo Warp ran 3-5x native on the H100 at 6144 piles)"
 
 
-def default_batch(backend: str, mjx_collision: str) -> int:
-    """Piles per backend call that the measurements favour (resolved backend names, see :func:`resolve_backend`).
+def default_batch(backend: str, mjx_collision: str, platform: str = "gpu") -> int:
+    """Piles per backend call that the measurements favour (resolved backend names, see :func:`resolve_backend`;
+    ``platform``: JAX's device platform for MJX, e.g. ``jax.default_backend()``).
 
     MuJoCo Warp on the H100 (8 objects per pile): 44.7 piles/s at 1024, 103 at 4096, 114 at 6144, 117 at 7168 (rate
     flat from 6144); 8192 failed to allocate. Native MuJoCo's rate does not depend on the batch (it runs rollouts of
     at most 256 piles over its threads), so its shards stay small (finished work is saved often); MJX-JAX's rate was
-    flat from 1024 on the H100 (session 1)."""
-    if backend == "mujoco":
-        return 32
-    if backend != "mjx":
+    flat from 1024 on the H100 (session 1). MJX on a CPU runs hundreds of times slower than native: small shards."""
+    if backend not in ("mujoco", "mjx"):
         raise ValueError(f"backend={backend!r}: expected a resolved backend, 'mujoco' or 'mjx'")
+    if backend == "mujoco" or platform != "gpu":
+        return 32
     return 6144 if mjx_collision == "warp" else 1024
 
 

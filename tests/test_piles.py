@@ -466,6 +466,7 @@ def test_resolve_backend(monkeypatch):
     with pytest.raises(ValueError, match="backend='bullet' unknown; valid: auto, mujoco, mjx"):
         piles.resolve_backend("bullet")
     assert piles.default_batch("mjx", "warp") == 6144 and piles.default_batch("mjx", "grouped") == 1024
+    assert piles.default_batch("mjx", "warp", "cpu") == 32
     with pytest.raises(ValueError, match="resolved backend"):
         piles.default_batch("auto", "warp")
     with pytest.raises(ValueError, match="mjx_collision='gjk' unknown"):
