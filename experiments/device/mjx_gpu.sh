@@ -13,8 +13,9 @@
 #              object) at WB piles (default 6144: 3.0x / 5.0x native in session 6), native on the first PILES_B piles;
 #              only where warp-lang is installed (2 parts: experiments/device/warp_parts.sh). Warp builds its kernels on
 #              the first run (177 s on a fresh machine, outside the timing; .warp/kernels.tgz carries them)
-#   piles_warp_stream Warp piles streamed: 2x WB piles through WB worlds (bench_piles mjx_slots=; session 6 streamed
-#              before set_state was one fixed-shape program and ran at 0.4x batch mode's world-steps)
+#   piles_warp_stream Warp piles streamed: 4x WB piles through WB worlds (bench_piles mjx_slots=; session 6 streamed
+#              before set_state was one fixed-shape program and ran at 0.4x batch mode's world-steps; dev CPU count:
+#              1.27 world-steps per useful step at 4x, 1.60 at 2x, 2.75 in batch mode)
 #   piles_warp_staged / piles_warp_nograph  Warp's CUDA graph mode: staged (one graph on fixed staging buffers) at
 #              WB and 8192 piles; none (kernels launched one by one) at WB
 #   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend and batch, per-pile classes,
@@ -50,7 +51,7 @@ if python3 -c "import warp" 2>/dev/null; then
   step piles_warp 400 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp out=$R/piles_warp/bench_piles.json
   [ -d "$YCB_DIR" ] && step ycb_warp 200 $P objects=ycb objects_dir=$YCB_DIR batches=[$WB] backends=[mjx,mujoco] \
     native_piles=$PY mjx_collision=warp out=$R/ycb_warp/bench_piles.json
-  step piles_warp_stream 200 $P batches=[$(( WB * 2 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
+  step piles_warp_stream 260 $P batches=[$(( WB * 4 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
     mjx_collision=warp out=$R/piles_warp_stream/bench_piles.json
   # Warp's CUDA graph mode (MJX default "warp": a graph per set of buffer addresses), at WB piles and at 8192 (4/3 WB),
   # which failed to allocate in session 6 with at most 7.4 GB of the GPU in use
