@@ -37,6 +37,7 @@ mjx_slots: 0                # > 0: MJX streams each batch through this many worl
 mjx_collision: grouped      # grouped (pairs grouped by padded mesh shape: few collision functions) | mjx (MJX's driver) | warp (MuJoCo Warp, needs warp-lang)
 warp_contacts: 0            # warp: contacts per pile (naconmax = batch x this; 0: 12 per object); an overflow raises
 warp_graph_mode: default     # warp: default | warp | warp_staged | warp_staged_ex | none (CUDA graph capture: sim.piles.WARP_GRAPH_MODES)
+mjx_donate: false           # MJX: donate the batch state to each chunk (buffers reused in place; Warp replays its graphs)
 count_contacts: 0           # > 0: native records each pile's peak contacts / constraint rows every N steps (slow; sizes warp_contacts)
 mjx_pad: bucket             # grouped: exact | ebucket (edge-count buckets) | bucket (vertex-count) | max (one shape)
 max_contact_points: -1      # MJX: keep the N deepest contacts per condim (-1: all; native ignores it)

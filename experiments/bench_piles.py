@@ -145,7 +145,7 @@ def physics_params(cfg):
                                max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs)
     return dataclasses.replace(p, options=opts, stop_fraction=cfg.stop_fraction, mjx_collision=cfg.mjx_collision,
                                mjx_pad=cfg.mjx_pad, warp_contacts=cfg.warp_contacts,
-                               warp_graph_mode=cfg.warp_graph_mode)
+                               warp_graph_mode=cfg.warp_graph_mode, mjx_donate=cfg.mjx_donate)
 
 
 def main(argv=None) -> dict:

@@ -126,6 +126,8 @@ class PileParams:
     warp_contacts: int = 0  # "warp": contacts per pile (the batch shares naconmax = B x this), njmax = 4 x this rows;
     # 0: WARP_CONTACTS_PER_OBJECT x objects_per_pile (see warp_contacts_per_pile)
     warp_graph_mode: str = "default"  # "warp": one of WARP_GRAPH_MODES
+    mjx_donate: bool = False  # MJX: donate the batch state to each chunk program (XLA reuses its buffers in place, so
+    # Warp's default graph mode sees the same buffer addresses again and replays its graphs instead of capturing more)
     mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "ebucket" (edge-count buckets 12/24/48/96/..) |
     # "bucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
 
@@ -831,7 +833,8 @@ class _MjxSim:
     """
 
     def __init__(self, model: mujoco.MjModel, B: int, compiler_options: dict | None = None, collision: str = "grouped",
-                 pad: str = "bucket", warp_contacts: int = WARP_CONTACTS_PER_OBJECT * 8, warp_graph_mode: str = "default"):
+                 pad: str = "bucket", warp_contacts: int = WARP_CONTACTS_PER_OBJECT * 8, warp_graph_mode: str = "default",
+                 donate: bool = False):
         jax, mjx = _require_mjx()
         import jax.numpy as jnp
 
@@ -841,7 +844,7 @@ class _MjxSim:
         if warp_graph_mode not in WARP_GRAPH_MODES:
             raise ValueError(f"warp_graph_mode={warp_graph_mode!r} unknown; valid: {WARP_GRAPH_MODES}")
         self.key = (_model_key(model), collision, pad if collision == "grouped" else "",
-                    (B * warp_contacts, warp_graph_mode) if collision == "warp" else 0)
+                    (B * warp_contacts, warp_graph_mode) if collision == "warp" else 0, bool(donate))
         self.copts = dict(compiler_options or {})
         hit = next((v for k, v in _MJX_PROGRAMS.items() if k[0] == self.key), None)
         if hit is not None:
@@ -888,7 +891,7 @@ class _MjxSim:
                 return jax.tree.map(lambda a, b, bt: jnp.where(active, a, b) if bt else a, d_new, d, batched)
 
             t = time.perf_counter()
-            fn = jax.jit(jax.vmap(chunk, in_axes=(None, 0, 0)))
+            fn = jax.jit(jax.vmap(chunk, in_axes=(None, 0, 0)), donate_argnums=(1,) if self.key[4] else ())
             with _patched_collision(self.plan):
                 lowered = fn.lower(self.mx, self.d, jnp.ones(self.B, bool))
             self.trace_s += time.perf_counter() - t
@@ -898,7 +901,8 @@ class _MjxSim:
                 # 177 s on a fresh machine for the pile kernels; part of compiling, not of the first timed chunk
                 tw = time.perf_counter()
                 with warp_memory_errors(f"{self.B} piles"):
-                    jax.block_until_ready(compiled(self.mx, self.d, jnp.zeros(self.B, bool)).qpos)
+                    d_copy = jax.tree.map(jnp.copy, self.d) if self.key[4] else self.d  # a donated state is consumed
+                    jax.block_until_ready(compiled(self.mx, d_copy, jnp.zeros(self.B, bool)).qpos)
                 self.compile_s += time.perf_counter() - tw
             log.info("MJX program for %d piles x %d steps (%s collision): traced + compiled in %.1f s", self.B, nsteps,
                      self.key[1], time.perf_counter() - t)
@@ -1065,7 +1069,7 @@ class PileGenerator:
         if backend == "mjx":
             return _MjxSim(self.physics, B, compiler_options=compiler_options, collision=self.params.mjx_collision,
                            pad=self.params.mjx_pad, warp_contacts=self.params.warp_contacts_per_pile,
-                           warp_graph_mode=self.params.warp_graph_mode)
+                           warp_graph_mode=self.params.warp_graph_mode, donate=self.params.mjx_donate)
         raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
 
     def _phase(self, sim, active: np.ndarray, class_ids, max_steps: int, steps: np.ndarray):

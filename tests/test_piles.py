@@ -219,6 +219,10 @@ def test_warp_backend_reproduces_native(mjx_case):
     rn = piles.PileGenerator(two, dataclasses.replace(pw, warp_graph_mode="none")).run(sub, backend="mjx", render=False)
     np.testing.assert_array_equal(rn.steps, r.steps)
     np.testing.assert_allclose(rn.pos, r.pos, atol=1e-6)
+    # donating the batch state to each chunk reuses its buffers, with the same piles
+    rd = piles.PileGenerator(two, dataclasses.replace(pw, mjx_donate=True)).run(sub, backend="mjx", render=False)
+    np.testing.assert_array_equal(rd.steps, r.steps)
+    np.testing.assert_allclose(rd.pos, r.pos, atol=1e-6)
     with pytest.raises(ValueError, match="warp_graph_mode must be one of"):
         dataclasses.replace(p, warp_graph_mode="cuda")
     with pytest.raises(ValueError, match="warp_contacts must be >= 1"):

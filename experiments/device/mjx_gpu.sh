@@ -18,6 +18,8 @@
 #              1.27 world-steps per useful step at 4x, 1.60 at 2x, 2.75 in batch mode)
 #   piles_warp_staged / piles_warp_nograph  Warp's CUDA graph mode: staged (one graph on fixed staging buffers) at
 #              WB and 8192 piles; none (kernels launched one by one) at WB
+#   piles_warp_donate  default graph mode, batch state donated to each chunk program (buffers reused in place), WB
+#              and 8192 piles
 #   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend and batch, per-pile classes,
 #              visibility renders) on WB piles of 8 primitives
 #   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
@@ -55,8 +57,11 @@ if python3 -c "import warp" 2>/dev/null; then
     mjx_collision=warp out=$R/piles_warp_stream/bench_piles.json
   # Warp's CUDA graph mode (MJX default "warp": a graph per set of buffer addresses), at WB piles and at 8192 (4/3 WB),
   # which failed to allocate in session 6 with at most 7.4 GB of the GPU in use
-  step piles_warp_staged 300 $P batches=[$WB,$(( WB * 4 / 3 ))] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
-    warp_graph_mode=warp_staged out=$R/piles_warp_staged/bench_piles.json
+  step piles_warp_staged 270 $P batches=[$WB,$(( WB * 4 / 3 ))] backends=[mjx,mujoco] native_piles=$(( PB / 2 )) \
+    mjx_collision=warp warp_graph_mode=warp_staged out=$R/piles_warp_staged/bench_piles.json
+  # the default graph mode with the state donated to each chunk (XLA reuses the buffers: the same addresses again)
+  step piles_warp_donate 250 $P batches=[$WB,$(( WB * 4 / 3 ))] backends=[mjx,mujoco] native_piles=$(( PB / 2 )) \
+    mjx_collision=warp mjx_donate=true out=$R/piles_warp_donate/bench_piles.json
   step piles_warp_nograph 200 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
     warp_graph_mode=none out=$R/piles_warp_nograph/bench_piles.json
   step gen_piles_warp 200 python3 -m experiments.gen_piles out=$R/gen_piles_warp n=$WB objects_per_pile=$OBJ nthread=$NT \
