@@ -235,6 +235,31 @@ def test_warp_backend_reproduces_native(mjx_case):
         piles.PileGenerator(two, tiny).run(sub.take(np.arange(1)), backend="mjx", render=False)
 
 
+def test_mjx_set_state_rows(mjx_case):
+    """_MjxSim.set_state restarts exactly the given worlds (any order, any count: one compiled update) and leaves
+    the others as they were."""
+    _, _, gen, _, _, _ = mjx_case
+    sim = gen.make_sim("mjx", 3)
+    m = gen.physics
+    q0, v0 = sim.get()
+    rng = np.random.default_rng(0)
+    qpos, qvel, mocap = rng.normal(size=(2, m.nq)), rng.normal(size=(2, m.nv)), rng.normal(size=(2, m.nmocap, 3))
+    sim.d = sim.d.replace(time=sim.d.time + 1.0, qacc_warmstart=sim.d.qacc_warmstart + 1.0)
+    sim.set_state(np.array([2, 0]), qpos, qvel, mocap)
+    q, v = sim.get()
+    np.testing.assert_allclose(q[[2, 0]], qpos, rtol=1e-6)
+    np.testing.assert_allclose(v[[2, 0]], qvel, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(sim.d.mocap_pos)[[2, 0]], mocap, rtol=1e-6)
+    np.testing.assert_array_equal(q[1], q0[1])
+    np.testing.assert_array_equal(v[1], v0[1])
+    np.testing.assert_array_equal(np.asarray(sim.d.time), [0.0, 1.0, 0.0])
+    warm = np.asarray(sim.d.qacc_warmstart)
+    assert np.all(warm[[0, 2]] == 0.0) and np.all(warm[1] == 1.0)
+    sim.set_state(np.array([1]), qpos[:1], qvel[:1], mocap[:1])  # another row count: the same program
+    np.testing.assert_allclose(sim.get()[0][1], qpos[0], rtol=1e-6)
+    assert sim._set._cache_size() == 1
+
+
 def test_mjx_same_seed_same_pile(mjx_case):
     two, p, gen, spec, r_mjx, _ = mjx_case
     again = gen.run(spec, backend="mjx", render=False, compiler_options=FAST_XLA)  # cached program: no compile
