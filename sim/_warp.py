@@ -67,16 +67,17 @@ def out_of_memory(e: BaseException, what: str) -> BaseException:
 def quiet_solver_limits(mx):
     """MJX Warp model ``mx`` without Warp's per-world prints when the solver or line search reaches its iteration
     limit (a normal event, silent in native MuJoCo; tens of thousands of lines per pile job). Buffer overflows still
-    print, and every overflow is still recorded in ``Data.overflow`` (:func:`buffer_overflows`)."""
+    print, and every overflow is still recorded in ``Data.overflow`` (:func:`check_buffer_overflows`)."""
     from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
 
     quiet = int(mx.opt._impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
     return mx.tree_replace({"opt._impl.warn_overflow": quiet})  # static field: part of the treedef
 
 
-def buffer_overflows(overflow) -> tuple[int, list[str]]:
-    """(number of worlds, names) of the MuJoCo Warp buffer overflows in ``overflow`` (B,) int: the per-world bits
-    of MJX Warp Data (``d._impl.overflow``).
+def check_buffer_overflows(overflow, what: str, fix: str) -> None:
+    """Raise RuntimeError if MuJoCo Warp overflowed a buffer in any world of ``overflow`` (B,) int, the per-world
+    bits of MJX Warp Data (``d._impl.overflow``); ``what`` names the worlds (e.g. "piles"), ``fix`` the setting to
+    raise.
 
     Warp drops the contacts or constraint rows that do not fit its fixed buffers (``naconmax`` contacts shared by the
     batch, ``njmax`` rows per world) and sets a sticky per-world bit; those worlds computed wrong physics. Solver
@@ -87,14 +88,12 @@ def buffer_overflows(overflow) -> tuple[int, list[str]]:
     bits = {"contacts (naconmax)": OverflowType.BROADPHASE | OverflowType.NARROWPHASE,
             "CCD contacts (naccdmax)": OverflowType.CCD, "constraint rows (njmax)": OverflowType.NEFC}
     ov = np.asarray(overflow).astype(np.int64).reshape(-1)
-    hit = np.zeros(ov.shape, bool)
-    names = []
-    for name, b in bits.items():
-        m = (ov & int(b)) != 0
-        if m.any():
-            names.append(name)
-            hit |= m
-    return int(hit.sum()), names
+    hit = [(name, (ov & int(b)) != 0) for name, b in bits.items()]
+    hit = [(name, m) for name, m in hit if m.any()]
+    if hit:
+        n = int(np.logical_or.reduce([m for _, m in hit]).sum())
+        raise RuntimeError(f"MuJoCo Warp overflowed its {' and '.join(name for name, _ in hit)} buffers in {n} of "
+                           f"{len(ov)} {what}: it dropped contacts, so those {what} are wrong. Raise {fix}")
 
 
 @contextlib.contextmanager

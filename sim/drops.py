@@ -58,7 +58,7 @@ import numpy as np
 from mujoco import mjx
 from scipy.spatial import ConvexHull
 
-from sim._warp import batch_data, buffer_overflows, quiet_solver_limits, require_warp, warp_memory_errors
+from sim._warp import batch_data, check_buffer_overflows, quiet_solver_limits, require_warp, warp_memory_errors
 from sim.scene import hull_mass_properties
 
 __all__ = [
@@ -710,12 +710,8 @@ def _drop_warp(scene: DropScene, cidx: np.ndarray, quat: np.ndarray, pos: np.nda
         with warp_memory_errors(f"{bp} drops of class row {c}"):
             res = jax.block_until_ready(fn(scene.warp_models[c], d, jnp.asarray(qpos[take], jnp.float32), jnp.asarray(real)))
         q, st, ts, ln, an, fin, t, ov = (np.asarray(x) for x in res)
-        bad, names = buffer_overflows(ov[:n])
-        if bad:
-            raise RuntimeError(
-                f"MuJoCo Warp overflowed its {' and '.join(names)} buffers in {bad} of {n} drops of class row {c}: it "
-                f"dropped contacts, so those drops are wrong. Raise DropConfig.warp_contacts (now "
-                f"{scene.config.warp_contacts} per drop)")
+        check_buffer_overflows(ov[:n], f"drops of class row {c}",
+                               f"DropConfig.warp_contacts (now {scene.config.warp_contacts} per drop)")
         out_q[rows] = q[:n]
         settled[rows], t_settle[rows], lin[rows], ang[rows], finite[rows] = st[:n], ts[:n], ln[:n], an[:n], fin[:n]
         sim_time = max(sim_time, float(t))

@@ -83,7 +83,7 @@ import mujoco
 import numpy as np
 
 from sim import scene as scn
-from sim._warp import batch_data, buffer_overflows, quiet_solver_limits, require_warp, warp_available, warp_memory_errors
+from sim._warp import batch_data, check_buffer_overflows, quiet_solver_limits, require_warp, warp_available, warp_memory_errors
 
 log = logging.getLogger(__name__)  # compile times of the MJX programs (INFO)
 
@@ -93,7 +93,7 @@ PAD_MODES = ("exact", "ebucket", "bucket", "max")  # padding of meshes for the g
 # MuJoCo Warp's fixed contact buffer per pile object. Native MuJoCo peaks at 44 contacts / 176 constraint rows per
 # 8-object pile (128 piles each of the primitives and the YCB set, sampled every 5 steps): 96 per pile leaves 2.2x.
 # Smaller buffers let a batch grow: on an 80 GB H100, 4096 piles ran out of memory at 256 contacts and ran at 96.
-# A pile that overflows the buffer raises (sim._warp.buffer_overflows), it is never silently wrong.
+# A pile that overflows the buffer raises (sim._warp.check_buffer_overflows), it is never silently wrong.
 WARP_CONTACTS_PER_OBJECT = 12
 # How MuJoCo Warp runs inside JAX (MJX's graph_mode): "warp" (MJX's GPU default: Warp captures a CUDA graph and
 # replays it for matching buffer addresses) | "warp_staged" / "warp_staged_ex" (one graph on staging buffers, copies
@@ -841,10 +841,9 @@ class _MjxSim:
         if collision not in MJX_COLLISION_MODES:
             raise ValueError(f"mjx_collision={collision!r} unknown; valid: {MJX_COLLISION_MODES}")
         self.jax, self.jnp, self.mjx, self.B = jax, jnp, mjx, B
-        if warp_graph_mode not in WARP_GRAPH_MODES:
-            raise ValueError(f"warp_graph_mode={warp_graph_mode!r} unknown; valid: {WARP_GRAPH_MODES}")
+        self.warp, self.donate = collision == "warp", bool(donate)
         self.key = (_model_key(model), collision, pad if collision == "grouped" else "",
-                    (B * warp_contacts, warp_graph_mode) if collision == "warp" else 0, bool(donate))
+                    (B * warp_contacts, warp_graph_mode) if self.warp else 0, self.donate)
         self.copts = dict(compiler_options or {})
         hit = next((v for k, v in _MJX_PROGRAMS.items() if k[0] == self.key), None)
         if hit is not None:
@@ -891,17 +890,17 @@ class _MjxSim:
                 return jax.tree.map(lambda a, b, bt: jnp.where(active, a, b) if bt else a, d_new, d, batched)
 
             t = time.perf_counter()
-            fn = jax.jit(jax.vmap(chunk, in_axes=(None, 0, 0)), donate_argnums=(1,) if self.key[4] else ())
+            fn = jax.jit(jax.vmap(chunk, in_axes=(None, 0, 0)), donate_argnums=(1,) if self.donate else ())
             with _patched_collision(self.plan):
                 lowered = fn.lower(self.mx, self.d, jnp.ones(self.B, bool))
             self.trace_s += time.perf_counter() - t
             compiled = lowered.compile(compiler_options=self.copts or None)
             self.compile_s += time.perf_counter() - t
-            if self.key[1] == "warp":  # Warp builds (or loads from its disk cache) its CUDA kernels on the first run:
+            if self.warp:  # Warp builds (or loads from its disk cache) its CUDA kernels on the first run:
                 # 177 s on a fresh machine for the pile kernels; part of compiling, not of the first timed chunk
                 tw = time.perf_counter()
                 with warp_memory_errors(f"{self.B} piles"):
-                    d_copy = jax.tree.map(jnp.copy, self.d) if self.key[4] else self.d  # a donated state is consumed
+                    d_copy = jax.tree.map(jnp.copy, self.d) if self.donate else self.d  # a donated state is consumed
                     jax.block_until_ready(compiled(self.mx, d_copy, jnp.zeros(self.B, bool)).qpos)
                 self.compile_s += time.perf_counter() - tw
             log.info("MJX program for %d piles x %d steps (%s collision): traced + compiled in %.1f s", self.B, nsteps,
@@ -919,37 +918,31 @@ class _MjxSim:
         rows = np.asarray(rows, np.int64).reshape(-1)
         mask = np.zeros(self.B, bool)
         mask[rows] = True
-        full = []
-        for x, new in ((d.qpos, qpos), (d.qvel, qvel), (d.mocap_pos, mocap_pos)):
+        new = []
+        for x, v in ((d.qpos, qpos), (d.qvel, qvel), (d.mocap_pos, mocap_pos)):
             a = np.zeros(x.shape, x.dtype)
-            a[rows] = np.asarray(new, np.float64).reshape((len(rows),) + tuple(x.shape[1:]))
-            full.append(a)
-        if self._set is None:  # only the five fields go through it (a whole-Data program copies every buffer)
-            def put(mask, new, old):
+            a[rows] = np.asarray(v, np.float64).reshape((len(rows),) + tuple(x.shape[1:]))
+            new.append(a)
+        if self._set is None:  # only these five fields go through it (a whole-Data program copies every buffer)
+            def put(mask, new, qpos, qvel, mocap_pos, warm, t):
                 def sel(n, o):
                     return jnp.where(mask.reshape((-1,) + (1,) * (o.ndim - 1)), n, o)
 
-                return tuple(sel(n, o) for n, o in zip(new, old))
+                return (*(sel(n, o) for n, o in zip(new, (qpos, qvel, mocap_pos))), sel(jnp.zeros_like(warm), warm),
+                        sel(jnp.zeros_like(t), t))
 
             self._set = jax.jit(put)
-        old = (d.qpos, d.qvel, d.mocap_pos, d.qacc_warmstart, d.time)
-        new = (*full, np.zeros(d.qacc_warmstart.shape, d.qacc_warmstart.dtype), np.zeros(d.time.shape, d.time.dtype))
-        qpos, qvel, mocap_pos, warm, t = self._set(mask, new, old)
+        qpos, qvel, mocap_pos, warm, t = self._set(mask, tuple(new), d.qpos, d.qvel, d.mocap_pos, d.qacc_warmstart, d.time)
         self.d = d.replace(qpos=qpos, qvel=qvel, mocap_pos=mocap_pos, qacc_warmstart=warm, time=t)
 
     def advance(self, nsteps: int, active: np.ndarray):
-        warp = self.key[1] == "warp"
-        with warp_memory_errors(f"{self.B} piles") if warp else contextlib.nullcontext():
+        with warp_memory_errors(f"{self.B} piles") if self.warp else contextlib.nullcontext():
             self.d = self._program(nsteps)(self.mx, self.d, self.jnp.asarray(active))
-            if warp:  # Warp's allocation failures surface here, with the fix, not at the next read
+            if self.warp:  # Warp's allocation failures surface here, with the fix, not at the next read
                 self.jax.block_until_ready(self.d.qpos)
-        if warp:
-            n, names = buffer_overflows(self.d._impl.overflow)
-            if n:
-                raise RuntimeError(
-                    f"MuJoCo Warp overflowed its {' and '.join(names)} buffers in {n} of {self.B} piles: it dropped "
-                    f"contacts, so those piles are wrong. Raise PileParams.warp_contacts (now {self.warp_contacts} "
-                    "contacts per pile; config key warp_contacts of gen_piles / bench_piles)")
+        if self.warp:
+            check_buffer_overflows(self.d._impl.overflow, "piles", f"PileParams.warp_contacts (now {self.warp_contacts} "
+                                   "contacts per pile; config key warp_contacts of gen_piles / bench_piles)")
         self.raw_steps += self.B * nsteps
 
     def get(self):
