@@ -49,6 +49,20 @@ def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
     atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def _differing_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
+    """Dotted keys where two JSON-like dicts differ (a key missing on one side counts), for error messages."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [prefix or "<root>"] if a != b else []
+    out: list[str] = []
+    for k in sorted(set(a) | set(b)):
+        name = f"{prefix}.{k}" if prefix else str(k)
+        if k not in a or k not in b:
+            out.append(name + (" (missing in existing)" if k not in a else " (missing in requested)"))
+        else:
+            out += _differing_keys(a[k], b[k], name)
+    return out
+
+
 class ShardedOutput:
     """A folder of item files plus ``manifest.json`` listing finished ones.
 
@@ -65,7 +79,8 @@ class ShardedOutput:
             m = json.loads(self.manifest_path.read_text())
             if m.get("meta") != meta:
                 raise ValueError(
-                    f"{self.root} holds output of another job (manifest meta differs); use a new out folder.\n"
+                    f"{self.root} holds output of another job (manifest meta differs in "
+                    f"{_differing_keys(m.get('meta'), meta)}); use a new out folder.\n"
                     f"existing: {m.get('meta')}\nrequested: {meta}"
                 )
             self.items: dict[str, Any] = m["items"]

@@ -75,8 +75,12 @@ def test_sharded_output_resume_and_meta_guard(tmp_path):
     again = sio.ShardedOutput(tmp_path, {"seed": 1, "sizes": [1, 2]})
     assert again.done == {"shard0", "shard1", "shard2"}
     assert json.loads((tmp_path / "manifest.json").read_text())["items"]["shard0"] == {"n": 3}
-    with pytest.raises(ValueError, match="another job"):
+    with pytest.raises(ValueError, match=r"another job \(manifest meta differs in \['seed'\]\)"):
         sio.ShardedOutput(tmp_path, {"seed": 2, "sizes": [1, 2]})
+    # nested and missing keys are named with their dotted path
+    sio.ShardedOutput(tmp_path / "b", {"cfg": {"a": 1, "b": 2}, "seed": 1})
+    with pytest.raises(ValueError, match=r"\['cfg.a', 'cfg.b \(missing in requested\)', 'cfg.c \(missing in existing\)'\]"):
+        sio.ShardedOutput(tmp_path / "b", {"cfg": {"a": 3, "c": 2}, "seed": 1})
 
 
 def test_combine_levers_merges_in_order_and_names_unknown_ones():
