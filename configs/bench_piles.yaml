@@ -35,9 +35,9 @@ ls_iterations: 10           # line-search iterations
 stop_fraction: 1.0          # a phase ends once this fraction of its piles is settled (1: wait for all)
 mjx_slots: 0                # > 0: MJX streams each batch through this many worlds (finished piles refilled; 0 = batch mode)
 mjx_collision: grouped      # grouped (pairs grouped by padded mesh shape: few collision functions) | mjx (MJX's driver) | warp (MuJoCo Warp, needs warp-lang)
-warp_contacts: 0            # warp: contacts per pile (naconmax = batch x this; 0: 12 per object); an overflow raises
+warp_contacts: 0            # warp: contacts per world (naconmax = worlds x this; 0: 12 per object slot); an overflow raises
 warp_graph_mode: default     # warp: default | warp | warp_staged | warp_staged_ex | none (CUDA graph capture: sim.piles.WARP_GRAPH_MODES)
-mjx_donate: false           # MJX: donate the batch state to each chunk (buffers reused in place; Warp replays its graphs)
+mjx_donate: true            # MJX: donate the batch state to each chunk (buffers reused in place; Warp replays its graphs)
 count_contacts: 0           # > 0: native records each pile's peak contacts / constraint rows every N steps (slow; sizes warp_contacts)
 mjx_pad: bucket             # grouped: exact | ebucket (edge-count buckets) | bucket (vertex-count) | max (one shape)
 max_contact_points: -1      # MJX: keep the N deepest contacts per condim (-1: all; native ignores it)

@@ -8,13 +8,16 @@ classes: []               # restrict to these class names or ids (empty = the wh
 backend: auto             # auto (measured faster here: mjx on MuJoCo Warp with a GPU + warp-lang, else mujoco) |
                           # mujoco (native, all CPU cores) | mjx (jit + vmap, GPU)
 mjx_collision: auto       # mjx: auto (warp if warp-lang imports, else grouped) | grouped | mjx | warp
-warp_contacts: 0          # warp: contacts per pile in Warp's buffers (0: 12 per object); an overflow raises
+warp_contacts: 0          # warp: contacts per world in Warp's buffers (0: 12 per object slot, parked ones included); an overflow raises
 seed: 0
 objects_per_pile: 5
 composition: per_pile     # per_pile: any classes per pile (model with one slot per class, unused parked)
                           # per_batch: one class combination per shard (model with only those: faster MJX)
-batch: 0                  # piles per shard = per backend call; 0: by backend (Warp 6144, MJX-JAX 1024, native 32) or the resumed job's
-slots: 0                  # > 0: stream each shard through this many simulated worlds (same piles; MJX: no frozen worlds)
+batch: 0                  # piles per shard = per backend call; 0: by backend (Warp 49152, MJX-JAX 1024, native 32) or the resumed job's
+slots: 0                  # stream each shard through this many simulated worlds (same piles; MJX: no frozen worlds);
+                          # 0: by backend (Warp on a GPU 6144, else batch mode) | -1: batch mode
+render_workers: 0         # processes that render visibility while the next shard simulates; 0: all CPU cores (at most
+                          # 16) when the job renders over 256 piles, else in-process | 1: in-process
 jax_cache_dir: ""          # if set: JAX persistent compilation cache folder (skips MJX recompiles across runs)
 nthread: 0                # mujoco backend threads; 0 = all CPU cores
 render: true              # compute top-down visibility

@@ -118,6 +118,8 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         nthread=(sim.nthread if backend == "mujoco" else None),
         slots=slots,
     )
+    if slots:  # streaming: the loop's own host work per chunk (reads, settle checks, one refill), beside stepping
+        row.update(host_s=gen.stats["host_s"], host_fraction=gen.stats["host_s"] / wall)
     if backend == "mujoco" and cfg.count_contacts:  # sizes Warp's buffers (PileParams.warp_contacts); timing is off
         row.update(peak_contacts_max=int(sim.peak_contacts.max()), peak_contacts_p99=float(np.percentile(sim.peak_contacts, 99)),
                    peak_rows_max=int(sim.peak_rows.max()), timing_valid=False)

@@ -4,8 +4,11 @@ objects_dir=PATH backend=auto|mjx|mujoco seed=INT objects_per_pile=INT batch=INT
 ``backend=auto`` (default) runs the measured faster backend of this machine (:func:`sim.piles.resolve_backend`): MJX
 on MuJoCo Warp where JAX has a GPU and warp-lang is installed (3x native MuJoCo on all 16 cores of an H100 host at
 6144 eight-primitive piles, 5x for YCB piles), else native MuJoCo on all CPU cores. The backend each shard ran on is
-in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: 6144
-piles per call on Warp, 32 on native) or, when resuming, the job's own.
+in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: 49152
+piles per call on Warp, 32 on native) or, when resuming, the job's own; ``slots=0`` streams Warp's piles through 6144
+worlds (:func:`sim.piles.default_slots`). Visibility renders run in ``render_workers`` spawned processes while the next
+shard simulates (:class:`sim.piles.VisibilityPool`); the manifest records each shard's simulation and render-wait
+seconds.
 
 Output folder ``out``:
 * ``piles_{k:05d}.npz``: shard ``k`` = piles ``k*batch .. (k+1)*batch-1`` (the last one may be shorter),
@@ -21,6 +24,7 @@ Output folder ``out``:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 
@@ -42,7 +46,7 @@ from sim import piles, scene
 from sim._warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
-_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir", "slots")  # do not change piles
+_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir", "slots", "render_workers")  # do not change piles
 
 
 def load_objects(cfg):
@@ -119,6 +123,9 @@ def main(argv=None) -> dict:
     cfg = load_config("gen_piles", sys.argv[1:] if argv is None else argv)
     if cfg.n < 1 or cfg.batch < 0:
         raise ValueError(f"n must be >= 1 and batch >= 1 (or 0: by backend), got n={cfg.n}, batch={cfg.batch}")
+    if cfg.slots < -1 or cfg.render_workers < 0:
+        raise ValueError(f"slots must be >= 1, 0 (by backend) or -1 (batch mode), and render_workers >= 0; got "
+                         f"slots={cfg.slots}, render_workers={cfg.render_workers}")
     if cfg.backend in ("auto", "mjx") and cfg.mjx_collision in ("auto", "warp"):
         leave_gpu_memory_for_warp()  # before JAX's first device use
     backend, collision, why = piles.resolve_backend(cfg.backend, cfg.mjx_collision)
@@ -151,6 +158,9 @@ def main(argv=None) -> dict:
     if not cfg.batch:
         print(f"batch: {batch} piles per shard (batch=0: the job's own, or the measured best for {backend})", flush=True)
     cfg = Config({**cfg.to_dict(), "batch": batch})  # the manifest records the resolved batch
+    slots = piles.default_slots(backend, collision, platform) if cfg.slots == 0 else (None if cfg.slots < 0 else cfg.slots)
+    if slots:
+        print(f"slots: each shard streams through {slots} worlds" + (" (slots=0: by backend)" if not cfg.slots else ""), flush=True)
     meta = {k: v for k, v in cfg.to_dict().items() if k not in _NOT_IN_META}
     meta["object_set"] = {"name": oset.name, "ids": list(oset.ids), "names": list(oset.names)}
     shards = sio.ShardedOutput(out, meta)
@@ -165,30 +175,80 @@ def main(argv=None) -> dict:
         if (shards.items.get(keys[k]) or {}).get("count", 0) < counts[k] or not (out / keys[k]).exists()
     ]
     nthread = cfg.nthread or None
+    n_render = sum(counts[k] for k in todo) if cfg.render else 0
+    workers = cfg.render_workers or (min(os.cpu_count() or 1, 16) if n_render > 256 else 1)
+    use_pool = bool(n_render) and workers > 1
     t0 = time.perf_counter()
-    with tqdm(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
-        for k in todo:
-            start, b = k * cfg.batch, counts[k]
-            ts = time.perf_counter()
-            gen = generator(k)
-            spec = piles.sample_pile_specs(gen.object_set, b, cfg.seed, params, start=start)
-            res = gen.run(spec, backend=backend, render=cfg.render, nthread=nthread, slots=cfg.slots or None)
-            sio.atomic_save_npz(out / keys[k], **res.arrays())
-            shards.add(
-                keys[k],
-                {
-                    "start": start,
-                    "count": b,
-                    "stable": int(res.stable.sum()),
-                    "all_inside": int(res.inside.all(1).sum()),
-                    "replaced": int(res.replaced.sum()),
-                    "max_penetration_m": float(res.max_penetration.max()),
-                    "seconds": round(time.perf_counter() - ts, 3),
-                    "backend": backend if backend == "mujoco" else f"mjx/{collision}",
-                },
-            )
-            bar.update(b)
-            bar.set_postfix(stable=f"{res.stable.mean():.2f}", steps=int(res.steps.mean()))
+    pending: list[dict] = []  # measured shards whose visibility renders while the simulation goes on
+
+    def finish(p: dict) -> None:  # wait for its renders, then write the shard and record it
+        tw = time.perf_counter()
+        res = p["res"] if p["job"] is None else dataclasses.replace(p["res"], visibility=p["job"].get())
+        wait_s = time.perf_counter() - tw
+        sio.atomic_save_npz(out / keys[p["k"]], **res.arrays())
+        shards.add(
+            keys[p["k"]],
+            {
+                "start": p["start"],
+                "count": p["b"],
+                "stable": int(res.stable.sum()),
+                "all_inside": int(res.inside.all(1).sum()),
+                "replaced": int(res.replaced.sum()),
+                "max_penetration_m": float(res.max_penetration.max()),
+                "seconds": round(p["sim_s"] + wait_s, 3),  # simulation + in-process renders + waiting for workers
+                "sim_seconds": round(p["sim_s"], 3),  # streamed job: since the previous shard's piles were done
+                "render_wait_seconds": round(wait_s, 3),
+                "backend": backend if backend == "mujoco" else f"mjx/{collision}",
+            },
+        )
+        bar.update(p["b"])
+        bar.set_postfix(stable=f"{res.stable.mean():.2f}", steps=int(res.steps.mean()))
+
+    def measured(k, gen, spec_f, qpos, diag, sim_s) -> None:  # shard k's piles are done: measure, start its renders
+        res = gen.measure(spec_f, qpos, diag, render=cfg.render and pool is None)
+        job = pool.submit(gen, qpos, spec_f.class_ids) if pool is not None else None
+        pending.append({"k": k, "start": k * cfg.batch, "b": counts[k], "res": res, "job": job, "sim_s": sim_s})
+
+    def finish_ready(block: bool) -> None:
+        for p in [p for p in pending if block or p["job"] is None or p["job"].ready()]:
+            finish(p)
+            pending.remove(p)
+
+    # a worker's error re-raises at its shard's finish(); leaving the block then stops the other renders
+    with piles.VisibilityPool(oset, params, workers) if use_pool else contextlib.nullcontext() as pool, \
+            tqdm(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
+        if slots and cfg.composition == "per_pile" and todo:
+            # one stream for the whole job (one model): worlds refill across shard boundaries, so only the job's
+            # last piles leave worlds idle; each shard is measured and written as soon as all its piles are done
+            gen = generator(0)
+            spec = piles.PileSpec.concat([piles.sample_pile_specs(gen.object_set, counts[k], cfg.seed, params,
+                                                                  start=k * cfg.batch) for k in todo])
+            offs = np.cumsum([0] + [counts[k] for k in todo])
+            waiting, last = list(range(len(todo))), [time.perf_counter()]
+
+            def on_chunk(spec_now, qpos, diag, finished):
+                while waiting and finished[offs[waiting[0]] : offs[waiting[0] + 1]].all():  # shards in order
+                    i = waiting.pop(0)
+                    a, e = offs[i], offs[i + 1]
+                    now = time.perf_counter()
+                    measured(todo[i], gen, spec_now.take(np.arange(a, e)), qpos[a:e].copy(),
+                             {f: v[a:e].copy() for f, v in diag.items()}, now - last[0])
+                    last[0] = now
+                finish_ready(block=False)
+
+            gen.simulate(spec, backend=backend, nthread=nthread, slots=slots, on_chunk=on_chunk)
+            if waiting:
+                raise RuntimeError(f"gen_piles: the stream ended with shards {[todo[i] for i in waiting]} unfinished")
+        else:  # shard by shard (per-batch compositions have one model per shard); renders overlap the next shard
+            for k in todo:
+                ts = time.perf_counter()
+                gen = generator(k)
+                spec = piles.sample_pile_specs(gen.object_set, counts[k], cfg.seed, params, start=k * cfg.batch)
+                spec_f, qpos, diag = gen.simulate(spec, backend=backend, nthread=nthread, slots=slots)
+                finish_ready(block=True)  # the previous shard, whose renders ran during this simulation
+                measured(k, gen, spec_f, qpos, diag, time.perf_counter() - ts)
+                finish_ready(block=False)  # rendered in-process (no pool): written now
+        finish_ready(block=True)
     summary = {"out": str(out), "shards": nshard, "new_shards": len(todo), "seconds": time.perf_counter() - t0}
     if cfg.contact_sheet > 0:
         m = min(cfg.contact_sheet, cfg.n)

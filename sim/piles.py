@@ -58,14 +58,17 @@ Backends (same function, ``backend=``)
   ``PileParams.mjx_collision="warp"`` runs the same loop on MJX's MuJoCo Warp implementation
   (``impl="warp"``: MuJoCo's own algorithms with a dynamic broadphase; needs ``warp-lang``). On the
   dev CPU it reproduced the native piles (same settle steps, heights within 1e-7 m), where MJX-JAX differs.
-  Warp has fixed buffers: ``PileParams.warp_contacts`` contacts per pile (default 12 per object); a pile that
+  Warp has fixed buffers: ``PileParams.warp_contacts`` contacts per world (default 12 per object slot); a pile that
   overflows them raises. Warp is fast only in large batches (:func:`default_batch`).
 * ``"auto"`` (:func:`resolve_backend`, the CLIs' default): the measured faster of the two here. On one H100
-  host with 16 cores, MJX on Warp ran 1.27x native at 1024 piles, 2.5x at 4096 and 3.0x at 6144-7168 (YCB
-  piles: 5x); MJX-JAX ran 0.27x.
+  host with 16 cores, MJX on Warp in batch mode ran 1.27x native at 1024 piles, 2.5x at 4096 and 3.0x at
+  6144-7168 (YCB piles: 5x); MJX-JAX ran 0.27x. On an H200 host whose CPU runs native 2.6x faster, Warp streamed
+  (below) ran 2.8x native (YCB 2.9x) and batch mode 1.35x.
 * ``slots=S`` (:meth:`PileGenerator.simulate_stream`, either backend): the piles stream through S worlds, each
-  pile through its own phases, with the same per-pile results. In batch mode MJX computed 2.7x the env-steps
-  the piles needed (frozen piles, phase boundaries that wait for the slowest pile).
+  pile through its own phases, with the same per-pile results. In batch mode MJX computed 2.75x the env-steps
+  the piles needed (frozen piles, phase boundaries that wait for the slowest pile); streaming 8 piles per world
+  computed 1.2x, and ran 2.05x batch mode's piles/s on Warp (:func:`default_slots`, :func:`default_batch`).
+* Visibility renders (1 + N per pile, one thread each) run in spawned processes: :class:`VisibilityPool`.
 
 Units: metres, seconds, radians; quaternions (w, x, y, z), poses ``T_world_obj`` of the object frame.
 """
@@ -75,6 +78,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import logging
+import multiprocessing as mp
 import os
 import time
 from typing import Any, Sequence
@@ -123,18 +127,22 @@ class PileParams:
     render_size: int = 128  # px, square top-down visibility renders
     mjx_collision: str = "grouped"  # MJX backend: "grouped" (pairs grouped by padded mesh shape) | "mjx" (MJX's driver)
     # | "warp" (MuJoCo Warp through MJX, impl="warp": its own broadphase / collision / solver; needs warp-lang)
-    warp_contacts: int = 0  # "warp": contacts per pile (the batch shares naconmax = B x this), njmax = 4 x this rows;
-    # 0: WARP_CONTACTS_PER_OBJECT x objects_per_pile (see warp_contacts_per_pile)
+    warp_contacts: int = 0  # "warp": contacts per world (the batch shares naconmax = B x this), njmax = 4 x this rows;
+    # 0: WARP_CONTACTS_PER_OBJECT x the objects in a world, parked slots included (see warp_contacts_per_world)
     warp_graph_mode: str = "default"  # "warp": one of WARP_GRAPH_MODES
-    mjx_donate: bool = False  # MJX: donate the batch state to each chunk program (XLA reuses its buffers in place, so
-    # Warp's default graph mode sees the same buffer addresses again and replays its graphs instead of capturing more)
+    mjx_donate: bool = True  # MJX: donate the batch state to each chunk program (XLA reuses its buffers in place, so
+    # Warp's default graph mode sees the same buffer addresses again and replays its graphs instead of capturing more;
+    # H200, Warp, 24576 piles through 6144 worlds: 251.5 piles/s donated against 239.4 not)
     mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "ebucket" (edge-count buckets 12/24/48/96/..) |
     # "bucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
 
-    @property
-    def warp_contacts_per_pile(self) -> int:
-        """Contacts per pile in MuJoCo Warp's buffer: ``warp_contacts`` or, if 0, WARP_CONTACTS_PER_OBJECT per object."""
-        return self.warp_contacts or WARP_CONTACTS_PER_OBJECT * self.objects_per_pile
+    def warp_contacts_per_world(self, n_slots: int) -> int:
+        """Contacts per world in MuJoCo Warp's buffer, for a model of ``n_slots`` object slots: ``warp_contacts`` or,
+        if 0, WARP_CONTACTS_PER_OBJECT per slot. Parked slots (per-pile composition: a slot for every class) rest on
+        the floor and have contacts too; with a slot per pile object (per-batch composition) this is 12 per object."""
+        if n_slots < self.objects_per_pile:
+            raise ValueError(f"n_slots={n_slots} is fewer than objects_per_pile={self.objects_per_pile}")
+        return self.warp_contacts or WARP_CONTACTS_PER_OBJECT * int(n_slots)
 
     def __post_init__(self):
         if self.objects_per_pile < 1:
@@ -183,6 +191,17 @@ class PileSpec:
     def take(self, rows) -> "PileSpec":
         rows = np.asarray(rows)
         return PileSpec(self.seed, self.index[rows], self.class_ids[rows], self.quat[rows], self.pos[rows], self.layer_z[rows])
+
+    @staticmethod
+    def concat(specs: Sequence["PileSpec"]) -> "PileSpec":
+        """One spec of the piles of ``specs`` in order (same seed and objects per pile)."""
+        if not specs:
+            raise ValueError("PileSpec.concat needs at least one spec")
+        if len({s.seed for s in specs}) != 1 or len({s.class_ids.shape[1] for s in specs}) != 1:
+            raise ValueError(f"PileSpec.concat: specs differ in seed or objects per pile: "
+                             f"{[(s.seed, s.class_ids.shape[1]) for s in specs]}")
+        return PileSpec(specs[0].seed, *(np.concatenate([getattr(s, f) for s in specs])
+                                         for f in ("index", "class_ids", "quat", "pos", "layer_z")))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -445,7 +464,8 @@ def resolve_backend(backend: str, mjx_collision: str = "auto") -> tuple[str, str
     Measured on one H100 host, 16 Xeon cores, 8 objects per pile, same piles (experiments/README.md, sessions 5-6):
     MJX on MuJoCo Warp (96 contacts per pile) 114-118 piles/s at 6144-7168 piles against native MuJoCo's 37-40 on
     all 16 cores (3.0-3.1x) for primitives, and 98-105 against 20 (4.9-5.1x) for the YCB set; MJX-JAX (grouped
-    collision, best levers) 9.8 against 36.6 (0.27x). So "auto" is MJX on Warp when JAX has a GPU and warp-lang
+    collision, best levers) 9.8 against 36.6 (0.27x). On an H200 host (session 7) Warp streamed through 6144 worlds
+    ran 279 against native's 100 piles/s (2.8x; YCB 155 against 54). So "auto" is MJX on Warp when JAX has a GPU and warp-lang
     imports, else native MuJoCo (MJX-JAX is slower than native on every device measured). An "auto" collision under
     an explicit backend="mjx" is "warp" when warp-lang imports, else "grouped". Raises ValueError for an unknown
     name. Warp needs large batches to be fast (1.3x native at 1024 piles): see :func:`default_batch`."""
@@ -469,22 +489,40 @@ def resolve_backend(backend: str, mjx_collision: str = "auto") -> tuple[str, str
     if mjx_collision not in ("auto", "warp") or not warp_available():
         why = "warp-lang is not installed" if mjx_collision == "auto" else f"mjx_collision={mjx_collision}"
         return "mujoco", coll, f"auto: GPU but {why}; MJX-JAX piles ran at 0.27x native on the H100"
-    return "mjx", "warp", "auto: GPU + warp-lang (MJX on MuJoCo Warp ran 3-5x native on the H100 at 6144 piles)"
+    return "mjx", "warp", "auto: GPU + warp-lang (MJX on MuJoCo Warp ran 2.8-5x native on H100 / H200 hosts)"
+
+
+WARP_STREAM_WORLDS = 6144  # worlds that MJX on Warp streams its piles through on a GPU (default_slots)
+WARP_STREAM_FACTOR = 8  # piles per world in one Warp call (default_batch = this x WARP_STREAM_WORLDS)
 
 
 def default_batch(backend: str, mjx_collision: str, platform: str = "gpu") -> int:
     """Piles per backend call that the measurements favour (resolved backend names, see :func:`resolve_backend`;
     ``platform``: JAX's device platform for MJX, e.g. ``jax.default_backend()``).
 
-    MuJoCo Warp on the H100 (8 objects per pile): 44.7 piles/s at 1024, 103 at 4096, 114 at 6144, 117 at 7168 (rate
-    flat from 6144); 8192 failed to allocate. Native MuJoCo's rate does not depend on the batch (it runs rollouts of
-    at most 256 piles over its threads), so its shards stay small (finished work is saved often); MJX-JAX's rate was
+    MuJoCo Warp (8 objects per pile), batch mode on the H100: 44.7 piles/s at 1024, 103 at 4096, 114 at 6144, 117 at
+    7168 (flat from 6144; 8192 failed to allocate). On the H200 host (session 7) batch mode ran 136 piles/s at 6144;
+    streamed through 6144 worlds (:func:`default_slots`), 4 piles per world ran 239-251 piles/s and 8 per world 279,
+    while 12288 worlds streaming 4 each ran 214. So Warp's calls take WARP_STREAM_FACTOR x WARP_STREAM_WORLDS piles
+    (49152; about 3 minutes on the H200). Native MuJoCo's rate does not depend on the batch (it runs rollouts of at
+    most 256 piles over its threads), so its shards stay small (finished work is saved often); MJX-JAX's rate was
     flat from 1024 on the H100 (session 1). MJX on a CPU runs hundreds of times slower than native: small shards."""
     if backend not in ("mujoco", "mjx"):
         raise ValueError(f"backend={backend!r}: expected a resolved backend, 'mujoco' or 'mjx'")
     if backend == "mujoco" or platform != "gpu":
         return 32
-    return 6144 if mjx_collision == "warp" else 1024
+    return WARP_STREAM_FACTOR * WARP_STREAM_WORLDS if mjx_collision == "warp" else 1024
+
+
+def default_slots(backend: str, mjx_collision: str, platform: str = "gpu") -> int | None:
+    """Worlds to stream a call's piles through (``slots`` of :meth:`PileGenerator.simulate`), None for batch mode.
+
+    MJX on Warp on a GPU: WARP_STREAM_WORLDS (streaming ran 2.05x batch mode's piles/s on the H200 at 8 piles per
+    world, same pile quality). Native MuJoCo steps only unsettled piles, so streaming gains it nothing; MJX-JAX's
+    streaming is not measured: batch mode."""
+    if backend not in ("mujoco", "mjx"):
+        raise ValueError(f"backend={backend!r}: expected a resolved backend, 'mujoco' or 'mjx'")
+    return WARP_STREAM_WORLDS if backend == "mjx" and mjx_collision == "warp" and platform == "gpu" else None
 
 
 def _require_mjx():
@@ -942,7 +980,7 @@ class _MjxSim:
                 self.jax.block_until_ready(self.d.qpos)
         if self.warp:
             check_buffer_overflows(self.d._impl.overflow, "piles", f"PileParams.warp_contacts (now {self.warp_contacts} "
-                                   "contacts per pile; config key warp_contacts of gen_piles / bench_piles)")
+                                   "contacts per world; config key warp_contacts of gen_piles / bench_piles)")
         self.raw_steps += self.B * nsteps
 
     def get(self):
@@ -951,6 +989,91 @@ class _MjxSim:
 
     def close(self):
         pass
+
+
+# ------------------------------------------------------------------------------------------------ visibility workers
+
+_VIS_WORKER: dict = {}  # state of one spawned VisibilityPool worker process: its object set, params, generators
+
+
+def _vis_init(object_set, params) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    _VIS_WORKER.update(object_set=object_set, params=params, gens={})
+
+
+def _vis_job(job: tuple) -> np.ndarray:
+    """Visibility of one chunk in a worker: job = (class ids of the generator's set, qpos (n, nq), class_ids (n, N))."""
+    ids, qpos, class_ids = job
+    gens = _VIS_WORKER["gens"]
+    if ids not in gens:
+        full = _VIS_WORKER["object_set"]
+        sub = full if tuple(full.ids) == ids else type(full)(f"{full.name}{list(ids)}", tuple(full.by_id(i) for i in ids))
+        gens[ids] = PileGenerator(sub, _VIS_WORKER["params"])
+    return gens[ids].visibility(qpos, class_ids)
+
+
+class VisibilityJob:
+    """Visibility of one batch of piles being rendered by a :class:`VisibilityPool`; :meth:`get` waits for it."""
+
+    def __init__(self, parts: list, B: int, N: int):
+        self._parts, self.shape = parts, (B, N)
+
+    def ready(self) -> bool:
+        return all(p.ready() for p in self._parts)
+
+    def get(self) -> np.ndarray:
+        """(B, N) float32 visibility, in the order of the submitted piles; re-raises a worker's exception."""
+        if not self._parts:
+            return np.zeros(self.shape, np.float32)
+        return np.concatenate([p.get() for p in self._parts]).astype(np.float32)
+
+
+class VisibilityPool:
+    """:meth:`PileGenerator.visibility` of settled piles in ``workers`` spawned processes, one renderer each.
+
+    Visibility renders each pile 1 + N times on one thread (0.32 s per 8-object pile at 128 px on the 2-core dev CPU
+    with software GL), so a label job that renders in the simulating process waits on it. A job submits a batch here
+    and simulates the next one while it renders. ``object_set``: the job's whole set (sent to each worker once);
+    :meth:`submit` takes the generator of any subset of it (per-batch compositions). Same function on the same
+    qpos, so the numbers equal the in-process call. Workers are spawned (not forked: the parent may hold a CUDA
+    context); MUJOCO_GL defaults to egl in them. Use as a context manager or call :meth:`close`."""
+
+    def __init__(self, object_set, params: PileParams, workers: int, chunk: int = 32):
+        if workers < 1 or chunk < 1:
+            raise ValueError(f"workers and chunk must be >= 1, got workers={workers}, chunk={chunk}")
+        self.object_set, self.workers, self.chunk = object_set, int(workers), int(chunk)
+        self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_vis_init, initargs=(object_set, params))
+
+    def submit(self, gen: "PileGenerator", qpos: np.ndarray, class_ids: np.ndarray) -> VisibilityJob:
+        """Start rendering piles qpos (B, gen.physics.nq) with class_ids (B, N) of ``gen`` (a generator on a subset of
+        this pool's object set, with the pool's params); returns at once."""
+        qpos, class_ids = np.asarray(qpos, np.float64), np.asarray(class_ids)
+        if qpos.ndim != 2 or qpos.shape[1] != gen.physics.nq or class_ids.ndim != 2 or len(class_ids) != len(qpos):
+            raise ValueError(f"qpos must be (B, {gen.physics.nq}) and class_ids (B, N), got {qpos.shape} and {class_ids.shape}")
+        unknown = sorted(set(gen.object_set.ids) - set(self.object_set.ids))
+        if unknown:
+            raise ValueError(f"generator classes {unknown} are not in this pool's object set {self.object_set.name!r}")
+        if self._pool is None:
+            raise RuntimeError("VisibilityPool is closed")
+        ids = tuple(int(i) for i in gen.object_set.ids)
+        parts = [self._pool.apply_async(_vis_job, ((ids, qpos[a : a + self.chunk], class_ids[a : a + self.chunk]),))
+                 for a in range(0, len(qpos), self.chunk)]
+        return VisibilityJob(parts, *class_ids.shape)
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self) -> "VisibilityPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if exc[0] is not None and self._pool is not None:
+            self._pool.terminate()  # an error in the job: do not wait for renders nobody will read
+            self._pool = None
+        self.close()
 
 
 # ------------------------------------------------------------------------------------------------ pipeline
@@ -1061,7 +1184,7 @@ class PileGenerator:
             raise ValueError("contacts_every is a native-backend (mujoco) option")
         if backend == "mjx":
             return _MjxSim(self.physics, B, compiler_options=compiler_options, collision=self.params.mjx_collision,
-                           pad=self.params.mjx_pad, warp_contacts=self.params.warp_contacts_per_pile,
+                           pad=self.params.mjx_pad, warp_contacts=self.params.warp_contacts_per_world(self.info.n_slots),
                            warp_graph_mode=self.params.warp_graph_mode, donate=self.params.mjx_donate)
         raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
 
@@ -1103,14 +1226,17 @@ class PileGenerator:
 
     def simulate(
         self, spec: PileSpec, backend: str = "mujoco", nthread: int | None = None, sim=None, compiler_options: dict | None = None,
-        slots: int | None = None,
+        slots: int | None = None, on_chunk=None,
     ):
         """Drop + settle + region retries. Returns (spec_final, qpos (B,nq), dict of per-pile diagnostics).
 
         ``sim``: a simulator from :meth:`make_sim` for ``len(spec)`` piles to reuse (else one is made).
-        ``slots``: stream the piles through that many worlds instead (:meth:`simulate_stream`, same results)."""
+        ``slots``: stream the piles through that many worlds instead (:meth:`simulate_stream`, same results;
+        ``on_chunk`` is its progress callback)."""
         if slots is not None:
-            return self.simulate_stream(spec, slots, backend, nthread, compiler_options, sim=sim)
+            return self.simulate_stream(spec, slots, backend, nthread, compiler_options, sim=sim, on_chunk=on_chunk)
+        if on_chunk is not None:
+            raise ValueError("on_chunk needs slots (streaming): batch mode finishes all piles at once")
         p = self.params
         B, N = self._check_spec(spec)
         sim, own = self._sim_for(sim, B, backend, nthread, compiler_options, f"spec has {B} piles")
@@ -1152,7 +1278,7 @@ class PileGenerator:
         return spec, qpos, {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": speed}
 
     def simulate_stream(self, spec: PileSpec, slots: int, backend: str = "mujoco", nthread: int | None = None,
-                        compiler_options: dict | None = None, sim=None):
+                        compiler_options: dict | None = None, sim=None, on_chunk=None):
         """:meth:`simulate` with the piles streamed through ``slots`` simulated worlds; same returns.
 
         A world whose pile has finished (settled or out of steps after its last retry) takes the next pile of
@@ -1163,7 +1289,12 @@ class PileGenerator:
         Per pile this is the same computation as :meth:`simulate` (same chunks, phase limits, retries and
         resampling; worlds are independent), so the results equal batch mode's (test: native, bit for bit).
         ``stop_fraction`` does not apply (nothing waits for the slowest pile). ``sim``: a simulator from
-        :meth:`make_sim` for ``min(slots, len(spec))`` worlds to reuse (else one is made and closed)."""
+        :meth:`make_sim` for ``min(slots, len(spec))`` worlds to reuse (else one is made and closed).
+
+        ``on_chunk(spec, qpos, diag, finished)``, if given, is called after every chunk in which piles finished:
+        the current spec (objects re-sampled so far), qpos (B, nq) of the finished piles, the diagnostics dict of the
+        return value so far and ``finished`` (B,) bool. Rows where ``finished`` is set are final, so a long job can
+        write its results in parts while the stream goes on (``experiments.gen_piles`` streams a whole job)."""
         p = self.params
         B, N = self._check_spec(spec)
         if slots < 1:
@@ -1178,21 +1309,34 @@ class PileGenerator:
         bin_out[self.info.bin_mocap_id] = scn.BIN_AWAY
         steps, replaced, retries = np.zeros(B, np.int64), np.zeros(B, np.int32), np.zeros(B, np.int32)
         final_q, final_speed = np.zeros((B, self.physics.nq)), np.zeros(B)
+        finished = np.zeros(B, bool)
+        diag = {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": final_speed}  # filled in place
         pile = np.full(S, -1)  # pile of each world (-1: idle)
         phase = np.zeros(S, np.int8)  # 0: drop with the bin, 1: settle without it
         done_steps = np.zeros(S, np.int64)  # steps of the current phase
 
+        updates: list[tuple] = []  # this chunk's world restarts, sent to the simulator as one set_state
+
         def start(worlds: np.ndarray, piles_: np.ndarray):  # (re)drop piles_ in worlds
-            sim.set_state(worlds, self.full_qpos(spec.class_ids[piles_], spec.quat[piles_], spec.pos[piles_]),
-                          np.zeros((len(worlds), nv)), np.repeat(bin_in[None], len(worlds), 0))
+            updates.append((worlds, self.full_qpos(spec.class_ids[piles_], spec.quat[piles_], spec.pos[piles_]),
+                            np.zeros((len(worlds), nv)), np.repeat(bin_in[None], len(worlds), 0)))
             pile[worlds], phase[worlds], done_steps[worlds] = piles_, 0, 0
 
+        def flush():  # the worlds of one chunk's updates are distinct (each world ends one phase per chunk)
+            if updates:
+                sim.set_state(*(np.concatenate(x) for x in zip(*updates)))
+                updates.clear()
+
+        advance_s = 0.0
         try:
             start(np.arange(S), np.arange(S))
             nxt = S  # next pile of spec to start
             while (pile >= 0).any():
+                flush()
                 active = pile >= 0
+                ta = time.perf_counter()
                 sim.advance(p.chunk_steps, active)
+                advance_s += time.perf_counter() - ta
                 w = np.flatnonzero(active)
                 steps[pile[w]] += p.chunk_steps
                 done_steps[w] += p.chunk_steps
@@ -1203,7 +1347,7 @@ class PileGenerator:
                 in_drop = phase[ended] == 0
                 dropped, settled = ended[in_drop], ended[~in_drop]
                 if dropped.size:  # bin away, keep the velocities
-                    sim.set_state(dropped, qpos[dropped], qvel[dropped], np.repeat(bin_out[None], dropped.size, 0))
+                    updates.append((dropped, qpos[dropped], qvel[dropped], np.repeat(bin_out[None], dropped.size, 0)))
                     phase[dropped], done_steps[dropped] = 1, 0
                 if not settled.size:
                     continue
@@ -1226,16 +1370,20 @@ class PileGenerator:
                     continue
                 final_q[fin] = qpos[fw]
                 final_speed[fin] = self.object_speeds(qvel[fw], spec.class_ids[fin]).max(1)
+                finished[fin] = True
                 pile[fw] = -1
                 k = min(len(fw), B - nxt)
                 if k:
                     start(fw[:k], np.arange(nxt, nxt + k))
                     nxt += k
-            self.stats = {**_sim_stats(sim, t0), "slots": S}
+                if on_chunk is not None:
+                    on_chunk(spec, final_q, diag, finished)
+            st = _sim_stats(sim, t0)  # host_s: the loop's own work (reads, settle checks, refills), not stepping
+            self.stats = {**st, "slots": S, "advance_s": advance_s, "host_s": st["sim_s"] - advance_s}
         finally:
             if own:
                 sim.close()
-        return spec, final_q, {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": final_speed}
+        return spec, final_q, diag
 
     def penetration(self, qpos: np.ndarray, class_ids: np.ndarray) -> np.ndarray:
         """(B,) deepest penetration (m, >= 0) of contacts touching a pile object, bin removed."""

@@ -12,6 +12,7 @@ edges - moves it by more than that; the issue's 1 cm over 32 piles is run by ben
 import dataclasses
 import json
 import os
+import pathlib
 import sys
 import time
 
@@ -219,15 +220,25 @@ def test_warp_backend_reproduces_native(mjx_case):
     rn = piles.PileGenerator(two, dataclasses.replace(pw, warp_graph_mode="none")).run(sub, backend="mjx", render=False)
     np.testing.assert_array_equal(rn.steps, r.steps)
     np.testing.assert_allclose(rn.pos, r.pos, atol=1e-6)
-    # donating the batch state to each chunk reuses its buffers, with the same piles
-    rd = piles.PileGenerator(two, dataclasses.replace(pw, mjx_donate=True)).run(sub, backend="mjx", render=False)
+    # donating the batch state to each chunk (the default) reuses its buffers, with the same piles as not donating
+    assert pw.mjx_donate
+    rd = piles.PileGenerator(two, dataclasses.replace(pw, mjx_donate=False)).run(sub, backend="mjx", render=False)
     np.testing.assert_array_equal(rd.steps, r.steps)
     np.testing.assert_allclose(rd.pos, r.pos, atol=1e-6)
     with pytest.raises(ValueError, match="warp_graph_mode must be one of"):
         dataclasses.replace(p, warp_graph_mode="cuda")
     with pytest.raises(ValueError, match="warp_contacts must be >= 1"):
         dataclasses.replace(p, mjx_collision="warp", warp_contacts=-1)
-    assert p.warp_contacts_per_pile == piles.WARP_CONTACTS_PER_OBJECT * 2 and pw.warp_contacts_per_pile == 64
+    assert p.warp_contacts_per_world(2) == piles.WARP_CONTACTS_PER_OBJECT * 2 and pw.warp_contacts_per_world(2) == 64
+    assert p.warp_contacts_per_world(10) == piles.WARP_CONTACTS_PER_OBJECT * 10  # parked slots count
+    with pytest.raises(ValueError, match="fewer than objects_per_pile"):
+        p.warp_contacts_per_world(1)
+    # per-pile composition: a slot for every class of the set, the unused ones parked on the floor with contacts of
+    # their own, so the default buffer counts every slot (12 per object of the pile overflowed on a 10-class set)
+    one = piles.PileGenerator(two, dataclasses.replace(pw, objects_per_pile=1, warp_contacts=0))
+    sim = one.make_sim("mjx", 1)
+    assert sim.warp_contacts == 2 * piles.WARP_CONTACTS_PER_OBJECT  # the pile's object + the parked one
+    sim.close()
     # a buffer too small for the flat pile (two objects resting on faces: >= 3 floor contacts each) raises, naming
     # the key, instead of settling piles without their contacts
     tiny = dataclasses.replace(pw, warp_contacts=2)
@@ -374,11 +385,17 @@ def test_gen_piles_cli_resume(tmp_path):
     a0 = dict(np.load(out / "piles_00000.npz"))
     assert a0["class_ids"].shape == (2, 2) and a0["quat"].shape == (2, 2, 4) and a0["visibility"].shape == (2, 2)
     assert np.all(a0["stable"]) and np.all(a0["max_penetration"] < 5e-3)
-    # slots=1 streams each shard through one world: the same piles
-    gen_piles.main(_cli_args(tmp_path / "streamed", 2, slots=1, contact_sheet=0))
+    # slots=1 streams each shard through one world, and render_workers=2 renders visibility in two spawned processes
+    # while the next shard simulates: the same piles, the same visibility
+    gen_piles.main(_cli_args(tmp_path / "streamed", 3, slots=1, contact_sheet=0, render_workers=2))
     s0 = dict(np.load(tmp_path / "streamed" / "piles_00000.npz"))
     for k in ("class_ids", "quat", "pos", "steps", "visibility"):
         np.testing.assert_array_equal(s0[k], a0[k], err_msg=k)
+    assert np.all(np.isfinite(s0["visibility"])) and s0["visibility"].max() > 0.5
+    info = json.loads((tmp_path / "streamed" / "manifest.json").read_text())["items"]["piles_00001.npz"]
+    assert info["count"] == 1 and info["sim_seconds"] > 0 and info["render_wait_seconds"] >= 0
+    with pytest.raises(ValueError, match="slots must be >= 1, 0 .by backend. or -1"):
+        gen_piles.main(_cli_args(tmp_path / "bad", 2, slots=-2))
     # interruption: shard 0 written but not recorded, a crashed temp file left; then extend to n=5:
     # shard 0 is redone (identically), the short shard 1 is redone with 2 piles, shard 2 is new
     old = [dict(np.load(out / f"piles_{k:05d}.npz")) for k in range(2)]
@@ -494,7 +511,11 @@ def test_resolve_backend(monkeypatch):
     assert piles.resolve_backend("mjx")[1] == ("warp" if warp_available() else "grouped")
     with pytest.raises(ValueError, match="backend='bullet' unknown; valid: auto, mujoco, mjx"):
         piles.resolve_backend("bullet")
-    assert piles.default_batch("mjx", "warp") == 6144 and piles.default_batch("mjx", "grouped") == 1024
+    assert piles.default_batch("mjx", "warp") == 8 * 6144 and piles.default_batch("mjx", "grouped") == 1024
+    assert piles.default_slots("mjx", "warp") == 6144 and piles.default_slots("mjx", "warp", "cpu") is None
+    assert piles.default_slots("mjx", "grouped") is None and piles.default_slots("mujoco", "warp") is None
+    with pytest.raises(ValueError, match="resolved backend"):
+        piles.default_slots("auto", "warp")
     assert piles.default_batch("mjx", "warp", "cpu") == 32
     with pytest.raises(ValueError, match="resolved backend"):
         piles.default_batch("auto", "warp")
@@ -513,6 +534,71 @@ def test_resolve_backend(monkeypatch):
     assert out_of_memory(other, "x") is other
 
 
+def test_gen_piles_streams_whole_job_and_resumes(tmp_path, monkeypatch):
+    """slots > 0 with per-pile composition streams the whole job through the worlds (refills cross shard boundaries):
+    every shard equals batch mode's, each is written once its piles are done, and a crash after the first shard is
+    written loses nothing: the rerun does the remaining shards only, with the same piles."""
+    from experiments import gen_piles
+    from sim import io as sio
+
+    ref = tmp_path / "batch"
+    gen_piles.main(_cli_args(ref, 5, slots=-1, contact_sheet=0))
+    keys = [f"piles_{k:05d}.npz" for k in range(3)]
+    want = [dict(np.load(ref / k)) for k in keys]
+    real_save, calls = sio.atomic_save_npz, []
+
+    def crash_on_second_shard(path, **arrays):
+        calls.append(pathlib.Path(path).name)
+        if len(calls) == 2:
+            raise OSError("disk full (injected)")
+        real_save(path, **arrays)
+
+    out = tmp_path / "streamed"
+    monkeypatch.setattr(sio, "atomic_save_npz", crash_on_second_shard)
+    with pytest.raises(OSError, match="injected"):
+        gen_piles.main(_cli_args(out, 5, slots=2, contact_sheet=0))
+    monkeypatch.setattr(sio, "atomic_save_npz", real_save)
+    assert calls[0] == keys[0] and sorted(json.loads((out / "manifest.json").read_text())["items"]) == keys[:1]
+    s = gen_piles.main(_cli_args(out, 5, slots=2, contact_sheet=0))
+    assert s["new_shards"] == 2 and s["piles"] == 5
+    for k, w in zip(keys, want):
+        got = dict(np.load(out / k))
+        for f in w:
+            np.testing.assert_array_equal(got[f], w[f], err_msg=f"{k} {f}")
+
+
+def test_visibility_pool_equals_in_process(prims):
+    """VisibilityPool (spawned render processes) gives exactly PileGenerator.visibility, for the whole set and for a
+    subset generator (per-batch compositions), in the submitted order; bad input is refused with its reason."""
+    p = piles.PileParams(objects_per_pile=3, bin=scene.BinSpec(half_size=(0.15, 0.15), height=0.3), drop_steps=300,
+                         settle_steps=300, max_retries=0, render_size=32)
+    gen = piles.PileGenerator(prims, p)
+    sub = piles.PileGenerator(piles.batch_composition(prims, 3, 0, 1), p)
+    out = {}
+    for name, g in (("full", gen), ("sub", sub)):
+        spec = piles.sample_pile_specs(g.object_set, 5, seed=2, params=p)
+        spec_f, qpos, _ = g.simulate(spec, backend="mujoco", nthread=2)
+        out[name] = (g, qpos, spec_f.class_ids, g.visibility(qpos, spec_f.class_ids))
+    with piles.VisibilityPool(prims, p, workers=2, chunk=2) as pool:
+        jobs = {k: pool.submit(g, q, c) for k, (g, q, c, _) in out.items()}  # both in flight at once
+        for k, (_, _, _, want) in out.items():
+            got = jobs[k].get()
+            assert got.shape == want.shape == (5, 3) and got.dtype == np.float32
+            np.testing.assert_array_equal(got, want, err_msg=k)
+            assert want.max() > 0.5
+        g, q, c, _ = out["full"]
+        with pytest.raises(ValueError, match=r"qpos must be \(B, %d\)" % g.physics.nq):
+            pool.submit(g, q[:, :-1], c)
+        other = piles.PileGenerator(objects.ObjectSet("other", (dataclasses.replace(prims.classes[0], class_id=99),)),
+                                    dataclasses.replace(p, objects_per_pile=1))
+        with pytest.raises(ValueError, match=r"generator classes \[99\] are not in"):
+            pool.submit(other, np.zeros((1, other.physics.nq)), np.full((1, 1), 99))
+    with pytest.raises(RuntimeError, match="closed"):
+        pool.submit(g, q, c)
+    with pytest.raises(ValueError, match="workers and chunk must be >= 1"):
+        piles.VisibilityPool(prims, p, workers=0)
+
+
 def test_streamed_piles_equal_batch(prims):
     """Streaming piles through fewer worlds (``slots``) gives every pile exactly the batch-mode result: same
     steps, retries, replaced objects and final poses (native MuJoCo is deterministic per pile), including piles
@@ -524,7 +610,9 @@ def test_streamed_piles_equal_batch(prims):
     batch = gen.run(spec, backend="mujoco", render=False, nthread=2)
     assert batch.retries.sum() > 0  # the retry path is exercised
     stream = gen.run(spec, backend="mujoco", render=False, nthread=2, slots=3)
-    assert gen.stats["slots"] == 3
+    st = gen.stats
+    assert st["slots"] == 3 and st["advance_s"] > 0 and st["host_s"] >= 0
+    assert st["advance_s"] + st["host_s"] == pytest.approx(st["sim_s"])
     for f in ("steps", "retries", "replaced", "class_ids", "quat", "pos", "stable", "inside", "max_speed"):
         np.testing.assert_array_equal(getattr(stream, f), getattr(batch, f), err_msg=f)
     with pytest.raises(ValueError, match="slots must be >= 1"):

@@ -13,15 +13,16 @@
 #              object) at WB piles (default 6144: 3.0x / 5.0x native in session 6), native on the first PILES_B piles;
 #              only where warp-lang is installed (2 parts: experiments/device/warp_parts.sh). Warp builds its kernels on
 #              the first run (177 s on a fresh machine, outside the timing; .warp/kernels.tgz carries them)
-#   piles_warp_stream Warp piles streamed: 4x WB piles through WB worlds (bench_piles mjx_slots=; session 6 streamed
-#              before set_state was one fixed-shape program and ran at 0.4x batch mode's world-steps; dev CPU count:
-#              1.27 world-steps per useful step at 4x, 1.60 at 2x, 2.75 in batch mode)
+#   piles_warp_stream  Warp piles streamed (the gen_piles default since session 7): 8x WB piles through WB worlds
+#              (H200, session 7: 279 piles/s = 2.8x native; batch mode 136 = 1.35x); bench_piles mjx_slots=, donated
+#   ycb_warp_stream    the YCB set streamed, 4x WB piles through WB worlds (H200: 2.86x native)
+#   piles_warp_stream16 16x WB piles through WB worlds: less tail (the last wave's empty worlds) than 8x
 #   piles_warp_staged / piles_warp_nograph  Warp's CUDA graph mode: staged (one graph on fixed staging buffers) at
 #              WB and 8192 piles; none (kernels launched one by one) at WB
-#   piles_warp_donate  default graph mode, batch state donated to each chunk program (buffers reused in place), WB
-#              and 8192 piles
-#   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend and batch, per-pile classes,
-#              visibility renders) on WB piles of 8 primitives
+#   piles_warp_donate  default graph mode, batch state donated to each chunk program (the default since session 7),
+#              WB and 8192 piles in batch mode
+#   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend, 8x WB piles per shard streamed
+#              through WB worlds, per-pile classes, visibility in render worker processes) on 8x WB piles of 8 primitives
 #   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
 # STEPS="piles_warp ycb_warp" runs only the named steps (e.g. the last call of a lease, once warp is installed).
 # Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
@@ -53,8 +54,12 @@ if python3 -c "import warp" 2>/dev/null; then
   step piles_warp 400 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp out=$R/piles_warp/bench_piles.json
   [ -d "$YCB_DIR" ] && step ycb_warp 200 $P objects=ycb objects_dir=$YCB_DIR batches=[$WB] backends=[mjx,mujoco] \
     native_piles=$PY mjx_collision=warp out=$R/ycb_warp/bench_piles.json
-  step piles_warp_stream 260 $P batches=[$(( WB * 4 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
+  step piles_warp_stream 260 $P batches=[$(( WB * 8 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
     mjx_collision=warp out=$R/piles_warp_stream/bench_piles.json
+  [ -d "$YCB_DIR" ] && step ycb_warp_stream 240 $P objects=ycb objects_dir=$YCB_DIR batches=[$(( WB * 4 ))] \
+    mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PY mjx_collision=warp out=$R/ycb_warp_stream/bench_piles.json
+  step piles_warp_stream16 420 $P batches=[$(( WB * 16 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
+    mjx_collision=warp out=$R/piles_warp_stream16/bench_piles.json
   # Warp's CUDA graph mode (MJX default "warp": a graph per set of buffer addresses), at WB piles and at 8192 (4/3 WB),
   # which failed to allocate in session 6 with at most 7.4 GB of the GPU in use
   step piles_warp_staged 270 $P batches=[$WB,$(( WB * 4 / 3 ))] backends=[mjx,mujoco] native_piles=$(( PB / 2 )) \
@@ -62,9 +67,10 @@ if python3 -c "import warp" 2>/dev/null; then
   # the default graph mode with the state donated to each chunk (XLA reuses the buffers: the same addresses again)
   step piles_warp_donate 250 $P batches=[$WB,$(( WB * 4 / 3 ))] backends=[mjx,mujoco] native_piles=$(( PB / 2 )) \
     mjx_collision=warp mjx_donate=true out=$R/piles_warp_donate/bench_piles.json
+  # (piles_warp / ycb_warp / staged / nograph run with the default mjx_donate=true; add mjx_donate=false to compare)
   step piles_warp_nograph 200 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
     warp_graph_mode=none out=$R/piles_warp_nograph/bench_piles.json
-  step gen_piles_warp 200 python3 -m experiments.gen_piles out=$R/gen_piles_warp n=$WB objects_per_pile=$OBJ nthread=$NT \
+  step gen_piles_warp 420 python3 -m experiments.gen_piles out=$R/gen_piles_warp n=$(( WB * 8 )) objects_per_pile=$OBJ nthread=$NT \
     jax_cache_dir=$J $GS
   # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
   # (per-class groups of a mixed batch: 2x the MJX-JAX batch so that each of the 14 groups has ~9k drops)
