@@ -2,13 +2,15 @@
 objects_dir=PATH backend=auto|mjx|mujoco seed=INT objects_per_pile=INT batch=INT ...`` (configs/gen_piles.yaml).
 
 ``backend=auto`` (default) runs the measured faster backend of this machine (:func:`sim.piles.resolve_backend`): MJX
-on MuJoCo Warp where JAX has a GPU and warp-lang is installed (3x native MuJoCo on all 16 cores of an H100 host at
-6144 eight-primitive piles, 5x for YCB piles), else native MuJoCo on all CPU cores. The backend each shard ran on is
+on MuJoCo Warp where JAX has a GPU and warp-lang is installed (streamed: 2.8x native MuJoCo on all 16 cores of an
+H200 host for eight-primitive piles, 2.9x for YCB; batch mode 3x on an H100 host with a slower CPU), else native
+MuJoCo on all CPU cores. The backend each shard ran on is
 in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: 49152
 piles per call on Warp, 32 on native) or, when resuming, the job's own; ``slots=0`` streams Warp's piles through 6144
 worlds (:func:`sim.piles.default_slots`). Visibility renders run in ``render_workers`` spawned processes while the next
 shard simulates (:class:`sim.piles.VisibilityPool`); the manifest records each shard's simulation and render-wait
-seconds.
+seconds. With streaming and per-pile composition (one model for the whole job) the whole job is one stream: worlds
+refill across shard boundaries and each shard is written as soon as its piles are done.
 
 Output folder ``out``:
 * ``piles_{k:05d}.npz``: shard ``k`` = piles ``k*batch .. (k+1)*batch-1`` (the last one may be shorter),

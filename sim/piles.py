@@ -1041,7 +1041,7 @@ class VisibilityPool:
     def __init__(self, object_set, params: PileParams, workers: int, chunk: int = 32):
         if workers < 1 or chunk < 1:
             raise ValueError(f"workers and chunk must be >= 1, got workers={workers}, chunk={chunk}")
-        self.object_set, self.workers, self.chunk = object_set, int(workers), int(chunk)
+        self.object_set, self.params, self.workers, self.chunk = object_set, params, int(workers), int(chunk)
         self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_vis_init, initargs=(object_set, params))
 
     def submit(self, gen: "PileGenerator", qpos: np.ndarray, class_ids: np.ndarray) -> VisibilityJob:
@@ -1053,6 +1053,9 @@ class VisibilityPool:
         unknown = sorted(set(gen.object_set.ids) - set(self.object_set.ids))
         if unknown:
             raise ValueError(f"generator classes {unknown} are not in this pool's object set {self.object_set.name!r}")
+        if gen.params != self.params:
+            raise ValueError("the generator's PileParams differ from this pool's (render size, bin, ...): its "
+                             "visibility would be rendered with the wrong scene")
         if self._pool is None:
             raise RuntimeError("VisibilityPool is closed")
         ids = tuple(int(i) for i in gen.object_set.ids)

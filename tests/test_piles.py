@@ -593,6 +593,9 @@ def test_visibility_pool_equals_in_process(prims):
                                     dataclasses.replace(p, objects_per_pile=1))
         with pytest.raises(ValueError, match=r"generator classes \[99\] are not in"):
             pool.submit(other, np.zeros((1, other.physics.nq)), np.full((1, 1), 99))
+        bigger = piles.PileGenerator(prims, dataclasses.replace(p, render_size=64))
+        with pytest.raises(ValueError, match="PileParams differ"):
+            pool.submit(bigger, q, c)
     with pytest.raises(RuntimeError, match="closed"):
         pool.submit(g, q, c)
     with pytest.raises(ValueError, match="workers and chunk must be >= 1"):
