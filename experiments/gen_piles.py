@@ -7,8 +7,8 @@ H200 host for eight-primitive piles, 2.9x for YCB; batch mode 3x on an H100 host
 MuJoCo on all CPU cores. The backend each shard ran on is
 in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: 49152
 piles per call on Warp, 32 on native) or, when resuming, the job's own; ``slots=0`` streams Warp's piles through 6144
-worlds (:func:`sim.piles.default_slots`). Visibility renders run in ``render_workers`` spawned processes while the next
-shard simulates (:class:`sim.piles.VisibilityPool`); the manifest records each shard's simulation and render-wait
+worlds (:func:`sim.piles.default_slots`). Visibility renders and pile sampling run in ``workers`` spawned processes, the renders while the
+simulation goes on (:class:`sim.piles.PileWorkers`); the manifest records each shard's simulation and render-wait
 seconds. With streaming and per-pile composition (one model for the whole job) the whole job is one stream: worlds
 refill across shard boundaries and each shard is written as soon as its piles are done.
 
@@ -48,7 +48,7 @@ from sim import piles, scene
 from sim._warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
-_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir", "slots", "render_workers")  # do not change piles
+_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir", "slots", "workers")  # do not change piles
 
 
 def load_objects(cfg):
@@ -125,9 +125,9 @@ def main(argv=None) -> dict:
     cfg = load_config("gen_piles", sys.argv[1:] if argv is None else argv)
     if cfg.n < 1 or cfg.batch < 0:
         raise ValueError(f"n must be >= 1 and batch >= 1 (or 0: by backend), got n={cfg.n}, batch={cfg.batch}")
-    if cfg.slots < -1 or cfg.render_workers < 0:
-        raise ValueError(f"slots must be >= 1, 0 (by backend) or -1 (batch mode), and render_workers >= 0; got "
-                         f"slots={cfg.slots}, render_workers={cfg.render_workers}")
+    if cfg.slots < -1 or cfg.workers < 0:
+        raise ValueError(f"slots must be >= 1, 0 (by backend) or -1 (batch mode), and workers >= 0; got "
+                         f"slots={cfg.slots}, workers={cfg.workers}")
     if cfg.backend in ("auto", "mjx") and cfg.mjx_collision in ("auto", "warp"):
         leave_gpu_memory_for_warp()  # before JAX's first device use
     backend, collision, why = piles.resolve_backend(cfg.backend, cfg.mjx_collision)
@@ -177,9 +177,13 @@ def main(argv=None) -> dict:
         if (shards.items.get(keys[k]) or {}).get("count", 0) < counts[k] or not (out / keys[k]).exists()
     ]
     nthread = cfg.nthread or None
-    n_render = sum(counts[k] for k in todo) if cfg.render else 0
-    workers = cfg.render_workers or (min(os.cpu_count() or 1, 16) if n_render > 256 else 1)
-    use_pool = bool(n_render) and workers > 1
+    n_todo = sum(counts[k] for k in todo)
+    workers = cfg.workers or (min(os.cpu_count() or 1, 16) if n_todo > 256 else 1)
+
+    def sample(gen, k: int) -> piles.PileSpec:  # shard k's piles (in the worker processes if there are any)
+        if pool is not None:
+            return pool.sample_specs(gen, counts[k], cfg.seed, start=k * cfg.batch)
+        return piles.sample_pile_specs(gen.object_set, counts[k], cfg.seed, params, start=k * cfg.batch)
     t0 = time.perf_counter()
     pending: list[dict] = []  # measured shards whose visibility renders while the simulation goes on
 
@@ -208,7 +212,7 @@ def main(argv=None) -> dict:
 
     def measured(k, gen, spec_f, qpos, diag, sim_s) -> None:  # shard k's piles are done: measure, start its renders
         res = gen.measure(spec_f, qpos, diag, render=cfg.render and pool is None)
-        job = pool.submit(gen, qpos, spec_f.class_ids) if pool is not None else None
+        job = pool.visibility(gen, qpos, spec_f.class_ids) if pool is not None and cfg.render else None
         pending.append({"k": k, "start": k * cfg.batch, "b": counts[k], "res": res, "job": job, "sim_s": sim_s})
 
     def finish_ready(block: bool) -> None:
@@ -217,14 +221,13 @@ def main(argv=None) -> dict:
             pending.remove(p)
 
     # a worker's error re-raises at its shard's finish(); leaving the block then stops the other renders
-    with piles.VisibilityPool(oset, params, workers) if use_pool else contextlib.nullcontext() as pool, \
+    with piles.PileWorkers(oset, params, workers) if workers > 1 else contextlib.nullcontext() as pool, \
             tqdm(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
         if slots and cfg.composition == "per_pile" and todo:
             # one stream for the whole job (one model): worlds refill across shard boundaries, so only the job's
             # last piles leave worlds idle; each shard is measured and written as soon as all its piles are done
             gen = generator(0)
-            spec = piles.PileSpec.concat([piles.sample_pile_specs(gen.object_set, counts[k], cfg.seed, params,
-                                                                  start=k * cfg.batch) for k in todo])
+            spec = piles.PileSpec.concat([sample(gen, k) for k in todo])
             offs = np.cumsum([0] + [counts[k] for k in todo])
             waiting, last = list(range(len(todo))), [time.perf_counter()]
 
@@ -245,7 +248,7 @@ def main(argv=None) -> dict:
             for k in todo:
                 ts = time.perf_counter()
                 gen = generator(k)
-                spec = piles.sample_pile_specs(gen.object_set, counts[k], cfg.seed, params, start=k * cfg.batch)
+                spec = sample(gen, k)
                 spec_f, qpos, diag = gen.simulate(spec, backend=backend, nthread=nthread, slots=slots)
                 finish_ready(block=True)  # the previous shard, whose renders ran during this simulation
                 measured(k, gen, spec_f, qpos, diag, time.perf_counter() - ts)

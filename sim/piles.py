@@ -68,7 +68,8 @@ Backends (same function, ``backend=``)
   pile through its own phases, with the same per-pile results. In batch mode MJX computed 2.75x the env-steps
   the piles needed (frozen piles, phase boundaries that wait for the slowest pile); streaming 8 piles per world
   computed 1.2x, and ran 2.05x batch mode's piles/s on Warp (:func:`default_slots`, :func:`default_batch`).
-* Visibility renders (1 + N per pile, one thread each) run in spawned processes: :class:`VisibilityPool`.
+* Visibility renders (1 + N per pile, one thread each) and pile sampling run in spawned processes:
+  :class:`PileWorkers`.
 
 Units: metres, seconds, radians; quaternions (w, x, y, z), poses ``T_world_obj`` of the object frame.
 """
@@ -991,29 +992,41 @@ class _MjxSim:
         pass
 
 
-# ------------------------------------------------------------------------------------------------ visibility workers
+# ------------------------------------------------------------------------------------------------ worker processes
 
-_VIS_WORKER: dict = {}  # state of one spawned VisibilityPool worker process: its object set, params, generators
+_WORKER: dict = {}  # state of one spawned PileWorkers process: its object set, params, generators per subset
 
 
-def _vis_init(object_set, params) -> None:
+def _worker_init(object_set, params) -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
-    _VIS_WORKER.update(object_set=object_set, params=params, gens={})
+    _WORKER.update(object_set=object_set, params=params, gens={})
 
 
-def _vis_job(job: tuple) -> np.ndarray:
-    """Visibility of one chunk in a worker: job = (class ids of the generator's set, qpos (n, nq), class_ids (n, N))."""
-    ids, qpos, class_ids = job
-    gens = _VIS_WORKER["gens"]
+def _worker_gen(ids: tuple) -> "PileGenerator":
+    """This worker's generator on the classes ``ids`` of its object set (built once per subset)."""
+    gens = _WORKER["gens"]
     if ids not in gens:
-        full = _VIS_WORKER["object_set"]
+        full = _WORKER["object_set"]
         sub = full if tuple(full.ids) == ids else type(full)(f"{full.name}{list(ids)}", tuple(full.by_id(i) for i in ids))
-        gens[ids] = PileGenerator(sub, _VIS_WORKER["params"])
-    return gens[ids].visibility(qpos, class_ids)
+        gens[ids] = PileGenerator(sub, _WORKER["params"])
+    return gens[ids]
+
+
+def _visibility_job(job: tuple) -> np.ndarray:
+    """job = (class ids of the generator's set, qpos (n, nq), class_ids (n, N)) -> (n, N) visibility."""
+    ids, qpos, class_ids = job
+    return _worker_gen(ids).visibility(qpos, class_ids)
+
+
+def _sample_job(job: tuple) -> PileSpec:
+    """job = (class ids of the generator's set, n, seed, start) -> PileSpec of piles start .. start+n-1."""
+    ids, n, seed, start = job
+    g = _worker_gen(ids)
+    return sample_pile_specs(g.object_set, n, seed, g.params, start=start)
 
 
 class VisibilityJob:
-    """Visibility of one batch of piles being rendered by a :class:`VisibilityPool`; :meth:`get` waits for it."""
+    """Visibility of one batch of piles being rendered by :class:`PileWorkers`; :meth:`get` waits for it."""
 
     def __init__(self, parts: list, B: int, N: int):
         self._parts, self.shape = parts, (B, N)
@@ -1028,40 +1041,56 @@ class VisibilityJob:
         return np.concatenate([p.get() for p in self._parts]).astype(np.float32)
 
 
-class VisibilityPool:
-    """:meth:`PileGenerator.visibility` of settled piles in ``workers`` spawned processes, one renderer each.
+class PileWorkers:
+    """The host-side work of a pile job in ``workers`` spawned processes: visibility renders and pile sampling.
 
-    Visibility renders each pile 1 + N times on one thread (0.32 s per 8-object pile at 128 px on the 2-core dev CPU
-    with software GL), so a label job that renders in the simulating process waits on it. A job submits a batch here
-    and simulates the next one while it renders. ``object_set``: the job's whole set (sent to each worker once);
-    :meth:`submit` takes the generator of any subset of it (per-batch compositions). Same function on the same
-    qpos, so the numbers equal the in-process call. Workers are spawned (not forked: the parent may hold a CUDA
-    context); MUJOCO_GL defaults to egl in them. Use as a context manager or call :meth:`close`."""
+    * :meth:`visibility`: :meth:`PileGenerator.visibility` renders each pile 1 + N times on one thread (0.32 s per
+      8-object pile at 128 px on the 2-core dev CPU with software GL), so a label job that renders in the simulating
+      process waits on it. A job submits a batch here and simulates the next one while it renders.
+    * :meth:`sample_specs`: :func:`sample_pile_specs` costs 0.46 ms per 8-object pile on the dev CPU (23 s for a
+      49152-pile Warp shard); pile i depends only on (seed, i), so chunks sampled apart concatenate exactly.
+
+    ``object_set``: the job's whole set (sent to each worker once); both methods take the generator of any subset
+    of it (per-batch compositions), with the pool's params. Same functions on the same inputs, so the results equal
+    the in-process calls. Workers are spawned (not forked: the parent may hold a CUDA context); MUJOCO_GL defaults
+    to egl in them. Use as a context manager or call :meth:`close`."""
 
     def __init__(self, object_set, params: PileParams, workers: int, chunk: int = 32):
         if workers < 1 or chunk < 1:
             raise ValueError(f"workers and chunk must be >= 1, got workers={workers}, chunk={chunk}")
         self.object_set, self.params, self.workers, self.chunk = object_set, params, int(workers), int(chunk)
-        self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_vis_init, initargs=(object_set, params))
+        self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_worker_init, initargs=(object_set, params))
 
-    def submit(self, gen: "PileGenerator", qpos: np.ndarray, class_ids: np.ndarray) -> VisibilityJob:
-        """Start rendering piles qpos (B, gen.physics.nq) with class_ids (B, N) of ``gen`` (a generator on a subset of
-        this pool's object set, with the pool's params); returns at once."""
-        qpos, class_ids = np.asarray(qpos, np.float64), np.asarray(class_ids)
-        if qpos.ndim != 2 or qpos.shape[1] != gen.physics.nq or class_ids.ndim != 2 or len(class_ids) != len(qpos):
-            raise ValueError(f"qpos must be (B, {gen.physics.nq}) and class_ids (B, N), got {qpos.shape} and {class_ids.shape}")
+    def _ids(self, gen: "PileGenerator") -> tuple:
         unknown = sorted(set(gen.object_set.ids) - set(self.object_set.ids))
         if unknown:
             raise ValueError(f"generator classes {unknown} are not in this pool's object set {self.object_set.name!r}")
         if gen.params != self.params:
             raise ValueError("the generator's PileParams differ from this pool's (render size, bin, ...): its "
-                             "visibility would be rendered with the wrong scene")
+                             "piles would be made or rendered with the wrong scene")
         if self._pool is None:
-            raise RuntimeError("VisibilityPool is closed")
-        ids = tuple(int(i) for i in gen.object_set.ids)
-        parts = [self._pool.apply_async(_vis_job, ((ids, qpos[a : a + self.chunk], class_ids[a : a + self.chunk]),))
+            raise RuntimeError("PileWorkers is closed")
+        return tuple(int(i) for i in gen.object_set.ids)
+
+    def visibility(self, gen: "PileGenerator", qpos: np.ndarray, class_ids: np.ndarray) -> VisibilityJob:
+        """Start rendering piles qpos (B, gen.physics.nq) with class_ids (B, N) of ``gen``; returns at once."""
+        qpos, class_ids = np.asarray(qpos, np.float64), np.asarray(class_ids)
+        if qpos.ndim != 2 or qpos.shape[1] != gen.physics.nq or class_ids.ndim != 2 or len(class_ids) != len(qpos):
+            raise ValueError(f"qpos must be (B, {gen.physics.nq}) and class_ids (B, N), got {qpos.shape} and {class_ids.shape}")
+        ids = self._ids(gen)
+        parts = [self._pool.apply_async(_visibility_job, ((ids, qpos[a : a + self.chunk], class_ids[a : a + self.chunk]),))
                  for a in range(0, len(qpos), self.chunk)]
         return VisibilityJob(parts, *class_ids.shape)
+
+    def sample_specs(self, gen: "PileGenerator", n: int, seed: int, start: int = 0) -> PileSpec:
+        """:func:`sample_pile_specs` (gen.object_set, n, seed, gen.params, start) in parallel; waits for it."""
+        if n < 1 or start < 0:
+            raise ValueError(f"n must be >= 1 and start >= 0, got n={n}, start={start}")
+        ids = self._ids(gen)
+        step = max(1, -(-n // (4 * self.workers)))  # ~4 chunks per worker
+        parts = [self._pool.apply_async(_sample_job, ((ids, min(step, n - a), int(seed), int(start) + a),))
+                 for a in range(0, n, step)]
+        return PileSpec.concat([p.get() for p in parts])
 
     def close(self) -> None:
         if self._pool is not None:
@@ -1069,12 +1098,12 @@ class VisibilityPool:
             self._pool.join()
             self._pool = None
 
-    def __enter__(self) -> "VisibilityPool":
+    def __enter__(self) -> "PileWorkers":
         return self
 
     def __exit__(self, *exc) -> None:
         if exc[0] is not None and self._pool is not None:
-            self._pool.terminate()  # an error in the job: do not wait for renders nobody will read
+            self._pool.terminate()  # an error in the job: do not wait for work nobody will read
             self._pool = None
         self.close()
 

@@ -385,9 +385,9 @@ def test_gen_piles_cli_resume(tmp_path):
     a0 = dict(np.load(out / "piles_00000.npz"))
     assert a0["class_ids"].shape == (2, 2) and a0["quat"].shape == (2, 2, 4) and a0["visibility"].shape == (2, 2)
     assert np.all(a0["stable"]) and np.all(a0["max_penetration"] < 5e-3)
-    # slots=1 streams each shard through one world, and render_workers=2 renders visibility in two spawned processes
+    # slots=1 streams each shard through one world, and workers=2 samples piles and renders visibility in two spawned processes
     # while the next shard simulates: the same piles, the same visibility
-    gen_piles.main(_cli_args(tmp_path / "streamed", 3, slots=1, contact_sheet=0, render_workers=2))
+    gen_piles.main(_cli_args(tmp_path / "streamed", 3, slots=1, contact_sheet=0, workers=2))
     s0 = dict(np.load(tmp_path / "streamed" / "piles_00000.npz"))
     for k in ("class_ids", "quat", "pos", "steps", "visibility"):
         np.testing.assert_array_equal(s0[k], a0[k], err_msg=k)
@@ -567,9 +567,9 @@ def test_gen_piles_streams_whole_job_and_resumes(tmp_path, monkeypatch):
             np.testing.assert_array_equal(got[f], w[f], err_msg=f"{k} {f}")
 
 
-def test_visibility_pool_equals_in_process(prims):
-    """VisibilityPool (spawned render processes) gives exactly PileGenerator.visibility, for the whole set and for a
-    subset generator (per-batch compositions), in the submitted order; bad input is refused with its reason."""
+def test_pile_workers_equal_in_process(prims):
+    """PileWorkers (spawned processes) give exactly PileGenerator.visibility and sample_pile_specs, for the whole set
+    and for a subset generator (per-batch compositions), in order; bad input is refused with its reason."""
     p = piles.PileParams(objects_per_pile=3, bin=scene.BinSpec(half_size=(0.15, 0.15), height=0.3), drop_steps=300,
                          settle_steps=300, max_retries=0, render_size=32)
     gen = piles.PileGenerator(prims, p)
@@ -579,8 +579,12 @@ def test_visibility_pool_equals_in_process(prims):
         spec = piles.sample_pile_specs(g.object_set, 5, seed=2, params=p)
         spec_f, qpos, _ = g.simulate(spec, backend="mujoco", nthread=2)
         out[name] = (g, qpos, spec_f.class_ids, g.visibility(qpos, spec_f.class_ids))
-    with piles.VisibilityPool(prims, p, workers=2, chunk=2) as pool:
-        jobs = {k: pool.submit(g, q, c) for k, (g, q, c, _) in out.items()}  # both in flight at once
+    with piles.PileWorkers(prims, p, workers=2, chunk=2) as pool:
+        jobs = {k: pool.visibility(g, q, c) for k, (g, q, c, _) in out.items()}  # both in flight at once
+        for g in (gen, sub):  # 11 piles from pile 3 on, in 8 chunks over the two workers
+            got, want = pool.sample_specs(g, 11, seed=4, start=3), piles.sample_pile_specs(g.object_set, 11, 4, p, start=3)
+            for f in ("index", "class_ids", "quat", "pos", "layer_z"):
+                np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f)
         for k, (_, _, _, want) in out.items():
             got = jobs[k].get()
             assert got.shape == want.shape == (5, 3) and got.dtype == np.float32
@@ -588,18 +592,18 @@ def test_visibility_pool_equals_in_process(prims):
             assert want.max() > 0.5
         g, q, c, _ = out["full"]
         with pytest.raises(ValueError, match=r"qpos must be \(B, %d\)" % g.physics.nq):
-            pool.submit(g, q[:, :-1], c)
+            pool.visibility(g, q[:, :-1], c)
         other = piles.PileGenerator(objects.ObjectSet("other", (dataclasses.replace(prims.classes[0], class_id=99),)),
                                     dataclasses.replace(p, objects_per_pile=1))
         with pytest.raises(ValueError, match=r"generator classes \[99\] are not in"):
-            pool.submit(other, np.zeros((1, other.physics.nq)), np.full((1, 1), 99))
+            pool.visibility(other, np.zeros((1, other.physics.nq)), np.full((1, 1), 99))
         bigger = piles.PileGenerator(prims, dataclasses.replace(p, render_size=64))
         with pytest.raises(ValueError, match="PileParams differ"):
-            pool.submit(bigger, q, c)
-    with pytest.raises(RuntimeError, match="closed"):
-        pool.submit(g, q, c)
+            pool.visibility(bigger, q, c)
+    with pytest.raises(RuntimeError, match="PileWorkers is closed"):
+        pool.visibility(g, q, c)
     with pytest.raises(ValueError, match="workers and chunk must be >= 1"):
-        piles.VisibilityPool(prims, p, workers=0)
+        piles.PileWorkers(prims, p, workers=0)
 
 
 def test_streamed_piles_equal_batch(prims):
