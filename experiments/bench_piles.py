@@ -118,8 +118,10 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         nthread=(sim.nthread if backend == "mujoco" else None),
         slots=slots,
     )
-    if slots:  # streaming: the loop's own host work per chunk (reads, settle checks, one refill), beside stepping
-        row.update(host_s=gen.stats["host_s"], host_fraction=gen.stats["host_s"] / wall)
+    if slots:  # streaming: the loop's own host work per chunk (reads, settle checks, one refill), beside stepping;
+        # steady_piles_per_s: the rate without the stream's start and end (a long gen_piles job streams as one)
+        row.update(host_s=gen.stats["host_s"], host_fraction=gen.stats["host_s"] / wall,
+                   steady_piles_per_s=piles.steady_piles_per_s(gen.stats["timeline"], slots))
     if backend == "mujoco" and cfg.count_contacts:  # sizes Warp's buffers (PileParams.warp_contacts); timing is off
         row.update(peak_contacts_max=int(sim.peak_contacts.max()), peak_contacts_p99=float(np.percentile(sim.peak_contacts, 99)),
                    peak_rows_max=int(sim.peak_rows.max()), timing_valid=False)
@@ -212,6 +214,9 @@ def main(argv=None) -> dict:
                 {
                     "batch": B,
                     "piles_per_s_mjx_over_mujoco": a["piles_per_s"] / b["piles_per_s"],
+                    # streamed MJX without the stream's start and end, against the same native rate
+                    "steady_piles_per_s_mjx_over_mujoco": (a["steady_piles_per_s"] / b["piles_per_s"]
+                                                           if a.get("steady_piles_per_s") else None),
                     "good_piles_per_s_mjx_over_mujoco": (a["good_piles_per_s"] / b["good_piles_per_s"] if b["good_piles_per_s"] > 0 else float("nan")),
                     "env_steps_per_s_mjx_over_mujoco": a["env_steps_per_s"] / b["env_steps_per_s"],
                     "mean_height_diff_m": dh,
@@ -259,6 +264,8 @@ def format_table(result: dict) -> str:
             f"{q['env_steps_per_s_mjx_over_mujoco']:.3f}, |mean height diff| = {q['mean_height_diff_m'] * 100:.2f} cm, "
             f"height W1 {q['height_w1_mm']:.2f} mm "
             f"({'agree' if q['heights_agree'] else 'DISAGREE'})"
+            + (f"; steady stream {q['steady_piles_per_s_mjx_over_mujoco']:.3f}x"
+               if q.get("steady_piles_per_s_mjx_over_mujoco") else "")
             + (f"; same {q['native_piles']} piles: stable {q['stable_same_piles'][0]:.3f} / {q['stable_same_piles'][1]:.3f}, "
                f"all inside {q['inside_same_piles'][0]:.3f} / {q['inside_same_piles'][1]:.3f} (mjx / mujoco)"
                if "stable_same_piles" in q else "")

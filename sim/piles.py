@@ -515,6 +515,30 @@ def default_batch(backend: str, mjx_collision: str, platform: str = "gpu") -> in
     return WARP_STREAM_FACTOR * WARP_STREAM_WORLDS if mjx_collision == "warp" else 1024
 
 
+def steady_piles_per_s(timeline: np.ndarray, slots: int) -> float | None:
+    """Piles/s of a stream that does not end, from ``PileGenerator.stats["timeline"]`` (K, 3) of a streamed run
+    (seconds, piles finished, piles started) through ``slots`` worlds.
+
+    A finite stream starts with every world on a fresh pile (nothing finishes for a while) and ends with worlds
+    emptying as the piles run out. From the first chunk after which ``slots`` piles have finished (the worlds hold
+    piles of every age) to the chunk after which the final pile started (no world was idle before it) it runs as a
+    long job does, e.g. gen_piles streaming a whole job. Returns finished piles / seconds over that window, None when
+    the run is too short to have one (fewer than about 2 x slots piles)."""
+    tl = np.asarray(timeline, np.float64)
+    if tl.ndim != 2 or tl.shape[1] != 3 or len(tl) < 2:
+        raise ValueError(f"timeline must be (K >= 2, 3) (seconds, finished, started), got {tl.shape}")
+    t, fin, started = tl.T
+    if np.any(np.diff(t) < 0) or np.any(np.diff(fin) < 0) or np.any(np.diff(started) < 0):
+        raise ValueError("timeline columns must be non-decreasing")
+    full = np.flatnonzero(fin >= slots)
+    if not full.size or started[0] >= started[-1]:  # never filled, or nothing started after the first wave
+        return None
+    i1, i2 = full[0], int(np.argmax(started >= started[-1]))
+    if i2 <= i1 or t[i2] <= t[i1]:
+        return None
+    return float((fin[i2] - fin[i1]) / (t[i2] - t[i1]))
+
+
 def default_slots(backend: str, mjx_collision: str, platform: str = "gpu") -> int | None:
     """Worlds to stream a call's piles through (``slots`` of :meth:`PileGenerator.simulate`), None for batch mode.
 
@@ -1323,6 +1347,9 @@ class PileGenerator:
         ``stop_fraction`` does not apply (nothing waits for the slowest pile). ``sim``: a simulator from
         :meth:`make_sim` for ``min(slots, len(spec))`` worlds to reuse (else one is made and closed).
 
+        ``self.stats["timeline"]`` (chunks, 3): seconds since the start, piles finished and piles started after each
+        chunk (:func:`steady_piles_per_s` reads the rate of an endless stream from it).
+
         ``on_chunk(spec, qpos, diag, finished)``, if given, is called after every chunk in which piles finished:
         the current spec (objects re-sampled so far), qpos (B, nq) of the finished piles, the diagnostics dict of the
         return value so far and ``finished`` (B,) bool. Rows where ``finished`` is set are final, so a long job can
@@ -1359,11 +1386,13 @@ class PileGenerator:
                 sim.set_state(*(np.concatenate(x) for x in zip(*updates)))
                 updates.clear()
 
-        advance_s = 0.0
+        advance_s, n_fin, timeline = 0.0, 0, []  # timeline: (s since start, piles finished, piles started) per chunk
         try:
             start(np.arange(S), np.arange(S))
             nxt = S  # next pile of spec to start
             while (pile >= 0).any():
+                if advance_s:  # the previous chunk, after its finished piles were refilled
+                    timeline.append((time.perf_counter() - t0, n_fin, nxt))
                 flush()
                 active = pile >= 0
                 ta = time.perf_counter()
@@ -1403,6 +1432,7 @@ class PileGenerator:
                 final_q[fin] = qpos[fw]
                 final_speed[fin] = self.object_speeds(qvel[fw], spec.class_ids[fin]).max(1)
                 finished[fin] = True
+                n_fin += fin.size
                 pile[fw] = -1
                 k = min(len(fw), B - nxt)
                 if k:
@@ -1411,7 +1441,9 @@ class PileGenerator:
                 if on_chunk is not None:
                     on_chunk(spec, final_q, diag, finished)
             st = _sim_stats(sim, t0)  # host_s: the loop's own work (reads, settle checks, refills), not stepping
-            self.stats = {**st, "slots": S, "advance_s": advance_s, "host_s": st["sim_s"] - advance_s}
+            timeline.append((st["sim_s"], n_fin, nxt))
+            self.stats = {**st, "slots": S, "advance_s": advance_s, "host_s": st["sim_s"] - advance_s,
+                          "timeline": np.asarray(timeline, np.float64)}
         finally:
             if own:
                 sim.close()

@@ -606,6 +606,28 @@ def test_pile_workers_equal_in_process(prims):
         piles.PileWorkers(prims, p, workers=0)
 
 
+def test_steady_piles_per_s_reads_the_full_pipeline_window():
+    """Analytic stream of 2 worlds, 10 piles: nothing finishes in the first 2 s (fresh worlds), then one pile per
+    second, each refilled by the next; the last pile starts at t = 9 and the worlds empty out after it. The window
+    from 2 finished piles (t = 3) to the final start (t = 9) holds 6 piles in 6 s: 1 pile/s. A lockstep stream (all
+    piles take 4 chunks: 4 worlds finish and refill together) gives its 4 piles per 4 chunks."""
+    t = np.arange(12.0)
+    fin = np.array([0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10])
+    started = np.minimum(2 + fin, 10)
+    tl = np.stack([t, fin, started], 1)
+    assert piles.steady_piles_per_s(tl, 2) == pytest.approx(1.0)
+    assert piles.steady_piles_per_s(tl[:, [0, 1, 1]] * [1, 1, 0], 2) is None  # never started more: no window
+    assert piles.steady_piles_per_s(tl, 20) is None  # the stream never filled: too short
+    c = np.arange(1.0, 13.0)  # lockstep: 12 piles through 4 worlds, records after each chunk's refills
+    fin_l = 4 * (c // 4)
+    lock = np.stack([c, fin_l, np.minimum(4 + fin_l, 12)], 1)
+    assert piles.steady_piles_per_s(lock, 4) == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="non-decreasing"):
+        piles.steady_piles_per_s(tl[::-1], 2)
+    with pytest.raises(ValueError, match=r"must be \(K >= 2, 3\)"):
+        piles.steady_piles_per_s(tl[:, :2], 2)
+
+
 def test_streamed_piles_equal_batch(prims):
     """Streaming piles through fewer worlds (``slots``) gives every pile exactly the batch-mode result: same
     steps, retries, replaced objects and final poses (native MuJoCo is deterministic per pile), including piles
@@ -620,6 +642,9 @@ def test_streamed_piles_equal_batch(prims):
     st = gen.stats
     assert st["slots"] == 3 and st["advance_s"] > 0 and st["host_s"] >= 0
     assert st["advance_s"] + st["host_s"] == pytest.approx(st["sim_s"])
+    tl = st["timeline"]  # (chunks, 3): seconds, finished, started; ends with every pile finished and started
+    assert tl.shape[1] == 3 and np.all(np.diff(tl, axis=0) >= 0) and tuple(tl[-1, 1:]) == (7, 7) and tl[0, 2] >= 3
+    assert tl[-1, 0] == pytest.approx(st["sim_s"])
     for f in ("steps", "retries", "replaced", "class_ids", "quat", "pos", "stable", "inside", "max_speed"):
         np.testing.assert_array_equal(getattr(stream, f), getattr(batch, f), err_msg=f)
     with pytest.raises(ValueError, match="slots must be >= 1"):
