@@ -17,6 +17,7 @@
 #              (H200, session 7: 279 piles/s = 2.8x native; batch mode 136 = 1.35x); bench_piles mjx_slots=, donated
 #   ycb_warp_stream    the YCB set streamed, 4x WB piles through WB worlds (H200: 2.86x native)
 #   piles_warp_stream16 16x WB piles through WB worlds: less tail (the last wave's empty worlds) than 8x
+#   piles_warp_stream8k 8x piles through 4/3 WB worlds (8192 at the default WB), donated
 #   piles_warp_staged / piles_warp_nograph  Warp's CUDA graph mode: staged (one graph on fixed staging buffers) at
 #              WB and 8192 piles; none (kernels launched one by one) at WB
 #   piles_warp_donate  default graph mode, batch state donated to each chunk program (the default since session 7),
@@ -58,6 +59,9 @@ if python3 -c "import warp" 2>/dev/null; then
     mjx_collision=warp out=$R/piles_warp_stream/bench_piles.json
   [ -d "$YCB_DIR" ] && step ycb_warp_stream 240 $P objects=ycb objects_dir=$YCB_DIR batches=[$(( WB * 4 ))] \
     mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PY mjx_collision=warp out=$R/ycb_warp_stream/bench_piles.json
+  # 8192 worlds, donated (12288 undonated was slower than 6144 on the H200; 8192 failed to allocate in batch mode on the H100)
+  step piles_warp_stream8k 300 $P batches=[$(( WB * 32 / 3 ))] mjx_slots=$(( WB * 4 / 3 )) backends=[mjx,mujoco] \
+    native_piles=$PB mjx_collision=warp out=$R/piles_warp_stream8k/bench_piles.json
   step piles_warp_stream16 420 $P batches=[$(( WB * 16 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
     mjx_collision=warp out=$R/piles_warp_stream16/bench_piles.json
   # Warp's CUDA graph mode (MJX default "warp": a graph per set of buffer addresses), at WB piles and at 8192 (4/3 WB),
