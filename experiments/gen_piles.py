@@ -10,7 +10,8 @@ piles per call on Warp, 32 on native) or, when resuming, the job's own; ``slots=
 worlds (:func:`sim.piles.default_slots`). Visibility renders and pile sampling run in ``workers`` spawned processes, the renders while the
 simulation goes on (:class:`sim.piles.PileWorkers`); the manifest records each shard's simulation and render-wait
 seconds. With streaming and per-pile composition (one model for the whole job) the whole job is one stream: worlds
-refill across shard boundaries and each shard is written as soon as its piles are done.
+refill across shard boundaries (in groups of up to STREAM_MAX_PILES piles) and each shard is written as soon as its
+piles are done.
 
 Output folder ``out``:
 * ``piles_{k:05d}.npz``: shard ``k`` = piles ``k*batch .. (k+1)*batch-1`` (the last one may be shorter),
@@ -49,6 +50,9 @@ from sim._warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
 _NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir", "slots", "workers")  # do not change piles
+
+
+STREAM_MAX_PILES = 1 << 18  # piles of one streamed group of shards (host memory: specs and final states, ~1 GB)
 
 
 def load_objects(cfg):
@@ -224,26 +228,30 @@ def main(argv=None) -> dict:
     with piles.PileWorkers(oset, params, workers) if workers > 1 else contextlib.nullcontext() as pool, \
             tqdm(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
         if slots and cfg.composition == "per_pile" and todo:
-            # one stream for the whole job (one model): worlds refill across shard boundaries, so only the job's
-            # last piles leave worlds idle; each shard is measured and written as soon as all its piles are done
+            # one stream per group of shards (one model for the whole job): worlds refill across shard boundaries,
+            # so only a group's last piles leave worlds idle; each shard is measured and written as soon as all its
+            # piles are done. Groups of at most STREAM_MAX_PILES piles bound the host memory of a long job.
             gen = generator(0)
-            spec = piles.PileSpec.concat([sample(gen, k) for k in todo])
-            offs = np.cumsum([0] + [counts[k] for k in todo])
-            waiting, last = list(range(len(todo))), [time.perf_counter()]
+            per = max(1, STREAM_MAX_PILES // cfg.batch)
+            for g0 in range(0, len(todo), per):
+                group = todo[g0 : g0 + per]
+                spec = piles.PileSpec.concat([sample(gen, k) for k in group])
+                offs = np.cumsum([0] + [counts[k] for k in group])
+                waiting, last = list(range(len(group))), [time.perf_counter()]
 
-            def on_chunk(spec_now, qpos, diag, finished):
-                while waiting and finished[offs[waiting[0]] : offs[waiting[0] + 1]].all():  # shards in order
-                    i = waiting.pop(0)
-                    a, e = offs[i], offs[i + 1]
-                    now = time.perf_counter()
-                    measured(todo[i], gen, spec_now.take(np.arange(a, e)), qpos[a:e].copy(),
-                             {f: v[a:e].copy() for f, v in diag.items()}, now - last[0])
-                    last[0] = now
-                finish_ready(block=False)
+                def on_chunk(spec_now, qpos, diag, finished, group=group, offs=offs, waiting=waiting, last=last):
+                    while waiting and finished[offs[waiting[0]] : offs[waiting[0] + 1]].all():  # shards in order
+                        i = waiting.pop(0)
+                        a, e = offs[i], offs[i + 1]
+                        now = time.perf_counter()
+                        measured(group[i], gen, spec_now.take(np.arange(a, e)), qpos[a:e].copy(),
+                                 {f: v[a:e].copy() for f, v in diag.items()}, now - last[0])
+                        last[0] = now
+                    finish_ready(block=False)
 
-            gen.simulate(spec, backend=backend, nthread=nthread, slots=slots, on_chunk=on_chunk)
-            if waiting:
-                raise RuntimeError(f"gen_piles: the stream ended with shards {[todo[i] for i in waiting]} unfinished")
+                gen.simulate(spec, backend=backend, nthread=nthread, slots=slots, on_chunk=on_chunk)
+                if waiting:
+                    raise RuntimeError(f"gen_piles: the stream ended with shards {[group[i] for i in waiting]} unfinished")
         else:  # shard by shard (per-batch compositions have one model per shard); renders overlap the next shard
             for k in todo:
                 ts = time.perf_counter()

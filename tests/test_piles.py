@@ -554,6 +554,7 @@ def test_gen_piles_streams_whole_job_and_resumes(tmp_path, monkeypatch):
         real_save(path, **arrays)
 
     out = tmp_path / "streamed"
+    monkeypatch.setattr(gen_piles, "STREAM_MAX_PILES", 4)  # groups of 2 shards: the job is two streams
     monkeypatch.setattr(sio, "atomic_save_npz", crash_on_second_shard)
     with pytest.raises(OSError, match="injected"):
         gen_piles.main(_cli_args(out, 5, slots=2, contact_sheet=0))
