@@ -190,6 +190,8 @@ def main(argv=None) -> dict:
         return piles.sample_pile_specs(gen.object_set, counts[k], cfg.seed, params, start=k * cfg.batch)
     t0 = time.perf_counter()
     pending: list[dict] = []  # measured shards whose visibility renders while the simulation goes on
+    streamed = bool(slots) and cfg.composition == "per_pile"  # the whole job as streams (see below)
+    written = [0]  # shards written by this run
 
     def finish(p: dict) -> None:  # wait for its renders, then write the shard and record it
         tw = time.perf_counter()
@@ -211,8 +213,10 @@ def main(argv=None) -> dict:
                 "backend": backend if backend == "mujoco" else f"mjx/{collision}",
             },
         )
-        bar.update(p["b"])
-        bar.set_postfix(stable=f"{res.stable.mean():.2f}", steps=int(res.steps.mean()))
+        if not streamed:  # a streamed job's bar counts settled piles as they finish (on_chunk)
+            bar.update(p["b"])
+        written[0] += 1
+        bar.set_postfix(shards=f"{written[0]}/{len(todo)}", stable=f"{res.stable.mean():.2f}", steps=int(res.steps.mean()))
 
     def measured(k, gen, spec_f, qpos, diag, sim_s) -> None:  # shard k's piles are done: measure, start its renders
         res = gen.measure(spec_f, qpos, diag, render=cfg.render and pool is None)
@@ -227,7 +231,7 @@ def main(argv=None) -> dict:
     # a worker's error re-raises at its shard's finish(); leaving the block then stops the other renders
     with piles.PileWorkers(oset, params, workers) if workers > 1 else contextlib.nullcontext() as pool, \
             tqdm(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
-        if slots and cfg.composition == "per_pile" and todo:
+        if streamed and todo:
             # one stream per group of shards (one model for the whole job): worlds refill across shard boundaries,
             # so only a group's last piles leave worlds idle; each shard is measured and written as soon as all its
             # piles are done. Groups of at most STREAM_MAX_PILES piles bound the host memory of a long job.
@@ -237,9 +241,12 @@ def main(argv=None) -> dict:
                 group = todo[g0 : g0 + per]
                 spec = piles.PileSpec.concat([sample(gen, k) for k in group])
                 offs = np.cumsum([0] + [counts[k] for k in group])
-                waiting, last = list(range(len(group))), [time.perf_counter()]
+                waiting, last, seen = list(range(len(group))), [time.perf_counter()], [0]
 
-                def on_chunk(spec_now, qpos, diag, finished, group=group, offs=offs, waiting=waiting, last=last):
+                def on_chunk(spec_now, qpos, diag, finished, group=group, offs=offs, waiting=waiting, last=last, seen=seen):
+                    n = int(finished.sum())
+                    bar.update(n - seen[0])
+                    seen[0] = n
                     while waiting and finished[offs[waiting[0]] : offs[waiting[0] + 1]].all():  # shards in order
                         i = waiting.pop(0)
                         a, e = offs[i], offs[i + 1]
