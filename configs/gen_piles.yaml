@@ -16,7 +16,7 @@ composition: per_pile     # per_pile: any classes per pile (model with one slot 
 batch: 0                  # piles per shard = per backend call; 0: by backend (Warp 49152, MJX-JAX 1024, native 32) or the resumed job's
 slots: 0                  # stream each shard through this many simulated worlds (same piles; MJX: no frozen worlds);
                           # 0: by backend (Warp on a GPU 6144, else batch mode) | -1: batch mode
-workers: 0                # processes that sample piles and render visibility (renders run while the simulation goes on);
+workers: 0                # processes that sample and measure piles (penetration, visibility renders) beside the simulation;
                           # 0: all CPU cores (at most 16) for jobs of over 256 piles, else in-process | 1: in-process
 jax_cache_dir: ""          # if set: JAX persistent compilation cache folder (skips MJX recompiles across runs)
 nthread: 0                # mujoco backend threads; 0 = all CPU cores

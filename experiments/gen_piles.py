@@ -7,9 +7,9 @@ H200 host for eight-primitive piles, 2.9x for YCB; batch mode 3x on an H100 host
 MuJoCo on all CPU cores. The backend each shard ran on is
 in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: 49152
 piles per call on Warp, 32 on native) or, when resuming, the job's own; ``slots=0`` streams Warp's piles through 6144
-worlds (:func:`sim.piles.default_slots`). Visibility renders and pile sampling run in ``workers`` spawned processes, the renders while the
-simulation goes on (:class:`sim.piles.PileWorkers`); the manifest records each shard's simulation and render-wait
-seconds. With streaming and per-pile composition (one model for the whole job) the whole job is one stream: worlds
+worlds (:func:`sim.piles.default_slots`). Measuring (penetration, visibility renders) and pile sampling run in ``workers`` spawned processes,
+the measuring while the simulation goes on (:class:`sim.piles.PileWorkers`); the manifest records each shard's
+simulation and measure-wait seconds. With streaming and per-pile composition (one model for the whole job) the whole job is one stream: worlds
 refill across shard boundaries (in groups of up to STREAM_MAX_PILES piles) and each shard is written as soon as its
 piles are done.
 
@@ -195,7 +195,7 @@ def main(argv=None) -> dict:
 
     def finish(p: dict) -> None:  # wait for its renders, then write the shard and record it
         tw = time.perf_counter()
-        res = p["res"] if p["job"] is None else dataclasses.replace(p["res"], visibility=p["job"].get())
+        res = p["res"] if p["job"] is None else p["job"].get()
         wait_s = time.perf_counter() - tw
         sio.atomic_save_npz(out / keys[p["k"]], **res.arrays())
         shards.add(
@@ -207,9 +207,9 @@ def main(argv=None) -> dict:
                 "all_inside": int(res.inside.all(1).sum()),
                 "replaced": int(res.replaced.sum()),
                 "max_penetration_m": float(res.max_penetration.max()),
-                "seconds": round(p["sim_s"] + wait_s, 3),  # simulation + in-process renders + waiting for workers
+                "seconds": round(p["sim_s"] + wait_s, 3),  # simulation (+ measuring in-process) + waiting for workers
                 "sim_seconds": round(p["sim_s"], 3),  # streamed job: since the previous shard's piles were done
-                "render_wait_seconds": round(wait_s, 3),
+                "measure_wait_seconds": round(wait_s, 3),  # waiting for the workers' measurements and renders
                 "backend": backend if backend == "mujoco" else f"mjx/{collision}",
             },
         )
@@ -218,9 +218,11 @@ def main(argv=None) -> dict:
         written[0] += 1
         bar.set_postfix(shards=f"{written[0]}/{len(todo)}", stable=f"{res.stable.mean():.2f}", steps=int(res.steps.mean()))
 
-    def measured(k, gen, spec_f, qpos, diag, sim_s) -> None:  # shard k's piles are done: measure, start its renders
-        res = gen.measure(spec_f, qpos, diag, render=cfg.render and pool is None)
-        job = pool.visibility(gen, qpos, spec_f.class_ids) if pool is not None and cfg.render else None
+    def measured(k, gen, spec_f, qpos, diag, sim_s) -> None:  # shard k's piles are done: measure (in the workers)
+        if pool is None:
+            res, job = gen.measure(spec_f, qpos, diag, render=cfg.render), None
+        else:
+            res, job = None, pool.measure(gen, spec_f, qpos, diag, render=cfg.render)
         pending.append({"k": k, "start": k * cfg.batch, "b": counts[k], "res": res, "job": job, "sim_s": sim_s})
 
     def finish_ready(block: bool) -> None:

@@ -1011,7 +1011,8 @@ def drop(scene: DropScene, class_ids, quat, pos, backend: str = "auto", **kw) ->
     """
     slots, nthread = kw.pop("slots", None), kw.pop("nthread", None)  # one backend's options, ignored by the other
     if resolve_backend(scene, backend) == "mujoco":
-        kw.pop("pad_to", None), kw.pop("carry", None)
+        for k in ("pad_to", "carry"):  # MJX options
+            kw.pop(k, None)
         return drop_native(scene, class_ids, quat, pos, nthread=nthread, **kw)
     if slots is not None:
         return drop_mjx_stream(scene, class_ids, quat, pos, slots=slots, **kw)

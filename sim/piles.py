@@ -68,8 +68,8 @@ Backends (same function, ``backend=``)
   pile through its own phases, with the same per-pile results. In batch mode MJX computed 2.75x the env-steps
   the piles needed (frozen piles, phase boundaries that wait for the slowest pile); streaming 8 piles per world
   computed 1.2x, and ran 2.05x batch mode's piles/s on Warp (:func:`default_slots`, :func:`default_batch`).
-* Visibility renders (1 + N per pile, one thread each) and pile sampling run in spawned processes:
-  :class:`PileWorkers`.
+* Measuring (penetration, visibility renders: 1 + N per pile, one thread each) and pile sampling run in
+  spawned processes: :class:`PileWorkers`.
 
 Units: metres, seconds, radians; quaternions (w, x, y, z), poses ``T_world_obj`` of the object frame.
 """
@@ -232,6 +232,13 @@ class PileResult:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+
+    @staticmethod
+    def concat(results: Sequence["PileResult"]) -> "PileResult":
+        """One result of the piles of ``results`` in order."""
+        if not results:
+            raise ValueError("PileResult.concat needs at least one result")
+        return PileResult(**{f.name: np.concatenate([getattr(r, f.name) for r in results]) for f in dataclasses.fields(PileResult)})
 
 
 # ----------------------------------------------------------------------------------------------- geometry
@@ -1042,6 +1049,12 @@ def _visibility_job(job: tuple) -> np.ndarray:
     return _worker_gen(ids).visibility(qpos, class_ids)
 
 
+def _measure_job(job: tuple) -> "PileResult":
+    """job = (class ids of the generator's set, spec (n piles), qpos (n, nq), diag (n,) arrays, render) -> PileResult."""
+    ids, spec, qpos, diag, render = job
+    return _worker_gen(ids).measure(spec, qpos, diag, render=render)
+
+
 def _sample_job(job: tuple) -> PileSpec:
     """job = (class ids of the generator's set, n, seed, start) -> PileSpec of piles start .. start+n-1."""
     ids, n, seed, start = job
@@ -1049,32 +1062,31 @@ def _sample_job(job: tuple) -> PileSpec:
     return sample_pile_specs(g.object_set, n, seed, g.params, start=start)
 
 
-class VisibilityJob:
-    """Visibility of one batch of piles being rendered by :class:`PileWorkers`; :meth:`get` waits for it."""
+class WorkerJob:
+    """Work on one batch of piles running in :class:`PileWorkers`; :meth:`get` waits for it and joins the parts."""
 
-    def __init__(self, parts: list, B: int, N: int):
-        self._parts, self.shape = parts, (B, N)
+    def __init__(self, parts: list, combine):
+        self._parts, self._combine = parts, combine
 
     def ready(self) -> bool:
         return all(p.ready() for p in self._parts)
 
-    def get(self) -> np.ndarray:
-        """(B, N) float32 visibility, in the order of the submitted piles; re-raises a worker's exception."""
-        if not self._parts:
-            return np.zeros(self.shape, np.float32)
-        return np.concatenate([p.get() for p in self._parts]).astype(np.float32)
+    def get(self):
+        """The result for all submitted piles, in their order; re-raises a worker's exception."""
+        return self._combine([p.get() for p in self._parts])
 
 
 class PileWorkers:
-    """The host-side work of a pile job in ``workers`` spawned processes: visibility renders and pile sampling.
+    """The host-side work of a pile job in ``workers`` spawned processes: measuring (penetration, visibility renders)
+    and pile sampling, while the simulating process goes on.
 
-    * :meth:`visibility`: :meth:`PileGenerator.visibility` renders each pile 1 + N times on one thread (0.32 s per
-      8-object pile at 128 px on the 2-core dev CPU with software GL), so a label job that renders in the simulating
-      process waits on it. A job submits a batch here and simulates the next one while it renders.
+    * :meth:`measure` / :meth:`visibility`: :meth:`PileGenerator.visibility` renders each pile 1 + N times on one
+      thread (0.32 s per 8-object pile at 128 px on the 2-core dev CPU with software GL), and the rest of
+      :meth:`PileGenerator.measure` costs 0.64 ms per pile (31 s for a 49152-pile shard, which stalled the stream).
     * :meth:`sample_specs`: :func:`sample_pile_specs` costs 0.46 ms per 8-object pile on the dev CPU (23 s for a
       49152-pile Warp shard); pile i depends only on (seed, i), so chunks sampled apart concatenate exactly.
 
-    ``object_set``: the job's whole set (sent to each worker once); both methods take the generator of any subset
+    ``object_set``: the job's whole set (sent to each worker once); every method takes the generator of any subset
     of it (per-batch compositions), with the pool's params. Same functions on the same inputs, so the results equal
     the in-process calls. Workers are spawned (not forked: the parent may hold a CUDA context); MUJOCO_GL defaults
     to egl in them. Use as a context manager or call :meth:`close`."""
@@ -1096,25 +1108,45 @@ class PileWorkers:
             raise RuntimeError("PileWorkers is closed")
         return tuple(int(i) for i in gen.object_set.ids)
 
-    def visibility(self, gen: "PileGenerator", qpos: np.ndarray, class_ids: np.ndarray) -> VisibilityJob:
-        """Start rendering piles qpos (B, gen.physics.nq) with class_ids (B, N) of ``gen``; returns at once."""
-        qpos, class_ids = np.asarray(qpos, np.float64), np.asarray(class_ids)
+    def _submit(self, fn, gen: "PileGenerator", n: int, args, combine, chunk: int | None = None) -> WorkerJob:
+        """``fn((ids, *args(a, e)))`` for row chunks [a, e) of n piles, in the workers."""
+        ids, step = self._ids(gen), chunk or self.chunk
+        return WorkerJob([self._pool.apply_async(fn, ((ids, *args(a, min(a + step, n))),)) for a in range(0, n, step)],
+                         combine)
+
+    def _check_qpos(self, gen: "PileGenerator", qpos: np.ndarray, class_ids: np.ndarray) -> None:
         if qpos.ndim != 2 or qpos.shape[1] != gen.physics.nq or class_ids.ndim != 2 or len(class_ids) != len(qpos):
             raise ValueError(f"qpos must be (B, {gen.physics.nq}) and class_ids (B, N), got {qpos.shape} and {class_ids.shape}")
-        ids = self._ids(gen)
-        parts = [self._pool.apply_async(_visibility_job, ((ids, qpos[a : a + self.chunk], class_ids[a : a + self.chunk]),))
-                 for a in range(0, len(qpos), self.chunk)]
-        return VisibilityJob(parts, *class_ids.shape)
+
+    def visibility(self, gen: "PileGenerator", qpos: np.ndarray, class_ids: np.ndarray) -> WorkerJob:
+        """Start :meth:`PileGenerator.visibility` of piles qpos (B, gen.physics.nq) with class_ids (B, N) of ``gen``;
+        returns at once. ``.get()``: (B, N) float32."""
+        qpos, class_ids = np.asarray(qpos, np.float64), np.asarray(class_ids)
+        self._check_qpos(gen, qpos, class_ids)
+        B, N = class_ids.shape
+        return self._submit(_visibility_job, gen, B, lambda a, e: (qpos[a:e], class_ids[a:e]),
+                            lambda parts: np.concatenate(parts).astype(np.float32) if parts else np.zeros((0, N), np.float32))
+
+    def measure(self, gen: "PileGenerator", spec: PileSpec, qpos: np.ndarray, diag: dict, render: bool = True) -> WorkerJob:
+        """Start :meth:`PileGenerator.measure` (spec, qpos, diag, render) of ``gen``'s piles, the output of
+        :meth:`PileGenerator.simulate`; returns at once. ``.get()``: the PileResult."""
+        qpos = np.asarray(qpos, np.float64)
+        self._check_qpos(gen, qpos, spec.class_ids)
+        B = len(spec)
+        if set(diag) != {"steps", "replaced", "retries", "max_speed"} or any(len(v) != B for v in diag.values()):
+            raise ValueError(f"diag must map steps / replaced / retries / max_speed to ({B},) arrays, got "
+                             f"{ {k: np.shape(v) for k, v in diag.items()} }")
+        return self._submit(_measure_job, gen, B, lambda a, e: (spec.take(np.arange(a, e)), qpos[a:e],
+                                                                {k: np.asarray(v)[a:e] for k, v in diag.items()}, render),
+                            PileResult.concat)
 
     def sample_specs(self, gen: "PileGenerator", n: int, seed: int, start: int = 0) -> PileSpec:
         """:func:`sample_pile_specs` (gen.object_set, n, seed, gen.params, start) in parallel; waits for it."""
         if n < 1 or start < 0:
             raise ValueError(f"n must be >= 1 and start >= 0, got n={n}, start={start}")
-        ids = self._ids(gen)
-        step = max(1, -(-n // (4 * self.workers)))  # ~4 chunks per worker
-        parts = [self._pool.apply_async(_sample_job, ((ids, min(step, n - a), int(seed), int(start) + a),))
-                 for a in range(0, n, step)]
-        return PileSpec.concat([p.get() for p in parts])
+        job = self._submit(_sample_job, gen, n, lambda a, e: (e - a, int(seed), int(start) + a), PileSpec.concat,
+                           chunk=max(1, -(-n // (4 * self.workers))))  # ~4 chunks per worker
+        return job.get()
 
     def close(self) -> None:
         if self._pool is not None:
@@ -1387,12 +1419,14 @@ class PileGenerator:
                 updates.clear()
 
         advance_s, n_fin, timeline = 0.0, 0, []  # timeline: (s since start, piles finished, piles started) per chunk
+        chunks = 0
         try:
             start(np.arange(S), np.arange(S))
             nxt = S  # next pile of spec to start
             while (pile >= 0).any():
-                if advance_s:  # the previous chunk, after its finished piles were refilled
+                if chunks:  # the previous chunk, after its finished piles were refilled
                     timeline.append((time.perf_counter() - t0, n_fin, nxt))
+                chunks += 1
                 flush()
                 active = pile >= 0
                 ta = time.perf_counter()

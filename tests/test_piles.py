@@ -393,7 +393,7 @@ def test_gen_piles_cli_resume(tmp_path):
         np.testing.assert_array_equal(s0[k], a0[k], err_msg=k)
     assert np.all(np.isfinite(s0["visibility"])) and s0["visibility"].max() > 0.5
     info = json.loads((tmp_path / "streamed" / "manifest.json").read_text())["items"]["piles_00001.npz"]
-    assert info["count"] == 1 and info["sim_seconds"] > 0 and info["render_wait_seconds"] >= 0
+    assert info["count"] == 1 and info["sim_seconds"] > 0 and info["measure_wait_seconds"] >= 0
     with pytest.raises(ValueError, match="slots must be >= 1, 0 .by backend. or -1"):
         gen_piles.main(_cli_args(tmp_path / "bad", 2, slots=-2))
     # interruption: shard 0 written but not recorded, a crashed temp file left; then extend to n=5:
@@ -575,13 +575,20 @@ def test_pile_workers_equal_in_process(prims):
                          settle_steps=300, max_retries=0, render_size=32)
     gen = piles.PileGenerator(prims, p)
     sub = piles.PileGenerator(piles.batch_composition(prims, 3, 0, 1), p)
-    out = {}
+    out, sims = {}, {}
     for name, g in (("full", gen), ("sub", sub)):
         spec = piles.sample_pile_specs(g.object_set, 5, seed=2, params=p)
-        spec_f, qpos, _ = g.simulate(spec, backend="mujoco", nthread=2)
+        spec_f, qpos, diag = g.simulate(spec, backend="mujoco", nthread=2)
         out[name] = (g, qpos, spec_f.class_ids, g.visibility(qpos, spec_f.class_ids))
+        sims[name] = (spec_f, qpos, diag, g.measure(spec_f, qpos, diag))
     with piles.PileWorkers(prims, p, workers=2, chunk=2) as pool:
         jobs = {k: pool.visibility(g, q, c) for k, (g, q, c, _) in out.items()}  # both in flight at once
+        for k, (spec_f, qpos, diag, want) in sims.items():  # the whole measurement (penetration, visibility, ...)
+            got = pool.measure(out[k][0], spec_f, qpos, diag).get()
+            for f, v in want.arrays().items():
+                np.testing.assert_array_equal(getattr(got, f), v, err_msg=f"{k} {f}")
+        with pytest.raises(ValueError, match="diag must map"):
+            pool.measure(gen, *sims["full"][:2], {"steps": sims["full"][2]["steps"]})
         for g in (gen, sub):  # 11 piles from pile 3 on, in 8 chunks over the two workers
             got, want = pool.sample_specs(g, 11, seed=4, start=3), piles.sample_pile_specs(g.object_set, 11, 4, p, start=3)
             for f in ("index", "class_ids", "quat", "pos", "layer_z"):
