@@ -105,6 +105,16 @@ WARP_CONTACTS_PER_OBJECT = 12
 # inside / outside it) | "none" (no graph, kernels launched one by one) | "default" (MJX's choice: "warp" on a GPU,
 # JAX's capture on a CPU). A lever to measure on the GPU (experiments/README.md, session 6).
 WARP_GRAPH_MODES = ("default", "warp", "warp_staged", "warp_staged_ex", "none")
+# Segmentation renders label pixels with an mjtObj; compare against a plain int: numpy compares an array with the
+# pybind enum object element by element in Python (30 ms for a 128 x 128 image, 0.02 ms with the int)
+_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)
+
+
+def _pose_for_render(m: mujoco.MjModel, d: mujoco.MjData) -> None:
+    """Geom, camera and light poses of d.qpos / d.mocap_pos: all that ``Renderer.update_scene`` reads. Unlike
+    ``mj_forward`` it skips collision detection and the constraint solver (which a pile's contacts make costly)."""
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_camlight(m, d)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -497,7 +507,7 @@ def resolve_backend(backend: str, mjx_collision: str = "auto") -> tuple[str, str
     if mjx_collision not in ("auto", "warp") or not warp_available():
         why = "warp-lang is not installed" if mjx_collision == "auto" else f"mjx_collision={mjx_collision}"
         return "mujoco", coll, f"auto: GPU but {why}; MJX-JAX piles ran at 0.27x native on the H100"
-    return "mjx", "warp", "auto: GPU + warp-lang (MJX on MuJoCo Warp ran 2.8-5x native on H100 / H200 hosts)"
+    return "mjx", "warp", "auto: GPU + warp-lang (MJX on MuJoCo Warp, streamed: 7.1-7.5x native on an H100 host, 2.8-2.9x on an H200 host)"
 
 
 WARP_STREAM_WORLDS = 6144  # worlds that MJX on Warp streams its piles through on a GPU (default_slots)
@@ -1516,20 +1526,20 @@ class PileGenerator:
                 slots = self._slots(class_ids[b])
                 d.qpos[:] = qpos[b]
                 d.mocap_pos[info.bin_mocap_id] = scn.BIN_AWAY
-                mujoco.mj_forward(m, d)
+                _pose_for_render(m, d)
                 r.update_scene(d, camera="top")
                 seg = r.render()
-                pix_slot = np.where(seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM, info.geom_slot[np.clip(seg[..., 0], 0, m.ngeom - 1)], -1)
+                pix_slot = np.where(seg[..., 1] == _GEOM, info.geom_slot[np.clip(seg[..., 0], 0, m.ngeom - 1)], -1)
                 for j, s in enumerate(slots):
                     d.qpos[:] = qpos[b]
                     for s2 in slots:
                         if s2 != s:
                             a = info.qpos_adr[s2]
                             d.qpos[a : a + 7] = self.park_qpos[s2]
-                    mujoco.mj_forward(m, d)
+                    _pose_for_render(m, d)
                     r.update_scene(d, camera="top")
                     seg1 = r.render()
-                    alone = np.sum((seg1[..., 1] == mujoco.mjtObj.mjOBJ_GEOM) & (info.geom_slot[np.clip(seg1[..., 0], 0, m.ngeom - 1)] == s))
+                    alone = np.sum((seg1[..., 1] == _GEOM) & (info.geom_slot[np.clip(seg1[..., 0], 0, m.ngeom - 1)] == s))
                     vis = np.sum(pix_slot == s)
                     out[b, j] = vis / alone if alone > 0 else 0.0
         finally:

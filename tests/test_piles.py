@@ -121,10 +121,15 @@ def test_visibility_occlusion(prims, small_params):
     zs = eb[ax] + (hs[:, 2].max() - hs[:, 2].min()) / 2
     ctr = np.array([[0.0, 0.0, zb], [0.0, 0.0, zs]])
     pos = ctr - np.einsum("nij,nj->ni", piles._quat_to_mat(qb), np.stack([cb, cs]))
-    qpos = gen.full_qpos(np.array([[big.class_id, small.class_id]]), qb[None], pos[None])
-    vis = gen.visibility(qpos, np.array([[big.class_id, small.class_id]]))
+    # second pile: the same two side by side on the floor, nothing hidden
+    ctr2 = np.array([[-0.06, 0.0, zb], [0.09, 0.0, (hs[:, 2].max() - hs[:, 2].min()) / 2]])
+    pos2 = ctr2 - np.einsum("nij,nj->ni", piles._quat_to_mat(qb), np.stack([cb, cs]))
+    ids = np.array([[big.class_id, small.class_id]] * 2)
+    qpos = gen.full_qpos(ids, np.stack([qb, qb]), np.stack([pos, pos2]))
+    vis = gen.visibility(qpos, ids)
     assert vis[0, 1] == pytest.approx(1.0)
     assert 0.2 < vis[0, 0] < 0.97
+    np.testing.assert_allclose(vis[1], 1.0, atol=0.02)  # visible = alone, up to silhouette-edge pixels
 
 
 def test_errors(prims, small_params, tmp_path):

@@ -14,16 +14,19 @@
 #              only where warp-lang is installed (2 parts: experiments/device/warp_parts.sh). Warp builds its kernels on
 #              the first run (177 s on a fresh machine, outside the timing; .warp/kernels.tgz carries them)
 #   piles_warp_stream  Warp piles streamed (the gen_piles default since session 7): 8x WB piles through WB worlds
-#              (H200, session 7: 279 piles/s = 2.8x native; batch mode 136 = 1.35x); bench_piles mjx_slots=, donated
-#   ycb_warp_stream    the YCB set streamed, 4x WB piles through WB worlds (H200: 2.86x native)
+#              (H100, session 8: 253 piles/s = 7.1x native; H200, session 7: 279 = 2.8x, batch mode 136 = 1.35x);
+#              bench_piles mjx_slots=, donated
+#   ycb_warp_stream    the YCB set streamed, 4x WB piles through WB worlds (H100: 7.5x native; H200: 2.86x)
 #   piles_warp_stream16 16x WB piles through WB worlds: less tail (the last wave's empty worlds) than 8x
 #   piles_warp_stream8k 8x piles through 4/3 WB worlds (8192 at the default WB), donated
 #   piles_warp_staged / piles_warp_nograph  Warp's CUDA graph mode: staged (one graph on fixed staging buffers) at
 #              WB and 8192 piles; none (kernels launched one by one) at WB
 #   piles_warp_donate  default graph mode, batch state donated to each chunk program (the default since session 7),
 #              WB and 8192 piles in batch mode
-#   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend, 8x WB piles per shard streamed
-#              through WB worlds, per-pile classes, visibility in render worker processes) on 8x WB piles of 8 primitives
+#   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend, streamed through WB worlds,
+#              per-pile classes, visibility in render worker processes) on 4x WB piles of 8 primitives (H100, session 8:
+#              about 69 piles/s, 3.7x slower than the bench rows: every world has a slot for each of the 14 classes)
+#   gen_piles_warp_batch  the same with composition=per_batch (one class set per shard: no parked slots)
 #   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
 # STEPS="piles_warp ycb_warp" runs only the named steps (e.g. the last call of a lease, once warp is installed).
 # Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
@@ -74,8 +77,10 @@ if python3 -c "import warp" 2>/dev/null; then
   # (piles_warp / ycb_warp / staged / nograph run with the default mjx_donate=true; add mjx_donate=false to compare)
   step piles_warp_nograph 200 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
     warp_graph_mode=none out=$R/piles_warp_nograph/bench_piles.json
-  step gen_piles_warp 420 python3 -m experiments.gen_piles out=$R/gen_piles_warp n=$(( WB * 8 )) objects_per_pile=$OBJ nthread=$NT \
-    jax_cache_dir=$J $GS
+  # the label job (shards stay in /tmp: 24576 piles are over the 16 MiB a returned file may have; manifest + sheet come back)
+  GP="python3 -m experiments.gen_piles n=$(( WB * 4 )) objects_per_pile=$OBJ nthread=$NT jax_cache_dir=$J $GS"
+  for g in gen_piles_warp:per_pile gen_piles_warp_batch:per_batch; do n=${g%%:*}; c=${g##*:}
+    step $n 560 bash -c "$GP composition=$c out=/tmp/$n && mkdir -p $R/$n && cp /tmp/$n/*.json /tmp/$n/*.png $R/$n/"; done
   # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
   # (per-class groups of a mixed batch: 2x the MJX-JAX batch so that each of the 14 groups has ~9k drops)
   step drops_warp 180 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
