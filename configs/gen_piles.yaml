@@ -13,7 +13,7 @@ seed: 0
 objects_per_pile: 5
 composition: per_pile     # per_pile: any classes per pile (model with one slot per class, unused parked)
                           # per_batch: one class combination per shard (model with only those: faster MJX)
-batch: 0                  # piles per shard = per backend call; 0: by backend (Warp 49152, MJX-JAX 1024, native 32) or the resumed job's
+batch: 0                  # piles per shard = per backend call; 0: by backend (Warp: 6144 per_pile, the job streams as a whole; 49152 per_batch; MJX-JAX 1024, native 32) or the resumed job's
 slots: 0                  # stream each shard through this many simulated worlds (same piles; MJX: no frozen worlds);
                           # 0: by backend (Warp on a GPU 6144, else batch mode) | -1: batch mode
 workers: 0                # processes that sample and measure piles (penetration, visibility renders) beside the simulation;

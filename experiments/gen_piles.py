@@ -2,11 +2,12 @@
 objects_dir=PATH backend=auto|mjx|mujoco seed=INT objects_per_pile=INT batch=INT ...`` (configs/gen_piles.yaml).
 
 ``backend=auto`` (default) runs the measured faster backend of this machine (:func:`sim.piles.resolve_backend`): MJX
-on MuJoCo Warp where JAX has a GPU and warp-lang is installed (streamed: 2.8x native MuJoCo on all 16 cores of an
-H200 host for eight-primitive piles, 2.9x for YCB; batch mode 3x on an H100 host with a slower CPU), else native
+on MuJoCo Warp where JAX has a GPU and warp-lang is installed (streamed, bench_piles: 7.1x native MuJoCo on all 16
+cores of an H100 host for eight-primitive piles, 7.5x for YCB; 2.8x / 2.9x on an H200 host with a faster CPU), else native
 MuJoCo on all CPU cores. The backend each shard ran on is
-in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: 49152
-piles per call on Warp, 32 on native) or, when resuming, the job's own; ``slots=0`` streams Warp's piles through 6144
+in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: on Warp
+6144 piles per shard for per-pile composition, whose whole job is one stream, and 49152 for per-batch composition,
+where each shard is its own stream; 32 on native) or, when resuming, the job's own; ``slots=0`` streams Warp's piles through 6144
 worlds (:func:`sim.piles.default_slots`). Measuring (penetration, visibility renders) and pile sampling run in ``workers`` spawned processes,
 the measuring while the simulation goes on (:class:`sim.piles.PileWorkers`); the manifest records each shard's
 simulation and measure-wait seconds. With streaming and per-pile composition (one model for the whole job) the whole job is one stream: worlds
@@ -160,7 +161,7 @@ def main(argv=None) -> dict:
         import jax
 
         platform = jax.default_backend()
-    batch = cfg.batch or resume_batch(out) or piles.default_batch(backend, collision, platform)
+    batch = cfg.batch or resume_batch(out) or piles.default_batch(backend, collision, platform, cfg.composition)
     if not cfg.batch:
         print(f"batch: {batch} piles per shard (batch=0: the job's own, or the measured best for {backend})", flush=True)
     cfg = Config({**cfg.to_dict(), "batch": batch})  # the manifest records the resolved batch

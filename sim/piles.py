@@ -514,22 +514,32 @@ WARP_STREAM_WORLDS = 6144  # worlds that MJX on Warp streams its piles through o
 WARP_STREAM_FACTOR = 8  # piles per world in one Warp call (default_batch = this x WARP_STREAM_WORLDS)
 
 
-def default_batch(backend: str, mjx_collision: str, platform: str = "gpu") -> int:
-    """Piles per backend call that the measurements favour (resolved backend names, see :func:`resolve_backend`;
-    ``platform``: JAX's device platform for MJX, e.g. ``jax.default_backend()``).
+def default_batch(backend: str, mjx_collision: str, platform: str = "gpu", composition: str = "per_batch") -> int:
+    """Piles per backend call (gen_piles: per shard) that the measurements favour (resolved backend names, see
+    :func:`resolve_backend`; ``platform``: JAX's device platform for MJX, e.g. ``jax.default_backend()``;
+    ``composition``: "per_batch" (a model per shard, so each shard is its own stream) or "per_pile" (one model for
+    the job, which gen_piles streams as a whole, across shard boundaries).
 
     MuJoCo Warp (8 objects per pile), batch mode on the H100: 44.7 piles/s at 1024, 103 at 4096, 114 at 6144, 117 at
     7168 (flat from 6144; 8192 failed to allocate). On the H200 host (session 7) batch mode ran 136 piles/s at 6144;
     streamed through 6144 worlds (:func:`default_slots`), 4 piles per world ran 239-251 piles/s and 8 per world 279,
     while 12288 worlds streaming 4 each ran 214. So Warp's calls take WARP_STREAM_FACTOR x WARP_STREAM_WORLDS piles
-    (49152; about 3 minutes on the H200). Native MuJoCo's rate does not depend on the batch (it runs rollouts of at
-    most 256 piles over its threads), so its shards stay small (finished work is saved often); MJX-JAX's rate was
-    flat from 1024 on the H100 (session 1). MJX on a CPU runs hundreds of times slower than native: small shards."""
+    (49152; about 3 minutes on the H200) when each shard is its own stream. A per-pile job streams as a whole, so its
+    shard size does not change the rate: WARP_STREAM_WORLDS piles per shard, measured and written while the stream
+    goes on (the H100 label job of session 8 ran 69 piles/s: a 49152-pile shard would be 12 minutes of work that a
+    crash loses, and its measuring would wait for the end). Native MuJoCo's rate does not depend on the batch (it
+    runs rollouts of at most 256 piles over its threads), so its shards stay small (finished work is saved often);
+    MJX-JAX's rate was flat from 1024 on the H100 (session 1). MJX on a CPU runs hundreds of times slower than
+    native: small shards."""
     if backend not in ("mujoco", "mjx"):
         raise ValueError(f"backend={backend!r}: expected a resolved backend, 'mujoco' or 'mjx'")
+    if composition not in ("per_batch", "per_pile"):
+        raise ValueError(f"composition={composition!r} unknown; valid: per_batch, per_pile")
     if backend == "mujoco" or platform != "gpu":
         return 32
-    return WARP_STREAM_FACTOR * WARP_STREAM_WORLDS if mjx_collision == "warp" else 1024
+    if mjx_collision != "warp":
+        return 1024
+    return WARP_STREAM_WORLDS if composition == "per_pile" else WARP_STREAM_FACTOR * WARP_STREAM_WORLDS
 
 
 def steady_piles_per_s(timeline: np.ndarray, slots: int) -> float | None:

@@ -517,6 +517,11 @@ def test_resolve_backend(monkeypatch):
     with pytest.raises(ValueError, match="backend='bullet' unknown; valid: auto, mujoco, mjx"):
         piles.resolve_backend("bullet")
     assert piles.default_batch("mjx", "warp") == 8 * 6144 and piles.default_batch("mjx", "grouped") == 1024
+    # a per-pile job streams as a whole: shards of one world-set each, written while the stream goes on
+    assert piles.default_batch("mjx", "warp", "gpu", "per_pile") == 6144 == piles.default_slots("mjx", "warp")
+    assert piles.default_batch("mujoco", "warp", "cpu", "per_pile") == 32
+    with pytest.raises(ValueError, match="composition='mixed' unknown"):
+        piles.default_batch("mjx", "warp", "gpu", "mixed")
     assert piles.default_slots("mjx", "warp") == 6144 and piles.default_slots("mjx", "warp", "cpu") is None
     assert piles.default_slots("mjx", "grouped") is None and piles.default_slots("mujoco", "warp") is None
     with pytest.raises(ValueError, match="resolved backend"):
