@@ -1101,8 +1101,10 @@ class PileWorkers:
     and pile sampling, while the simulating process goes on.
 
     * :meth:`measure` / :meth:`visibility`: :meth:`PileGenerator.visibility` renders each pile 1 + N times on one
-      thread (0.32 s per 8-object pile at 128 px on the 2-core dev CPU with software GL), and the rest of
-      :meth:`PileGenerator.measure` costs 0.64 ms per pile (31 s for a 49152-pile shard, which stalled the stream).
+      thread (0.09 s per 8-object pile at 128 px on the 2-core dev CPU with software GL, nearly all of it the
+      renders themselves; on the H100 host 16 workers measured 6144 piles in 72.6 s before the visibility fix of
+      session 8), and the rest of :meth:`PileGenerator.measure` costs 0.64 ms per pile (31 s for a 49152-pile shard,
+      which stalled the stream).
     * :meth:`sample_specs`: :func:`sample_pile_specs` costs 0.46 ms per 8-object pile on the dev CPU (23 s for a
       49152-pile Warp shard); pile i depends only on (seed, i), so chunks sampled apart concatenate exactly.
 
