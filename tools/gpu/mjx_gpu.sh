@@ -1,39 +1,38 @@
-# GPU device call (<= 540 s with setup; BUDGET overrides): MJX pile settling and drops at the levers measured on the
+# One call on a rented GPU machine (<= 540 s with setup; LIMIT overrides): MJX pile settling and drops at the levers measured on the
 # dev CPU (issue "GPU label generation", experiments/README.md "Lever table"). Each step has a timeout and packs
 # its results into $OUT/<step>.tgz as soon as it ends (bench_piles also rewrites its JSON after every row), so a call
 # cut off midway still returns the finished steps. Same scenes on both backends; native runs on all host cores.
 #   piles      primitives, 8 objects per pile, 2048 piles (per-batch composition), best CPU-measured settings (330 s:
-#              the MJX row did not finish in 200 s on the H100 in session 4; compile times are logged as they happen):
+#              the MJX-JAX row needs more than 200 s on an H100; compile times are logged as they happen):
 #              grouped MJX collision + contact cap 96 + Newton 10 / line search 4 + phases stop at 98 % settled;
 #              native with the same solver settings, same scenes (the ratio and height agreement are in the JSON)
 #   drops      batched base vs streaming (refilled environments) + per-step levers, 65536 environments, vs native
 #   ycb        YCB set (YCB_DIR from setup.sh), 8 objects, 1024 piles, best settings, both backends
 #   piles_base the same 2048 piles with the exact defaults (grouped collision, no caps, 20/10 iterations)
 #   piles_warp / ycb_warp  the piles / YCB sets on MuJoCo Warp (mjx_collision=warp, default solver, 12 contacts per
-#              object) at WB piles (default 6144: 3.0x / 5.0x native in session 6), native on the first PILES_B piles;
-#              only where warp-lang is installed (2 parts: experiments/device/warp_parts.sh). Warp builds its kernels on
+#              object) at WB piles (default 6144), native on the first PILES_B piles;
+#              only where warp-lang is installed (2 parts: tools/gpu/warp_parts.sh). Warp builds its kernels on
 #              the first run (177 s on a fresh machine, outside the timing; .warp/kernels.tgz carries them)
-#   piles_warp_stream  Warp piles streamed (the gen_piles default since session 7): 8x WB piles through WB worlds
-#              (H100, session 8: 253 piles/s = 7.1x native; H200, session 7: 279 = 2.8x, batch mode 136 = 1.35x);
+#   piles_warp_stream  Warp piles streamed (the gen_piles default): 8x WB piles through WB worlds;
 #              bench_piles mjx_slots=, donated
-#   ycb_warp_stream    the YCB set streamed, 4x WB piles through WB worlds (H100: 7.5x native; H200: 2.86x)
+#   ycb_warp_stream    the YCB set streamed, 4x WB piles through WB worlds
 #   piles_warp_stream16 16x WB piles through WB worlds: less tail (the last wave's empty worlds) than 8x
 #   piles_warp_stream8k 8x piles through 4/3 WB worlds (8192 at the default WB), donated
 #   piles_warp_staged / piles_warp_nograph  Warp's CUDA graph mode: staged (one graph on fixed staging buffers) at
 #              WB and 8192 piles; none (kernels launched one by one) at WB
-#   piles_warp_donate  default graph mode, batch state donated to each chunk program (the default since session 7),
+#   piles_warp_donate  default graph mode, batch state donated to each chunk program (the default),
 #              WB and 8192 piles in batch mode
 #   gen_piles_warp    the label job itself: gen_piles with its defaults (auto backend, streamed through WB worlds,
-#              per-pile classes, visibility in render worker processes) on 4x WB piles of 8 primitives (H100, session 8:
-#              about 69 piles/s, 3.7x slower than the bench rows: every world has a slot for each of the 14 classes)
+#              per-pile classes, visibility in render worker processes) on 4x WB piles of 8 primitives (slower than the
+#              bench rows: every world has a slot for each of the 14 classes)
 #   gen_piles_warp_batch  the same with composition=per_batch (one class set per shard: no parked slots)
 #   posenet_reduced / posenet_full  bench_posenet (train step, 10-object inference, frame -> refined poses)
-# STEPS="piles_warp ycb_warp" runs only the named steps (e.g. the last call of a lease, once warp is installed).
-# Tiny CPU check of every command: SMOKE=1 bash experiments/device/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
+# STEPS="piles_warp ycb_warp" runs only the named steps (e.g. a later call on the same warm machine, once warp is installed).
+# Tiny CPU check of every command: SMOKE=1 bash tools/gpu/mjx_gpu.sh (OUT defaults to /tmp/mjx_gpu_out).
 T0=$(date +%s)
-if [ -z "$SMOKE" ]; then source experiments/device/setup.sh; else export CLUTTERBOT_CACHE=${CLUTTERBOT_CACHE:-$PWD/.cache/clutterbot}; fi
+if [ -z "$SMOKE" ]; then source tools/gpu/setup.sh; else export CLUTTERBOT_CACHE=${CLUTTERBOT_CACHE:-$PWD/.cache/clutterbot}; fi
 OUT=${OUT:-/tmp/mjx_gpu_out}; mkdir -p $OUT
-if [ -n "$SMOKE" ]; then TS=8; B=${BUDGET:-4000}; else TS=1; B=${BUDGET:-540}; fi  # CPU compiles are ~10x slower
+if [ -n "$SMOKE" ]; then TS=8; B=${LIMIT:-4000}; else TS=1; B=${LIMIT:-540}; fi  # CPU compiles are ~10x slower
 R=/tmp/res_mjx; mkdir -p $R
 left() { echo $(( B - ($(date +%s) - T0) )); }
 # STEPS="a b": run only these steps (default: all whose needs are met)
@@ -53,7 +52,7 @@ fi
 P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT jax_cache_dir=$J $PS"
 BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
 step piles 330 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
-# MuJoCo Warp through MJX (impl="warp"), when warp-lang is installed (experiments/device/warp_parts.sh)
+# MuJoCo Warp through MJX (impl="warp"), when warp-lang is installed (tools/gpu/warp_parts.sh)
 if python3 -c "import warp" 2>/dev/null; then
   step piles_warp 400 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp out=$R/piles_warp/bench_piles.json
   [ -d "$YCB_DIR" ] && step ycb_warp 200 $P objects=ycb objects_dir=$YCB_DIR batches=[$WB] backends=[mjx,mujoco] \
@@ -68,7 +67,7 @@ if python3 -c "import warp" 2>/dev/null; then
   step piles_warp_stream16 420 $P batches=[$(( WB * 16 ))] mjx_slots=$WB backends=[mjx,mujoco] native_piles=$PB \
     mjx_collision=warp out=$R/piles_warp_stream16/bench_piles.json
   # Warp's CUDA graph mode (MJX default "warp": a graph per set of buffer addresses), at WB piles and at 8192 (4/3 WB),
-  # which failed to allocate in session 6 with at most 7.4 GB of the GPU in use
+  # which failed to allocate on an H100 in batch mode with at most 7.4 GB of the GPU in use
   step piles_warp_staged 270 $P batches=[$WB,$(( WB * 4 / 3 ))] backends=[mjx,mujoco] native_piles=$(( PB / 2 )) \
     mjx_collision=warp warp_graph_mode=warp_staged out=$R/piles_warp_staged/bench_piles.json
   # the default graph mode with the state donated to each chunk (XLA reuses the buffers: the same addresses again)
@@ -85,12 +84,12 @@ if python3 -c "import warp" 2>/dev/null; then
   # (per-class groups of a mixed batch: 2x the MJX-JAX batch so that each of the 14 groups has ~9k drops)
   step drops_warp 180 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
     native_threads=$NT $DS levers=[warp,warp+stop99] compile_cache=$J out=$R/drops_warp
-  # Warp's compiled CUDA kernels (177 s to build for the piles in session 5): brought back so that a later session can
+  # Warp's compiled CUDA kernels (minutes to build on a fresh machine): brought back so that a later machine can
   # carry them (setup.sh unpacks .warp/kernels.tgz into ~/.cache/warp)
   if [ -d ~/.cache/warp ]; then tar czf /tmp/warp_kernels.tgz -C ~/.cache warp && \
     [ $(stat -c %s /tmp/warp_kernels.tgz) -lt 16000000 ] && cp /tmp/warp_kernels.tgz $OUT/warp_kernels.tgz; fi
 else echo "no warp-lang: skip piles_warp"; fi
-# (session 4, H100: stream 90.9k/s, +chunk10 98.2k, +dt6ms 103.5k, +tol2x 96.8k, +maxt1.5 98.9k, +ls4 88.8k, base 42.0k)
+# (measured rates of these levers: experiments/README.md, bench_drops)
 step drops 120 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
   levers=[stream+chunk10+dt6ms,stream+chunk10+dt6ms+maxt1.5,stream] compile_cache=$J out=$R/drops
 # is the GPU full at 65536 slots? the best streaming lever with twice the slots

@@ -4,12 +4,11 @@
 #   TRAIN_MIN (default 3.5; auto = the rest of LIMIT less EVAL_RESERVE s) minutes of training per variant, EVAL_FRAMES (default 150) val frames, FRAMES (3000),
 #   REFINE_SCENES (default 0) val scenes of the full-size refinement experiment run in the background, NO_EVAL=1
 #   to stop after training (the evaluation then gets the next warm call). INIT=DIR starts each variant from exported
-#   parameters (<variant>.json + parts, e.g. the ones carried back from an earlier session) instead of random init
+#   parameters (<variant>.json + parts, e.g. the ones carried back from an earlier machine) instead of random init
 #   (a fresh optimizer; a checkpoint of this machine's run still takes precedence on a rerun).
-# Measured on an H200 host (2026-12-13): dataset 79 s, train cache of 3000 frames 209 s, compile + first step ~80 s per
-# variant, then 0.044 s/step (morefusion, batch 32, 3 processes sharing the GPU). With LIMIT=420, TRAIN_MIN=2.5 no time
-# was left for the evaluation: give the evaluation its own warm call (same machine: dataset and params stay in /tmp).
-[ -n "$NO_SETUP" ] || source experiments/device/setup.sh
+# Timings of each part: experiments/README.md (gen_dataset, train_posenet). On a 10-minute call, give the
+# evaluation its own warm call (same machine: dataset and params stay in /tmp).
+[ -n "$NO_SETUP" ] || source tools/gpu/setup.sh
 R=${R:-/tmp/pn}; DS=${DS:-/tmp/ds_prim}; mkdir -p $R; T0=$(date +%s)
 # FRAMES defaults to the previous call's value on this machine: another value would rebuild the cache (~200 s)
 TRAIN_MIN=${TRAIN_MIN:-3.5}; EVAL_FRAMES=${EVAL_FRAMES:-150}; FRAMES=${FRAMES:-$(cat $R/frames 2>/dev/null || echo 3000)}
@@ -55,7 +54,7 @@ mkdir -p $R/all/params; for v in morefusion morefusion-occ densefusion; do tail 
 pack train "train_*.log summary_*.md metrics_*.jsonl cache.log"
 tar cf - -C $R/all params | split -b 15m - $OUT/params.tar.part
 pack_refine() { [ -n "$RPID" ] && { wait $RPID; echo "refine rc=$?"; tail -30 $R/refine.log; pack refine "refine.log refine"; }; }
-L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); L=$(( L > 200 ? L - 50 : L - 20 )); echo "eval budget ${L}s"
+L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); L=$(( L > 200 ? L - 50 : L - 20 )); echo "eval time ${L}s"
 [ -n "$NO_EVAL" ] && L=0
 [ $L -lt 30 ] && { echo "no evaluation in this call (run eval_posenet on the carried-back params)"; pack_refine; exit 0; }
 timeout $L python3 -m experiments.eval_posenet out=$R/all dataset=$DS max_frames=$EVAL_FRAMES n_points=500 \
@@ -64,11 +63,11 @@ cp -r $R/all/eval $R/eval_out 2>/dev/null; pack eval "eval.log eval_out"
 pack_refine
 # speed of the trained (reduced) network: train step alone on the GPU, 10-object inference (target < 20 ms), frame ->
 # refined poses on a dataset frame (issue "pose network", Performance)
-L=$(( ${LIMIT:-585} - ($(date +%s) - T0) - 10 )); echo "bench budget ${L}s"
+L=$(( ${LIMIT:-585} - ($(date +%s) - T0) - 10 )); echo "bench time ${L}s"
 if [ $L -gt 60 ]; then timeout $L python3 -m experiments.bench_posenet out=$R/bench $M n_points=500 n_model_points=300 \
   batch_size=${BATCH:-32} train_steps=20 infer_reps=20 e2e.dataset=$DS e2e.reps=5 variants=[morefusion,densefusion] \
   params_dir=$R/all/params compile_cache=/tmp/jc > $R/bench.log 2>&1; echo "bench rc=$?"; tail -20 $R/bench.log
   pack bench "bench.log bench"; fi
-L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); echo "mfcore budget ${L}s"
+L=$(( ${LIMIT:-585} - ($(date +%s) - T0) )); echo "mfcore time ${L}s"
 if [ $L -gt 40 ]; then timeout $L python3 -m experiments.bench_mfcore n_objects=10 width=640 height=480 n_points=1000 \
   icc_batch=[1,8] repeats=20 out=$R/mfcore > $R/mfcore.log 2>&1; echo "mfcore rc=$?"; tail -20 $R/mfcore.log; pack mfcore "mfcore.log mfcore"; fi

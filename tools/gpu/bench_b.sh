@@ -1,5 +1,5 @@
 # GPU device call B: the full 1200 x 15 primitives dataset (timed), then geometry benchmarks.
-source experiments/device/setup.sh
+source tools/gpu/setup.sh
 R=/tmp/res; mkdir -p $R
 step() { name=$1; t=$2; shift 2; echo "=== $name ($(date +%T))"; timeout $t "$@" > $R/$name.log 2>&1; echo "rc=$?"; tail -30 $R/$name.log; tar czf $OUT/$name.tgz -C $R $(ls $R | grep "^$name") 2>/dev/null; }
 step dataset 250 python3 -m experiments.gen_dataset out=/tmp/ds_prim scenes=1200 frames=15 workers=16 progress=false

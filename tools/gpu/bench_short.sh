@@ -1,7 +1,7 @@
-# Short GPU device call (BUDGET s, default 270) when little device time is left: the fast-compiling benchmarks
+# Short call on a rented GPU machine (LIMIT s, default 270): the fast-compiling benchmarks
 # first (drops, ICC/fusion, IK), then the pile backends with whatever time remains.
-source experiments/device/setup.sh
-B=${BUDGET:-270}; R=/tmp/res; mkdir -p $R; T0=$(date +%s)
+source tools/gpu/setup.sh
+B=${LIMIT:-270}; R=/tmp/res; mkdir -p $R; T0=$(date +%s)
 left() { echo $(( B - ($(date +%s) - T0) )); }
 step() { name=$1; t=$2; shift 2; l=$(left); [ $t -gt $l ] && t=$l; [ $t -lt 15 ] && { echo "skip $name"; return; }
   echo "=== $name (${t}s, $(date +%T))"; timeout $t "$@" > $R/$name.log 2>&1; echo "rc=$?"; tail -22 $R/$name.log

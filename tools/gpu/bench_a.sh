@@ -1,6 +1,6 @@
 # GPU device call A: label-generation, mapping and kinematics benchmarks. Each step has its own timeout and
 # packs its results into $OUT/<step>.tgz as soon as it ends, so a cut-off call still returns finished steps.
-source experiments/device/setup.sh
+source tools/gpu/setup.sh
 R=/tmp/res; mkdir -p $R
 step() { name=$1; t=$2; shift 2; echo "=== $name ($(date +%T))"; timeout $t "$@" > $R/$name.log 2>&1; echo "rc=$?"; tail -30 $R/$name.log; tar czf $OUT/$name.tgz -C $R $(ls $R | grep "^$name") 2>/dev/null; }
 step drops 150 python3 -m experiments.bench_drops batch=65536 native_drops=8192 quality_drops=2048 levers=[base,iters4_ls2,stop99] batch_sweep=[262144] compile_cache=/tmp/jc out=$R/drops
