@@ -1,5 +1,5 @@
 # One call on a rented GPU machine (<= 540 s with setup; LIMIT overrides): MJX pile settling and drops at the levers measured on the
-# dev CPU (issue "GPU label generation", experiments/README.md "Lever table"). Each step has a timeout and packs
+# dev CPU (issue "GPU label generation", experiments/README.md "MJX-JAX levers"). Each step has a timeout and packs
 # its results into $OUT/<step>.tgz as soon as it ends (bench_piles also rewrites its JSON after every row), so a call
 # cut off midway still returns the finished steps. Same scenes on both backends; native runs on all host cores.
 #   piles      primitives, 8 objects per pile, 2048 piles (per-batch composition), best CPU-measured settings (330 s:
