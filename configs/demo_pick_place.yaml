@@ -26,3 +26,12 @@ width: 320                 # px, video / key frames
 height: 240
 fps: 10.0                  # video frames per simulated second
 max_frames: 300            # frames kept in the GIF (subsampled)
+grasp:                     # suction grasp score (skills.grasping.GraspConfig is the schema; see its module doc)
+  min_normal_z: 0.5        # cos of the largest tilt of a grasp normal from vertical
+  w_up: 1.0                # weight of the normal's z component
+  w_center: 4.0            # 1/m, penalty on the xy distance from the object's centre of mass
+  w_height: 2.0            # 1/m, reward for height on the object
+  w_tilt_away: 0.5         # penalty on normals tilting away from the robot base
+  n_samples: 1000          # surface samples per object before filtering
+  diverse_dist: 0.02       # m: chosen candidates differ by at least this distance ...
+  diverse_angle: 0.2617993877991494  # rad (15 deg): ... or this normal angle

@@ -32,6 +32,7 @@ from experiments.config import load_config
 from sim import io as sio
 from sim import objects as sobj
 from sim import piles
+from skills import grasping
 from skills import pick_place as pp
 
 
@@ -90,7 +91,8 @@ def run_pile(object_set, cfg, seed: int, out: pathlib.Path) -> dict:
     box = pp.Container("box", (cfg.box_x, cfg.box_y), half_size=tuple(cfg.box_half_size), rgba=(0.75, 0.45, 0.3, 1.0))
     spare = pp.Container("spare", (cfg.spare_x, cfg.spare_y), half_size=tuple(cfg.spare_half_size), height=0.03,
                          rgba=(0.5, 0.6, 0.5, 1.0))  # low tray: overflow for blockers when the side container is full
-    skill = pp.SkillConfig(plan_timeout=cfg.plan_timeout, speed=cfg.speed, n_candidates=cfg.n_candidates)
+    skill = pp.SkillConfig(plan_timeout=cfg.plan_timeout, speed=cfg.speed, n_candidates=cfg.n_candidates,
+                           grasp=grasping.GraspConfig(**cfg.grasp))
     wc = pp.Workcell(classes, quat, pos, [side, box, spare], object_set, tool=cfg.tool, cfg=skill, seed=seed)
     rec = FrameRecorder(wc.model, cfg.width, cfg.height, cfg.fps, enabled=cfg.video)
     wc.callbacks.append(rec)

@@ -3,12 +3,16 @@
 Modules (imported lazily):
   kinematics  -- batched forward kinematics, damped-least-squares IK with restarts, batched collision checks (JAX)
   planning    -- OMPL RRT-Connect in joint space with MuJoCo validity checking, simplification, time parameterisation
+  grasping    -- suction grasp candidates: surface sampling, scoring (GraspConfig weights), ranking, tip poses
+  suction     -- suction cup switch (attach on contact within the cone angle, release)
+  containers  -- open box containers and release poses over them
+  execution   -- physics stepping, planned / straight motions on the servos, event log
   pick_place  -- targeted pick-and-place from a pile: remove blocking objects, then pick and place the target
 """
 
 import importlib
 
-_MODULES = ("kinematics", "planning", "pick_place")
+_MODULES = ("kinematics", "planning", "grasping", "suction", "containers", "execution", "pick_place")
 __all__ = list(_MODULES)
 
 

@@ -345,6 +345,39 @@ def ik_two_stage(
                     rot_err=merge(r.rot_err, sub.rot_err))
 
 
+def n_chunks(n: int, batch_size: int) -> int:
+    """Number of fixed-size IK calls ``ik_fixed_batch`` makes for ``n`` targets (one PRNG key each)."""
+    if n < 1 or batch_size < 1:
+        raise ValueError(f"need n >= 1 targets and batch_size >= 1, got {n}, {batch_size}")
+    return -(-n // batch_size)
+
+
+def ik_fixed_batch(params: KinParams, T_target, keys, q_init, *, batch_size: int, free_axis: bool = False) -> IKResult:
+    """IK (host-side driver, not jittable) for a flat batch ``T_target[n, 4, 4]`` in chunks of exactly
+    ``batch_size`` targets (the last one padded by repeating its last target and seed), so every call reuses one
+    compiled ``ik`` program whatever n is. keys: one PRNG key per chunk, [n_chunks(n, batch_size), 2] (a single
+    key (2,) when n <= batch_size); q_init: seed (7,) or [n, 7] rad. Returns an IKResult of numpy arrays [n, ...]."""
+    T = np.asarray(T_target)
+    if T.ndim != 3 or T.shape[1:] != (4, 4):
+        raise ValueError(f"ik_fixed_batch takes a flat batch T_target[n, 4, 4], got {T.shape}")
+    n, B = len(T), int(batch_size)
+    k = n_chunks(n, B)
+    keys = jnp.asarray(keys)
+    keys = keys[None] if keys.ndim == 1 else keys
+    if len(keys) != k:
+        raise ValueError(f"{n} targets in chunks of {B} need {k} PRNG keys, got {len(keys)}")
+    q_seed = np.broadcast_to(np.asarray(q_init), (n, 7))
+    parts = []
+    for c in range(k):
+        Tc, qc = T[c * B : (c + 1) * B], q_seed[c * B : (c + 1) * B]
+        m = len(Tc)
+        Tp = np.concatenate([Tc, np.repeat(Tc[-1:], B - m, 0)], 0).astype(np.float32)
+        qp = np.concatenate([qc, np.repeat(qc[-1:], B - m, 0)], 0).astype(np.float32)
+        r = ik(params, jnp.asarray(Tp), keys[c], q_init=jnp.asarray(qp), free_axis=free_axis)
+        parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:m], r))
+    return parts[0] if k == 1 else jax.tree_util.tree_map(lambda *x: np.concatenate(x, 0), *parts)
+
+
 # --- collision checking (JAX) ---------------------------------------------------------------------------------
 
 

@@ -57,7 +57,8 @@ class Collision:
     body2: int = -1
 
 
-def _pose_of_body(data: mujoco.MjData, b: int) -> np.ndarray:
+def body_pose(data: mujoco.MjData, b: int) -> np.ndarray:
+    """T_world_body (4, 4) of body ``b`` (from ``data.xpos`` / ``data.xmat``)."""
     T = np.eye(4)
     T[:3, :3] = data.xmat[b].reshape(3, 3)
     T[:3, 3] = data.xpos[b]
@@ -379,7 +380,7 @@ def free_body_poses(model: mujoco.MjModel, data: mujoco.MjData) -> dict[int, np.
     out = {}
     for j in np.flatnonzero(model.jnt_type == mujoco.mjtJoint.mjJNT_FREE):
         b = int(model.jnt_bodyid[j])
-        out[b] = _pose_of_body(data, b)
+        out[b] = body_pose(data, b)
     return out
 
 

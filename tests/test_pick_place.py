@@ -1,4 +1,5 @@
-"""Suction switch, pick / place skills and the end-to-end demo (skills/pick_place.py, experiments/demo_pick_place.py)."""
+"""Suction switch, pick / place skills and the end-to-end demo (skills/suction.py, skills/pick_place.py,
+experiments/demo_pick_place.py)."""
 
 import json
 
@@ -9,6 +10,8 @@ import pytest
 from sim import objects as sobj
 from sim import robot as rb
 from skills import pick_place as pp
+from skills import suction as sc
+from skills.planning import body_pose
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +53,7 @@ def test_suction_engages_only_within_20_degrees_and_holds_through_motion(object_
         d = mujoco.MjData(wc.model)
         d.qpos[:] = wc.data.qpos
         rb.set_initial_arm_qpos(wc.model, d, r.q[0])  # kinematic placement; mj_forward finds the contacts
-        s = pp.Suction(wc.model, wc.robot)
+        s = sc.Suction(wc.model, wc.robot)
         s.arm()
         angles = s.contact_angle(d)
         assert body in angles and abs(np.degrees(angles[body]) - tilt_deg) < 2.0, (tilt_deg, angles)
@@ -68,7 +71,7 @@ def test_suction_engages_only_within_20_degrees_and_holds_through_motion(object_
 
     def watch(m, d):
         if wc.suction.attached == body:
-            dev.append(np.linalg.norm((np.linalg.inv(pp._body_pose(d, wc.robot.cup_body)) @ pp._body_pose(d, body))[:3, 3]
+            dev.append(np.linalg.norm((np.linalg.inv(body_pose(d, wc.robot.cup_body)) @ body_pose(d, body))[:3, 3]
                                       - T_rel0[:3, 3]))
 
     wc.callbacks.append(watch)
@@ -96,7 +99,7 @@ def test_unreachable_object_is_a_clean_failure(object_set):
     assert wc.log[-1]["kind"] == "pick" and not wc.log[-1]["success"]
     assert "no feasible grasp" in wc.log[-1]["message"]
     with pytest.raises(ValueError, match="suction welds"):
-        pp.Suction(rb.robot_spec("i").compile(), rb.RobotIndex.from_model(rb.robot_spec("i").compile()))
+        sc.Suction(rb.robot_spec("i").compile(), rb.RobotIndex.from_model(rb.robot_spec("i").compile()))
 
 
 def test_demo_end_to_end_small(tmp_path):
