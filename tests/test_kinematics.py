@@ -161,3 +161,27 @@ def test_segment_box_distance_vs_sampling(seg, half):
     # ref over-estimates the true distance by at most the sampling step; d must not report more clearance
     assert d <= ref + 1e-3, (d, ref)
     assert d >= ref - 1e-3, (d, ref)
+
+
+def test_ik_fixed_batch_chunks_pad_and_match_direct_calls(params):
+    # 5 reachable targets in chunks of 4 (the second padded): the same numbers as calling ik on each padded chunk
+    q_true = _random_q(jax.random.PRNGKey(7), 5, params)
+    T = np.asarray(kin.tip_pose(params, q_true))
+    keys = jax.random.split(jax.random.PRNGKey(8), kin.n_chunks(5, 4))
+    q0 = np.asarray(0.5 * (params.lower + params.upper))
+    r = kin.ik_fixed_batch(params, T, keys, q0, batch_size=4, free_axis=True)
+    assert isinstance(r.q, np.ndarray) and r.q.shape == (5, 7) and r.success.shape == (5,)
+    T2 = np.concatenate([T[4:], np.repeat(T[4:], 3, 0)]).astype(np.float32)
+    direct = [kin.ik(params, jnp.asarray(T[:4], jnp.float32), keys[0], q_init=jnp.broadcast_to(q0, (4, 7)), free_axis=True),
+              kin.ik(params, jnp.asarray(T2), keys[1], q_init=jnp.broadcast_to(q0, (4, 7)), free_axis=True)]
+    np.testing.assert_allclose(r.q, np.concatenate([np.asarray(direct[0].q), np.asarray(direct[1].q)[:1]]), atol=1e-6)
+    np.testing.assert_array_equal(r.success, np.concatenate([np.asarray(direct[0].success), np.asarray(direct[1].success)[:1]]))
+    assert r.success.sum() >= 4  # FK targets are reachable
+    pe, re = kin.pose_errors(params, jnp.asarray(r.q), jnp.asarray(T, jnp.float32), free_axis=True)
+    np.testing.assert_array_equal((np.asarray(pe) <= 1e-3) & (np.asarray(re) <= np.deg2rad(1.0)), r.success)
+    with pytest.raises(ValueError, match="need 2 PRNG keys"):
+        kin.ik_fixed_batch(params, T, keys[0], q0, batch_size=4)
+    with pytest.raises(ValueError, match="flat batch"):
+        kin.ik_fixed_batch(params, T[0], keys[0], q0, batch_size=4)
+    with pytest.raises(ValueError, match="n >= 1"):
+        kin.n_chunks(0, 4)

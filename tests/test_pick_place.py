@@ -114,3 +114,28 @@ def test_demo_end_to_end_small(tmp_path):
     assert (out / "pile_0" / "video.gif").stat().st_size > 1000
     assert len(list((out / "pile_0").glob("key_*.png"))) >= 4
     assert json.loads((out / "summary.json").read_text())["planning_time_median_s"] > 0
+
+
+def test_release_poses_cover_the_floor_farthest_spot_first():
+    from skills import containers as ct
+
+    cont = ct.Container("c", (0.3, -0.4), half_size=(0.12, 0.1))
+    # a held box 6 x 4 cm, 5 cm tall, hanging 2.5 to 7.5 cm below the tip (cup frame z points down)
+    g = np.stack(np.meshgrid([-0.03, 0.03], [-0.02, 0.02], [0.025, 0.075], indexing="ij"), -1).reshape(-1, 3)
+    occupied = np.array([[0.3 + 0.1, -0.4 + 0.08]])
+    T_place, T_pre = ct.release_poses(cont, g, occupied, drop=0.03)
+    assert T_place.shape == T_pre.shape == (4 * 9, 4, 4)
+    np.testing.assert_allclose(T_place[:, :3, :3], np.broadcast_to(np.diag([1.0, -1, -1]), (36, 3, 3)), atol=0)
+    np.testing.assert_allclose(T_pre[:, 2, 3] - T_place[:, 2, 3], 0.12, atol=1e-12)
+    np.testing.assert_allclose(T_pre[:, :2, 3], T_place[:, :2, 3], atol=0)
+    # lowest release: object bottom (tip z - 7.5 cm) 3 cm over the 1 cm floor plate; heights +0, 6, 12, 20 cm
+    np.testing.assert_allclose(np.unique(np.round(T_place[:, 2, 3], 9)), 0.01 + 0.03 + 0.075 + np.array([0, 0.06, 0.12, 0.2]))
+    # the footprint (radius 3.6 cm about the cup axis) stays 1 cm inside the walls (spots rounded to 0.1 mm)
+    r = np.hypot(0.03, 0.02)
+    off = np.abs(T_place[:, :2, 3] - cont.center)
+    assert np.all(off <= np.array(cont.half_size) - r - 0.01 + 5e-5)
+    np.testing.assert_allclose(off.max(0), np.array(cont.half_size) - r - 0.01, atol=5e-5)
+    d = np.linalg.norm(T_place[:9, :2, 3] - occupied, axis=1)  # the first 9: one height, farthest spot first
+    assert np.all(np.diff(d) <= 1e-12)
+    np.testing.assert_allclose(d[0], np.linalg.norm([0.1 + 0.12 - r - 0.01, 0.08 + 0.1 - r - 0.01]), atol=1e-4)
+    assert all(cont.contains(T[:3, 3] - [0, 0, 0.075]) for T in T_place[:9])
