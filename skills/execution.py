@@ -9,7 +9,10 @@ with the planning clearance, one with zero clearance for short straight moves ne
 * ``linear(q_goal)``: a straight joint-space move at ``approach_speed``, densely checked unless ``check=False``,
   optionally stopped early by a condition (e.g. suction engaged);
 * ``record(kind, ...)``: append an entry ``{"step", "kind", "t_sim", ...}`` to ``log``. Every motion records its
-  planning result, duration, tracking error and the free objects it moved (other than the held one).
+  planning result, duration, tracking error, the free objects it moved (other than the held one) and, from
+  ``ContactMonitor``, the deepest penetration the physics saw per body pair that involves the robot or the held
+  object (``penetrations``: {"body1|body2": depth m}, pairs deeper than 1 mm; the held object against the
+  tool holding it excepted). This is what the physics did, independent of what the planner's checks allowed.
 
 Task logic (which grasp, where to place, retries) lives in ``skills.pick_place``. Units: rad, rad/s, s, m.
 """
@@ -23,6 +26,45 @@ import numpy as np
 
 from skills import planning as pl
 from skills.suction import Suction
+
+
+class ContactMonitor:
+    """Per-step callback: deepest penetration (m, > 0) per body pair since ``reset``, for contacts of a robot body
+    or the held body (the held body against the cup / flange excepted), deeper than ``min_depth`` m."""
+
+    def __init__(self, model: mujoco.MjModel, suction: Suction, min_depth: float = 1e-3):
+        self.model, self.suction, self.min_depth = model, suction, float(min_depth)
+        self._geom_body = model.geom_bodyid.copy()
+        self._is_robot = np.zeros(model.nbody, bool)
+        self._is_robot[suction.robot.body_ids] = True
+        self._tool = np.zeros(model.nbody, bool)
+        self._tool[suction.robot.body_ids[-2:]] = True  # flange, cup
+        self.deepest: dict[tuple[int, int], float] = {}
+
+    def reset(self) -> None:
+        self.deepest = {}
+
+    def __call__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        n = data.ncon
+        if n == 0:
+            return
+        dist = data.contact.dist[:n]
+        deep = dist < -self.min_depth
+        if not deep.any():
+            return
+        b = self._geom_body[data.contact.geom[:n][deep]]
+        h = self.suction.attached
+        held = b == h
+        keep = (self._is_robot[b].any(1) | held.any(1)) & ~((held[:, 0] & self._tool[b[:, 1]]) | (held[:, 1] & self._tool[b[:, 0]]))
+        for (b1, b2), d in zip(b[keep], -dist[deep][keep]):
+            key = (int(min(b1, b2)), int(max(b1, b2)))
+            if d > self.deepest.get(key, 0.0):
+                self.deepest[key] = float(d)
+
+    def summary(self) -> dict[str, float]:
+        """{"body1|body2": depth m (0.1 mm)} of the pairs seen since ``reset``, deepest first."""
+        name = lambda b: mujoco.mj_id2name(self.model, mujoco.mjtObj.mjOBJ_BODY, b) or str(b)
+        return {f"{name(a)}|{name(b)}": round(d, 4) for (a, b), d in sorted(self.deepest.items(), key=lambda x: -x[1])}
 
 
 class Executor:
@@ -44,7 +86,8 @@ class Executor:
         self.checker = pl.CollisionChecker(model, data, clearance=clearance)
         # short straight moves near objects (approach, lift, lower) are checked for penetration only
         self.checker_tight = pl.CollisionChecker(model, data, clearance=0.0)
-        self.callbacks: list[Callable[[mujoco.MjModel, mujoco.MjData], None]] = [suction]
+        self.monitor = ContactMonitor(model, suction)
+        self.callbacks: list[Callable[[mujoco.MjModel, mujoco.MjData], None]] = [suction, self.monitor]
         self.log: list[dict] = []
 
     def q(self) -> np.ndarray:
@@ -73,6 +116,7 @@ class Executor:
         return {k: round(v[0], 4) for k, v in ex.object_motion.items() if v[0] > tol and k != held}
 
     def _run(self, path: np.ndarray, speed: float, stop=None) -> pl.ExecResult:
+        self.monitor.reset()
         return pl.execute(self.model, self.data, pl.time_parameterize(path, speed), callbacks=self.callbacks, stop=stop)
 
     def move(self, q_goal: np.ndarray, attached: pl.Attachment | None = None, label: str = "move") -> bool:
@@ -94,7 +138,8 @@ class Executor:
         if not res.success:
             return False
         ex = self._run(res.path, self.speed)
-        entry.update(duration=ex.duration, tracking_error=ex.max_tracking_error, moved_objects=self.moved_objects(ex))
+        entry.update(duration=ex.duration, tracking_error=ex.max_tracking_error, moved_objects=self.moved_objects(ex),
+                     penetrations=self.monitor.summary())
         return True
 
     def linear(self, q_goal: np.ndarray, label: str, stop: Callable[[], bool] | None = None, check: bool = True,
@@ -109,5 +154,6 @@ class Executor:
                 self.record(label, planned=False, message="straight motion in collision")
                 return None
         ex = self._run(path, self.approach_speed, stop=stop)
-        self.record(label, planned=True, duration=ex.duration, stopped=ex.stopped, moved_objects=self.moved_objects(ex))
+        self.record(label, planned=True, duration=ex.duration, stopped=ex.stopped, moved_objects=self.moved_objects(ex),
+                    penetrations=self.monitor.summary())
         return ex

@@ -132,7 +132,7 @@ class Workcell:
         self.exec = Executor(self.model, self.data, self.suction, self.rng, clearance=cfg.clearance,
                              plan_timeout=cfg.plan_timeout, speed=cfg.speed, approach_speed=cfg.approach_speed)
         self.checker, self.checker_tight = self.exec.checker, self.exec.checker_tight
-        self.callbacks = self.exec.callbacks  # the suction switch, then anything appended (video, ...)
+        self.callbacks = self.exec.callbacks  # suction switch, contact monitor, then anything appended (video, ...)
         self.log = self.exec.log
         self.place_count = {c.name: 0 for c in containers}
 
