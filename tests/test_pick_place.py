@@ -139,3 +139,42 @@ def test_release_poses_cover_the_floor_farthest_spot_first():
     assert np.all(np.diff(d) <= 1e-12)
     np.testing.assert_allclose(d[0], np.linalg.norm([0.1 + 0.12 - r - 0.01, 0.08 + 0.1 - r - 0.01]), atol=1e-4)
     assert all(cont.contains(T[:3, 3] - [0, 0, 0.075]) for T in T_place[:9])
+
+
+def test_contact_monitor_reports_the_penetration_the_physics_sees(object_set):
+    wc = _one_object_cell(object_set)
+    body = int(wc.info.body_ids[0])
+    cls = object_set.by_id(int(wc.info.slot_class_ids[0]))
+    top_z = wc.data.xpos[body][2] + float(cls.visual_mesh.vertices[:, 2].max())  # box top face (object upright)
+    name = lambda b: mujoco.mj_id2name(wc.model, mujoco.mjtObj.mjOBJ_BODY, b)
+    pair = "|".join(name(b) for b in sorted((body, int(wc.robot.cup_body))))
+    mon = wc.exec.monitor
+    states = []
+    for depth in (0.004, 0.0004):
+        T = _tilted_down(np.append(wc.data.xpos[body][:2], top_z - depth), 0.0)
+        r = wc.ik_batch(T[None], wc.q(), free_axis=True)
+        assert r.success[0]
+        d = mujoco.MjData(wc.model)
+        d.qpos[:] = wc.data.qpos
+        rb.set_initial_arm_qpos(wc.model, d, r.q[0])
+        # the cup sphere's lowest point is the tip site (cup axis vertical): its depth below the top face
+        tip = d.site_xpos[wc.robot.tip_site]
+        assert d.site_xmat[wc.robot.tip_site].reshape(3, 3)[2, 2] < -0.9998
+        expect = top_z - tip[2]
+        mon.reset()
+        mon(wc.model, d)
+        got = mon.summary()
+        states.append(d)
+        if expect > 1.2e-3:
+            assert abs(got[pair] - expect) < 2e-4, (got, expect)
+        else:
+            assert pair not in got, got  # shallower than min_depth (1 mm)
+    d = states[0]  # 4 mm deep, reported above
+    wc.suction.attach(d, body)  # held: the object against the cup holding it is no penetration to report
+    mon.reset()
+    mon(wc.model, d)
+    assert pair not in mon.summary()
+    wc.suction.release(d)
+    mon.reset()
+    mon(wc.model, d)
+    assert pair in mon.summary()
