@@ -13,7 +13,7 @@ Two suction tools mount on the flange (``panda_link8``, 0.107 m along link7's z)
   pointing along the flange axis.
 
 Suction is a weld equality per graspable body (``add_suction_welds``), inactive by default; the runtime
-switch (``skills.pick_place.Suction``) turns it on at the current relative pose when the cup touches the
+switch (``skills.suction.Suction``) turns it on at the current relative pose when the cup touches the
 object within 20 deg of its axis, and off on release.
 
 Frames: the robot base frame is body ``{prefix}link0`` placed at ``base_pos``/``base_quat`` (w, x, y, z) in the

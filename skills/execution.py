@@ -1,7 +1,7 @@
 """Motion execution on one live MuJoCo model: physics stepping, planned and straight joint motions, event log.
 
-``Executor`` owns the stepping of a native MuJoCo ``MjData`` (every physics step calls ``callbacks``: the suction
-switch first, then e.g. a video recorder), two ``skills.planning.CollisionChecker`` copies of the scene (one
+``Executor`` owns the stepping of a native MuJoCo ``MjData`` (every physics step calls ``callbacks``: the
+suction switch, the ``ContactMonitor``, then e.g. a video recorder), two ``skills.planning.CollisionChecker`` copies of the scene (one
 with the planning clearance, one with zero clearance for short straight moves near objects) and the event log:
 
 * ``step(seconds)``: hold the current servo targets;
@@ -55,7 +55,8 @@ class ContactMonitor:
         b = self._geom_body[data.contact.geom[:n][deep]]
         h = self.suction.attached
         held = b == h
-        keep = (self._is_robot[b].any(1) | held.any(1)) & ~((held[:, 0] & self._tool[b[:, 1]]) | (held[:, 1] & self._tool[b[:, 0]]))
+        held_on_tool = (held[:, 0] & self._tool[b[:, 1]]) | (held[:, 1] & self._tool[b[:, 0]])
+        keep = (self._is_robot[b].any(1) | held.any(1)) & ~held_on_tool
         for (b1, b2), d in zip(b[keep], -dist[deep][keep]):
             key = (int(min(b1, b2)), int(max(b1, b2)))
             if d > self.deepest.get(key, 0.0):

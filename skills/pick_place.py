@@ -36,7 +36,8 @@ from skills.suction import Suction
 __all__ = ["Container", "SkillConfig", "Workcell", "blocking_objects", "surface_points_world"]
 
 
-def surface_points_world(data: mujoco.MjData, info: scn.SceneInfo, object_set, slot: int, n_max: int = 256) -> np.ndarray:
+def surface_points_world(data: mujoco.MjData, info: scn.SceneInfo, object_set, slot: int,
+                         n_max: int = 256) -> np.ndarray:
     """(<= n_max, 3) of slot's precomputed surface points (every k-th), in the world frame at its current pose."""
     cls = object_set.by_id(int(info.slot_class_ids[slot]))
     sp = cls.surface_points[:: max(1, len(cls.surface_points) // n_max)]

@@ -52,8 +52,8 @@ def _analytic_outward(shape, p, n):
 
 @pytest.mark.parametrize("shape", list(SHAPES))
 @settings(max_examples=6, deadline=None)
-@given(rv=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3), t=st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
-       seed=st.integers(0, 2**31 - 1))
+@given(rv=st.lists(st.floats(-3.0, 3.0), min_size=3, max_size=3),
+       t=st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3), seed=st.integers(0, 2**31 - 1))
 def test_candidates_lie_on_the_surface_with_outward_normals(shape, rv, t, seed):
     mesh = SHAPES[shape]()
     p, n = gr.sample_surface(mesh, 400, seed=seed)

@@ -172,10 +172,12 @@ def test_ik_fixed_batch_chunks_pad_and_match_direct_calls(params):
     r = kin.ik_fixed_batch(params, T, keys, q0, batch_size=4, free_axis=True)
     assert isinstance(r.q, np.ndarray) and r.q.shape == (5, 7) and r.success.shape == (5,)
     T2 = np.concatenate([T[4:], np.repeat(T[4:], 3, 0)]).astype(np.float32)
-    direct = [kin.ik(params, jnp.asarray(T[:4], jnp.float32), keys[0], q_init=jnp.broadcast_to(q0, (4, 7)), free_axis=True),
-              kin.ik(params, jnp.asarray(T2), keys[1], q_init=jnp.broadcast_to(q0, (4, 7)), free_axis=True)]
-    np.testing.assert_allclose(r.q, np.concatenate([np.asarray(direct[0].q), np.asarray(direct[1].q)[:1]]), atol=1e-6)
-    np.testing.assert_array_equal(r.success, np.concatenate([np.asarray(direct[0].success), np.asarray(direct[1].success)[:1]]))
+    q4 = jnp.broadcast_to(q0, (4, 7))
+    direct = [kin.ik(params, jnp.asarray(T[:4], jnp.float32), keys[0], q_init=q4, free_axis=True),
+              kin.ik(params, jnp.asarray(T2), keys[1], q_init=q4, free_axis=True)]
+    both = lambda f: np.concatenate([np.asarray(f(direct[0])), np.asarray(f(direct[1]))[:1]])
+    np.testing.assert_allclose(r.q, both(lambda x: x.q), atol=1e-6)
+    np.testing.assert_array_equal(r.success, both(lambda x: x.success))
     assert r.success.sum() >= 4  # FK targets are reachable
     pe, re = kin.pose_errors(params, jnp.asarray(r.q), jnp.asarray(T, jnp.float32), free_axis=True)
     np.testing.assert_array_equal((np.asarray(pe) <= 1e-3) & (np.asarray(re) <= np.deg2rad(1.0)), r.success)

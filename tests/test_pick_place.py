@@ -129,7 +129,8 @@ def test_release_poses_cover_the_floor_farthest_spot_first():
     np.testing.assert_allclose(T_pre[:, 2, 3] - T_place[:, 2, 3], 0.12, atol=1e-12)
     np.testing.assert_allclose(T_pre[:, :2, 3], T_place[:, :2, 3], atol=0)
     # lowest release: object bottom (tip z - 7.5 cm) 3 cm over the 1 cm floor plate; heights +0, 6, 12, 20 cm
-    np.testing.assert_allclose(np.unique(np.round(T_place[:, 2, 3], 9)), 0.01 + 0.03 + 0.075 + np.array([0, 0.06, 0.12, 0.2]))
+    np.testing.assert_allclose(np.unique(np.round(T_place[:, 2, 3], 9)),
+                               0.01 + 0.03 + 0.075 + np.array([0, 0.06, 0.12, 0.2]))
     # the footprint (radius 3.6 cm about the cup axis) stays 1 cm inside the walls (spots rounded to 0.1 mm)
     r = np.hypot(0.03, 0.02)
     off = np.abs(T_place[:, :2, 3] - cont.center)
