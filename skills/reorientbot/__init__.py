@@ -1,0 +1,20 @@
+"""ReorientBot (Wada, James, Davison, ICRA 2022; thesis chapter 5): learned reorientation for targeted placement.
+
+Modules (imported lazily):
+  shelf           -- the procedural three-compartment shelf goal: tiled copies of the target, the goal and
+                     pre-place poses, and adding it all to a MuJoCo ``MjSpec``
+  reorient_poses  -- the 10 x 8 x 512 candidate reorientation poses on the table (batched JAX) with the cube
+                     pre-check against the other pile objects
+  scorers         -- the learned pose model and waypoint model (Flax): heightmap encoder + MLP, losses, batched scoring
+"""
+
+import importlib
+
+_MODULES = ("shelf", "reorient_poses", "scorers")
+__all__ = list(_MODULES)
+
+
+def __getattr__(name):
+    if name in _MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module 'skills.reorientbot' has no attribute {name!r}")
