@@ -37,6 +37,15 @@ def wp_params():
     return sc.init_params(sc.WaypointModel(), jax.random.key(1))
 
 
+def test_init_distribution(pose_params):
+    k = np.asarray(pose_params["params"]["fc1"]["kernel"])
+    assert k.shape == (128, 128) and abs(k.std() - np.sqrt(1 / 128)) < 0.1 * np.sqrt(1 / 128)
+    assert np.abs(k).max() <= 2 * np.sqrt(1 / 128) / 0.87962566103423978 + 1e-6
+    assert not np.any(np.asarray(pose_params["params"]["out"]["bias"]))
+    again = sc.init_params(sc.PoseModel(), jax.random.key(0))
+    np.testing.assert_array_equal(np.asarray(again["params"]["fc1"]["kernel"]), k)
+
+
 def test_param_counts(pose_params, wp_params):
     conv = sum(9 * ci * co + co for ci, co in zip((1, 4, 8, 16, 24, 32), sc.ENCODER_CHANNELS))
     mlp = 91 * 128 + 128 + 2 * (128 * 128 + 128)

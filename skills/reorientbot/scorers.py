@@ -143,11 +143,29 @@ class WaypointModel(_Scorer):
 
 
 def init_params(model: nn.Module, key: jax.Array, batch_size: int = 1):
-    """Flax default initialisation of ``model`` (PoseModel or WaypointModel) with dummy inputs (jit-compiled: the
-    op-by-op init of the convolutions is much slower on a CPU)."""
+    """Initial parameters of ``model`` (PoseModel or WaypointModel) with the distributions of flax's defaults
+    (kernels truncated-normal LeCun, variance 1 / fan_in; biases 0), drawn on the host from a seed taken from ``key``.
+
+    Shapes come from ``jax.eval_shape`` of the flax init; compiling the flax init itself (its threefry draws for the
+    convolution kernels) takes over a minute on a small CPU, this takes milliseconds (as ``mf.posenet.init_params``)."""
     z = lambda d: jnp.zeros((batch_size, d), jnp.float32)
     hm = jnp.zeros((batch_size, HEIGHTMAP_SIZE, HEIGHTMAP_SIZE), jnp.float32)
-    return jax.jit(model.init)(key, hm, z(len(CLASS_IDS)), z(7), z(6), z(7))
+    shapes = jax.eval_shape(model.init, key, hm, z(len(CLASS_IDS)), z(7), z(6), z(7))
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().astype(np.uint32).tolist())
+
+    def init_leaf(path, leaf):
+        name = str(getattr(path[-1], "key", path[-1]))
+        if name == "bias":
+            return jnp.zeros(leaf.shape, leaf.dtype)
+        if name != "kernel":
+            raise ValueError(f"init_params: unexpected parameter {jax.tree_util.keystr(path)}")
+        std = np.sqrt(1.0 / int(np.prod(leaf.shape[:-1]))) / 0.87962566103423978  # truncation correction, as flax
+        x = rng.standard_normal(leaf.shape)
+        while (bad := np.abs(x) > 2.0).any():
+            x[bad] = rng.standard_normal(int(bad.sum()))
+        return jnp.asarray(std * x, leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(init_leaf, shapes)
 
 
 def count_params(params) -> int:
