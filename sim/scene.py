@@ -317,34 +317,41 @@ def scene_spec(
         j = body.add_freejoint()
         j.name = f"obj_{s}_joint"
         j.damping = [options.joint_damping] * 3
-        for k, mesh_name in enumerate(names["hulls"]):
-            g = body.add_geom()
-            g.name = f"obj_{s}_hull_{k}"
-            g.type = mujoco.mjtGeom.mjGEOM_MESH
-            g.meshname = mesh_name
-            g.group = 3
-            g.rgba = [0.5, 0.5, 0.5, 0.0]
-            g.contype = 1
-            g.conaffinity = 1
-            g.condim = options.condim
-            g.friction = list(options.friction)
-            g.density = 0.0
-            g.mass = 0.0
-        if names["visual"] is not None:
-            g = body.add_geom()
-            g.name = f"obj_{s}_visual"
-            g.type = mujoco.mjtGeom.mjGEOM_MESH
-            g.meshname = names["visual"]
-            g.group = 1
-            g.contype = 0
-            g.conaffinity = 0
-            g.density = 0.0
-            g.mass = 0.0
-            if names["material"] is not None:
-                g.material = names["material"]
-            else:
-                g.rgba = [float(c) for c in cls.rgba]
+        add_object_geoms(body, f"obj_{s}", names, cls, options)
     return spec, np.asarray(slot_ids, dtype=np.int32)
+
+
+def add_object_geoms(body, prefix: str, names: dict, cls, options: SceneOptions) -> None:
+    """Adds an object's geoms to ``body``: collision hulls ``{prefix}_hull_{k}`` (group 3, invisible, contype =
+    conaffinity = 1, massless: set the body's inertia explicitly) and, when ``names["visual"]``, the visual mesh
+    ``{prefix}_visual`` (group 1, no collisions). ``names``: the mesh / material names of the class in the spec."""
+    for k, mesh_name in enumerate(names["hulls"]):
+        g = body.add_geom()
+        g.name = f"{prefix}_hull_{k}"
+        g.type = mujoco.mjtGeom.mjGEOM_MESH
+        g.meshname = mesh_name
+        g.group = 3
+        g.rgba = [0.5, 0.5, 0.5, 0.0]
+        g.contype = 1
+        g.conaffinity = 1
+        g.condim = options.condim
+        g.friction = list(options.friction)
+        g.density = 0.0
+        g.mass = 0.0
+    if names["visual"] is not None:
+        g = body.add_geom()
+        g.name = f"{prefix}_visual"
+        g.type = mujoco.mjtGeom.mjGEOM_MESH
+        g.meshname = names["visual"]
+        g.group = 1
+        g.contype = 0
+        g.conaffinity = 0
+        g.density = 0.0
+        g.mass = 0.0
+        if names["material"] is not None:
+            g.material = names["material"]
+        else:
+            g.rgba = [float(c) for c in cls.rgba]
 
 
 def compile_scene(

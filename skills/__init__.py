@@ -4,11 +4,12 @@ Modules (imported lazily):
   kinematics  -- batched forward kinematics, damped-least-squares IK with restarts, batched collision checks (JAX)
   planning    -- OMPL RRT-Connect in joint space with MuJoCo validity checking, simplification, time parameterisation
   pick_place  -- targeted pick-and-place from a pile: remove blocking objects, then pick and place the target
+  reorientbot -- ReorientBot (subpackage): shelf goal, candidate reorientation poses, learned pose / waypoint scorers
 """
 
 import importlib
 
-_MODULES = ("kinematics", "planning", "pick_place")
+_MODULES = ("kinematics", "planning", "pick_place", "reorientbot")
 __all__ = list(_MODULES)
 
 

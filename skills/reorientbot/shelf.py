@@ -327,8 +327,8 @@ def add_shelf_to_spec(
     """Adds the shelf of ``layout`` to ``spec`` (uncompiled; compile with ``sim.scene.compile_scene``).
 
     * body ``shelf`` (static, world) with box geoms ``shelf_<board name>`` (group 0, contype = conaffinity = 1);
-    * one body ``shelf_copy_{i}`` per copy with the class's hull geoms ``shelf_copy_{i}_hull_{k}`` (group 3, like the
-      scene's objects) and its visual mesh (``visual``); ``free_copies``: each gets a free joint
+    * one body ``shelf_copy_{i}`` per copy with the class's hull geoms ``shelf_copy_{i}_hull_{k}`` and visual mesh
+      ``shelf_copy_{i}_visual`` (``visual``), as ``sim.scene.add_object_geoms`` adds them to the scene's objects; ``free_copies``: each gets a free joint
       ``shelf_copy_{i}_joint`` (qpos0 = its layout pose) and the class mass, else it is welded to the world;
     * ``ghost``: body ``shelf_goal`` at the goal with visual-only (contype = conaffinity = 0) hulls scaled by 0.99.
 
@@ -373,28 +373,7 @@ def add_shelf_to_spec(
             b.ipos = com.tolist()
             b.fullinertia = [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
             b.add_freejoint().name = f"shelf_copy_{i}_joint"
-        for k, mesh in enumerate(names["hulls"]):
-            g = b.add_geom()
-            g.name = f"shelf_copy_{i}_hull_{k}"
-            g.type = mujoco.mjtGeom.mjGEOM_MESH
-            g.meshname = mesh
-            g.group = 3
-            g.rgba = [0.5, 0.5, 0.5, 0.0]
-            g.friction = list(options.friction)
-            g.condim = options.condim
-            g.density = g.mass = 0.0
-        if names["visual"] is not None:
-            g = b.add_geom()
-            g.name = f"shelf_copy_{i}_visual"
-            g.type = mujoco.mjtGeom.mjGEOM_MESH
-            g.meshname = names["visual"]
-            g.group = 1
-            g.contype = g.conaffinity = 0
-            g.density = g.mass = 0.0
-            if names["material"] is not None:
-                g.material = names["material"]
-            else:
-                g.rgba = [float(c) for c in obj.rgba]
+        sim_scene.add_object_geoms(b, b.name, names, obj, options)
         copies.append(b.name)
 
     ghost_name = None
