@@ -99,6 +99,10 @@ def test_deterministic_and_uniform_mode(target):
         rp.reorient_poses(v, qc, pu, None)
     with pytest.raises(ValueError, match="orientations"):
         rp.ReorientGridParams(orientations="random")
+    with pytest.raises(ValueError, match=r"vertices must be \(V, 3\)"):
+        rp.reorient_poses(v[:, :2], qc, pu, jax.random.key(1))
+    with pytest.raises(ValueError, match="obstacles must be"):
+        rp.reorient_poses(v, qc, pu, jax.random.key(1), jnp.zeros((2, 4, 4)), jnp.zeros((3, 3)))
 
 
 def test_rest_heights_jit_matches_eager(target):

@@ -191,8 +191,14 @@ def reorient_poses(
     Returns poses (C * M, 7) and valid (C * M,) bool, C = nx * ny cells, M orientations (40,960 by default).
     """
     vertices = jnp.asarray(vertices, jnp.float32)
-    chex.assert_rank(vertices, 2)
-    chex.assert_axis_dimension(vertices, 1, 3)
+    if vertices.ndim != 2 or vertices.shape[1] != 3 or vertices.shape[0] < 1:
+        raise ValueError(f"vertices must be (V, 3) hull vertices in the object frame (m), got shape {vertices.shape}")
+    if jnp.shape(canonical_quat) != (4,):
+        raise ValueError(f"canonical_quat must be (4,) w, x, y, z, got shape {jnp.shape(canonical_quat)}")
+    if (obstacle_T is None) != (obstacle_half is None):
+        raise ValueError("pass obstacle_T and obstacle_half together (or neither)")
+    if obstacle_T is not None and (jnp.shape(obstacle_T)[1:] != (4, 4) or jnp.shape(obstacle_half) != (jnp.shape(obstacle_T)[0], 3)):
+        raise ValueError(f"obstacles must be T (B, 4, 4) and half (B, 3), got {jnp.shape(obstacle_T)}, {jnp.shape(obstacle_half)}")
     q = orientations(jnp.asarray(canonical_quat, jnp.float32), params, key)  # (M, 4)
     z = rest_heights(vertices, q, params.table_z, params.margin)  # (M,)
     xy = grid_xy(params)  # (C, 2)
