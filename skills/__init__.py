@@ -8,11 +8,12 @@ Modules (imported lazily):
   containers  -- open box containers and release poses over them
   execution   -- physics stepping, planned / straight motions on the servos, event log
   pick_place  -- targeted pick-and-place from a pile: remove blocking objects, then pick and place the target
+  reorientbot -- ReorientBot (subpackage): shelf goal, candidate reorientation poses, learned pose / waypoint scorers
 """
 
 import importlib
 
-_MODULES = ("kinematics", "planning", "grasping", "suction", "containers", "execution", "pick_place")
+_MODULES = ("kinematics", "planning", "grasping", "suction", "containers", "execution", "pick_place", "reorientbot")
 __all__ = list(_MODULES)
 
 
