@@ -1,6 +1,6 @@
 # python -m experiments.bench_mjx_levers key=value ...   (defaults: tiny CPU run)
 # GPU (H100): classes=[] objects_per_pile=10 batch=1024 native_piles=256 quality_piles=256 levers=all out=out/bench_mjx_levers_h100
-object_set: primitives     # primitives | ycb
+objects: primitives        # primitives | ycb
 objects_dir: null
 cache_dir: null
 classes: [2, 3, 7]         # class ids forming the set ([] = whole set); piles use objects_per_pile distinct ones
@@ -21,5 +21,5 @@ collision: hulls           # hulls | convex
 bin_half_size: [0.15, 0.15]
 levers: [base]             # names in experiments/bench_mjx_levers.py LEVERS, or [all]
 xla_flags: ""
-compile_cache: ""          # folder for JAX's persistent compilation cache ("" = off)
+compile_cache: null        # folder for JAX's persistent compilation cache (null = off)
 out: out/bench_mjx_levers

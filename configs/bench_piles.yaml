@@ -10,7 +10,7 @@ composition: per_pile       # per_pile (one slot per class, unused parked) | per
 backends: [mujoco, mjx]
 batches: [4]                # piles per batch; every backend runs the same scenes per batch size
 seed: 0
-jax_cache_dir: ""          # if set: JAX persistent compilation cache folder (skips MJX recompiles across runs)
+compile_cache: null         # folder for JAX's persistent compilation cache (null = off; skips MJX recompiles across runs)
 nthread: 0                  # mujoco threads; 0 = all CPU cores
 native_piles: 0             # > 0: native settles only the first N piles of each batch (its per-pile rate; 0 = all)
 time_budget_s: 420          # skip (and report) runs whose estimated time would exceed this total

@@ -18,7 +18,7 @@ slots: 0                  # stream each shard through this many simulated worlds
                           # 0: by backend (Warp on a GPU 6144, else batch mode) | -1: batch mode
 workers: 0                # processes that sample and measure piles (penetration, visibility renders) beside the simulation;
                           # 0: all CPU cores (at most 16) for jobs of over 256 piles, else in-process | 1: in-process
-jax_cache_dir: ""          # if set: JAX persistent compilation cache folder (skips MJX recompiles across runs)
+compile_cache: null       # folder for JAX's persistent compilation cache (null = off; skips MJX recompiles across runs)
 nthread: 0                # mujoco backend threads; 0 = all CPU cores
 render: true              # compute top-down visibility
 contact_sheet: 16         # piles shown in contact_sheet.png (0 = none)

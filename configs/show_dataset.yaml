@@ -1,6 +1,6 @@
-# python -m experiments.show_dataset root=DIR ...   (look at a generated dataset)
-root: data/dataset_primitives   # dataset folder (from experiments.gen_dataset)
-out: null                       # output folder (null = <root>/show)
+# python -m experiments.show_dataset dataset=DIR ...   (look at a generated dataset)
+dataset: data/dataset_primitives # dataset folder (from experiments.gen_dataset)
+out: null                       # output folder (null = <dataset>/show)
 frames: [0, 1, 2]               # frame indices (sorted manifest keys, all splits) for the contact sheet
 scene: 0                        # scene id exported as GLB (objects at their poses + camera frustums + one frame's points)
 frustum_depth: 0.08             # m, drawn size of the camera frustums in the GLB

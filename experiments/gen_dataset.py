@@ -307,7 +307,7 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
     meta = {k: v for k, v in cfg.items() if k not in _NON_CONTENT_KEYS}
     meta["object_set_ids"] = list(oset.ids)
     meta["format"] = "morefusion-frames-v1"
-    shard = sio.ShardedOutput(root, meta)
+    shard = sio.ShardedOutput(root, meta, path_keys=("objects_dir",))
     splits = split_scenes(int(cfg["scenes"]), float(cfg["val_ratio"]))
     split_of = {s: name for name, ids in splits.items() for s in ids}
     sio.atomic_write_json(root / "splits.json", splits)
@@ -351,9 +351,7 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
             pending.clear()
             last_flush = time.perf_counter()
 
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc="frames", unit="frame", disable=not progress or total == 0)
+    bar = sio.progress(total=total, desc="frames", unit="frame", disable=not progress or total == 0)
     t1 = time.perf_counter()
     workers = int(cfg["workers"])
     try:
@@ -373,7 +371,9 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
             if write_bytes is not None:
                 raise ValueError("write_bytes can only be injected with workers=1")
             ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+            with sio.sigint_ignored_in_children():  # Ctrl-C: the parent reports it, leaving the block terminates them
+                pool = ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,))
+            with pool:
                 for res in pool.imap_unordered(_render_scene_worker, jobs, chunksize=1):
                     record(res)
                     bar.update(len(res[0]))

@@ -8,12 +8,15 @@ exist and the job continues from there without duplicating work.
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
 import pathlib
+import signal
+import sys
 import tempfile
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -63,6 +66,61 @@ def _differing_keys(a: Any, b: Any, prefix: str = "") -> list[str]:
     return out
 
 
+def resolve_paths(meta: Mapping[str, Any], keys: Sequence[str]) -> dict[str, Any]:
+    """A copy of ``meta`` whose values at ``keys`` (paths or None) are resolved absolute path strings."""
+    out = dict(meta)
+    for k in keys:
+        if out.get(k) not in (None, ""):
+            out[k] = str(pathlib.Path(str(out[k])).expanduser().resolve())
+    return out
+
+
+class _LineStream:
+    """File wrapper for progress bars on a non-terminal: each redraw (``\\r...``) becomes one plain line."""
+
+    def __init__(self, stream):
+        self.stream = stream
+
+    def write(self, s: str) -> None:
+        s = s.replace("\r", "").strip()
+        if s:
+            self.stream.write(s + "\n")
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
+def progress(iterable=None, **kw):
+    """A tqdm progress bar on stderr that also reports when stderr is not a terminal (a log file, a pipe):
+    there it prints one plain line at most every ``mininterval`` s (default 10) instead of vanishing.
+    ``disable=True`` still turns it off."""
+    from tqdm import tqdm
+
+    stream = kw.pop("file", sys.stderr)
+    if not (hasattr(stream, "isatty") and stream.isatty()):
+        kw.setdefault("mininterval", 10.0)
+        kw.setdefault("ascii", True)
+        kw["leave"] = True
+        stream = _LineStream(stream)
+    kw.setdefault("disable", False)
+    return tqdm(iterable, file=stream, **kw)
+
+
+@contextlib.contextmanager
+def sigint_ignored_in_children():
+    """Processes started inside this block ignore SIGINT (Ctrl-C): the ignored disposition survives their exec, so
+    a spawned worker stays quiet while the parent handles the interrupt and terminates it."""
+    try:
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
 class ShardedOutput:
     """A folder of item files plus ``manifest.json`` listing finished ones.
 
@@ -70,11 +128,13 @@ class ShardedOutput:
     manifest has different ``meta`` raises, so two jobs are never mixed in one folder.
     """
 
-    def __init__(self, root: str | os.PathLike, meta: Mapping[str, Any]):
+    def __init__(self, root: str | os.PathLike, meta: Mapping[str, Any], path_keys: Sequence[str] = ()):
+        """``path_keys``: top-level keys of ``meta`` holding file paths, stored resolved (absolute), so the same
+        folder named by another path (relative, ``~``, a link) is the same job."""
         self.root = pathlib.Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.manifest_path = self.root / "manifest.json"
-        meta = json.loads(json.dumps(dict(meta)))  # normalise (tuples -> lists)
+        meta = json.loads(json.dumps(resolve_paths(meta, path_keys)))  # normalise (tuples -> lists)
         if self.manifest_path.exists():
             m = json.loads(self.manifest_path.read_text())
             if m.get("meta") != meta:

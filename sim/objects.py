@@ -664,7 +664,7 @@ def _load_ycb(objects_dir, cache_dir, params: HullParams) -> list[ObjectClass]:
             f"YCB objects folder {root} has no recognised class folders (found {entries[:10]}); "
             f"expected some of {sorted(known)}"
         )
-    from tqdm import tqdm
+    from sim.io import progress
 
     loaded = [_load_ycb_mesh(root / name, pathlib.Path(cache_dir)) for name in found]
     # CoACD releases the GIL: decompose the classes in threads (cache hits return at once)
@@ -674,8 +674,8 @@ def _load_ycb(objects_dir, cache_dir, params: HullParams) -> list[ObjectClass]:
             for name, (_, _, _, gv, gf) in zip(found, loaded)
         ]
         out = []
-        for name, (mesh, texture, rgba, _, _), fut in tqdm(
-            list(zip(found, loaded, futures)), desc="ycb objects", leave=False, disable=None
+        for name, (mesh, texture, rgba, _, _), fut in progress(  # reported on a non-terminal too (CoACD: minutes)
+            list(zip(found, loaded, futures)), desc="ycb objects (convex hulls)", leave=False, mininterval=5.0
         ):
             cid = known[name]
             sym = name in YCB_SYMMETRIC

@@ -1117,7 +1117,10 @@ class PileWorkers:
         if workers < 1 or chunk < 1:
             raise ValueError(f"workers and chunk must be >= 1, got workers={workers}, chunk={chunk}")
         self.object_set, self.params, self.workers, self.chunk = object_set, params, int(workers), int(chunk)
-        self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_worker_init, initargs=(object_set, params))
+        from sim.io import sigint_ignored_in_children
+
+        with sigint_ignored_in_children():  # Ctrl-C: the parent reports it and terminates the workers (__exit__)
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_worker_init, initargs=(object_set, params))
 
     def _ids(self, gen: "PileGenerator") -> tuple:
         unknown = sorted(set(gen.object_set.ids) - set(self.object_set.ids))

@@ -1,0 +1,44 @@
+"""Schema of ``experiments/gen_piles.py`` (defaults and meanings: ``gen_piles.yaml``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Literal, Optional
+
+from experiments import config
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(config.Config):
+    out: str
+    n: int
+    objects: str
+    objects_dir: Optional[str]
+    cache_dir: Optional[str]
+    classes: list[int | str]
+    backend: Literal["auto", "mujoco", "mjx"]
+    mjx_collision: Literal["auto", "grouped", "mjx", "warp"]
+    warp_contacts: int
+    seed: int
+    objects_per_pile: int
+    composition: Literal["per_pile", "per_batch"]
+    batch: int
+    slots: int
+    workers: int
+    compile_cache: Optional[str]
+    nthread: int
+    render: bool
+    contact_sheet: int
+    sheet_tile: int
+    collision: Literal["hulls", "convex"]
+    bin_half_size: list[float]
+    bin_height: float
+    region_margin: float
+    chunk_steps: int
+    drop_steps: int
+    settle_steps: int
+    speed_threshold: float
+    max_retries: int
+    timestep: float
+    cone: Literal["pyramidal", "elliptic"]
+    render_size: int
