@@ -25,14 +25,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
-import platform
-import sys
 import time
 
 import numpy as np
 
+from experiments import harness
 from experiments.config import combine_levers, lever_file
 
 # prediction for each lever, written before measuring (the outcome and why go in experiments/README.md)
@@ -88,29 +86,7 @@ def lever(name: str) -> tuple[dict, str]:
     return combine_levers(LEVERS, name)
 
 
-def hardware() -> dict:
-    import jax
-    import mujoco
-
-    dev = jax.devices()[0]
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-        "n_devices": len(jax.devices()),
-        "cpu": cpu,
-        "cpu_cores": os.cpu_count(),
-        "jax": jax.__version__,
-        "mujoco": mujoco.__version__,
-        "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-    }
+hardware = harness.hardware  # the record of every row (kept as a name for bench_mjx_levers / older callers)
 
 
 def quality(r, ref, r_release_xy, drift_limit: float = 1.0) -> dict:
@@ -320,7 +296,7 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
     nn = min(cfg.native_drops, n)
     if nn > 0:
         t = time.perf_counter()
-        rn = drops.drop_native(scene, cid2[:nn], q2[:nn], p2[:nn], nthread=cfg.native_threads or None)
+        rn = drops.drop_native(scene, cid2[:nn], q2[:nn], p2[:nn], nthread=cfg.nthread or None)
         tn = time.perf_counter() - t
         row.update(native_drops=nn, native_run_s=tn, native_rate=nn / tn, native_settled=float(rn.settled.mean()),
                    speedup=row["rate"] / (nn / tn))
@@ -365,38 +341,36 @@ def fmt_table(rows: list[dict], hw: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    from experiments.config import load_config
+    """``python -m experiments.bench_drops key=value ...`` (``argv``: a list raises instead of exiting). The harness
+    sets XLA_FLAGS (``xla_flags``) and the compile cache (``compile_cache``) before JAX starts."""
+    return harness.main("bench_drops", run, argv, resumable=True)
 
-    cfg = load_config("bench_drops", sys.argv[1:] if argv is None else argv)
-    if cfg.xla_flags:
-        os.environ["XLA_FLAGS"] = cfg.xla_flags  # before JAX starts (imported by sim below)
+
+def run(cfg) -> dict:
     from tqdm import tqdm
 
     from sim import drops, objects
     from sim._warp import leave_gpu_memory_for_warp
-    from sim.piles import enable_jax_compilation_cache
 
     levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)
     if any("warp" in lv for lv in levers) or cfg.drop.impl == "warp":
-        leave_gpu_memory_for_warp()  # before JAX's first device use (the compile cache below starts JAX)
-    if cfg.compile_cache:  # persistent XLA cache: a rerun of the same scene size skips compilation
-        enable_jax_compilation_cache(cfg.compile_cache)
-    from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json
+        leave_gpu_memory_for_warp()  # before JAX's first device use
+    from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json, progress
 
     for lv in levers:
         if not lv.startswith("batch"):
             lever(lv)  # raises ValueError naming unknown levers
     sweep = [int(b) for b in cfg.batch_sweep]
-    oset = objects.load_object_set(cfg.object_set, cfg.objects_dir, cfg.cache_dir)
+    oset = objects.load_object_set(cfg.objects, cfg.objects_dir, cfg.cache_dir)
     classes = [oset.by_id(int(i)) for i in cfg.classes] if cfg.classes else list(oset)
     ids = [c.class_id for c in classes]
-    base = drops.DropConfig.from_mapping(cfg.drop.to_dict())
+    base = cfg.drop  # a drops.DropConfig (configs/bench_drops.py types the group with it)
     hw = hardware()
     meta = {k: v for k, v in cfg.to_dict().items()
-            if k not in ("levers", "batch_sweep", "out", "repeats", "layout_drops", "layout_steps", "compile_cache", "native_threads")}
+            if k not in ("levers", "batch_sweep", "out", "repeats", "layout_drops", "layout_steps", "compile_cache", "nthread")}
     meta["device"] = hw["device"]
-    out = ShardedOutput(cfg.out, meta)
-    print(f"bench_drops on {hw['device']} ({hw['cpu_cores']} CPU cores): {len(classes)} classes of {cfg.object_set}, "
+    out = ShardedOutput(cfg.out, meta, path_keys=("objects_dir", "cache_dir"))
+    print(f"bench_drops on {hw['device']} ({hw['cpu_cores']} CPU cores): {len(classes)} classes of {cfg.objects}, "
           f"batch {cfg.batch}, levers {levers}, sweep {sweep}", flush=True)
 
     # shared: request set for timing/quality, and the high-accuracy native reference on its first rows
@@ -411,18 +385,18 @@ def main(argv=None) -> dict:
     ref_d.update(cfg.reference.to_dict())
     ref_scene = drops.make_drop_scene(classes, drops.DropConfig.from_mapping(ref_d), mjx_backend=False)
     t = time.perf_counter()
-    ref = drops.drop_native(ref_scene, req2[0][:nq], req2[1][:nq], req2[2][:nq], nthread=cfg.native_threads or None)
+    ref = drops.drop_native(ref_scene, req2[0][:nq], req2[1][:nq], req2[2][:nq], nthread=cfg.nthread or None)
     print(f"reference: {nq} native drops ({cfg.reference.to_dict()}) in {time.perf_counter() - t:.1f}s, "
           f"settled {ref.settled.mean():.3f}", flush=True)
     ref_cache = {"scene": base_scene, "warmup": req1, "requests": req2, "ref": ref}
 
     todo = [lv for lv in levers] + [f"batch{b}" for b in sweep]
-    for name in tqdm(todo, desc="levers"):
+    for name in progress(todo, desc="levers"):
         if name in out.done:
             continue
         if name.startswith("batch"):
             b = int(name[5:])
-            run_cfg = load_config("bench_drops", (sys.argv[1:] if argv is None else list(argv)) + [f"batch={b}"])
+            run_cfg = cfg.replace(batch=b)
             run_ref = dict(ref_cache, ref=ref.take(np.arange(min(nq, b))))
             LEVERS.setdefault(name, ({}, "batch sweep: rate flat once the device is full"))
         else:

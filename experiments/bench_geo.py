@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import pathlib
 import platform
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.config import load_config
+from experiments import harness
 from mf import geometry as geo
 from mf import icp as icp_mod
 from mf import metrics
@@ -55,8 +54,12 @@ def _object_clouds(rng, B, N):
     return model.astype(np.float32), scene.astype(np.float32), base.astype(np.float32), T_true
 
 
-def main(argv):
-    cfg = load_config("bench_geo", argv)
+def main(argv=None) -> dict:
+    """``python -m experiments.bench_geo key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("bench_geo", run, argv)
+
+
+def run(cfg) -> dict:
     rng = np.random.default_rng(cfg.seed)
     out = pathlib.Path(cfg.out)
     rows = []
@@ -107,17 +110,15 @@ def main(argv):
     rows.append(dict(workload="depth_to_points+normals", batch=1, points=H * W, first_s=first, best_s=best))
 
     keys = ["workload", "batch", "points", "first_s", "best_s"]
-    lines = ["| " + " | ".join(keys + ["extra"]) + " |", "|" + "---|" * (len(keys) + 1)]
-    for r in rows:
-        extra = ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in r.items() if k not in keys)
-        lines.append("| " + " | ".join(f"{r.get(k, ''):.4g}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k in keys) + f" | {extra} |")
-    table = "\n".join(lines)
+    table = harness.table(rows, keys, extra=True)
     print(f"device: {device}  jax {jax.__version__}  host {platform.node()}")
     print(table)
     atomic_write_bytes(out / "table.md", (f"device: {device}\n\n" + table + "\n").encode())
-    atomic_write_json(out / "summary.json", {"device": device, "jax": jax.__version__, "config": cfg.to_dict(), "rows": rows})
+    summary = {"device": device, "jax": jax.__version__, "hardware": harness.hardware(), "config": cfg.to_dict(), "rows": rows}
+    atomic_write_json(out / "summary.json", summary)
     print(f"wrote {out / 'summary.json'} and {out / 'table.md'}")
+    return summary
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -22,16 +22,14 @@ Targets of the issue, on one H100: ICC 10 objects x 30 iterations < 30 ms; fusin
 from __future__ import annotations
 
 import pathlib
-import platform
 import re
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.config import load_config
+from experiments import harness
 from mf import fusion, icc
 from sim import io as sio
 
@@ -215,22 +213,18 @@ def bench_icc(cfg) -> list[dict]:
 
 def format_rows(rows: list[dict]) -> str:
     cols = ["workload", "variant", "objects", "dim", "image", "median_ms", "min_ms", "first_call_s"]
-    out = ["| " + " | ".join(cols + ["extra"]) + " |", "|" + "---|" * (len(cols) + 1)]
-    for r in rows:
-        vals = [f"{r[c]:.3f}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in cols]
-        extra = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in r.items() if k not in cols}
-        out.append("| " + " | ".join(vals + [str(extra)]) + " |")
-    return "\n".join(out)
+    return harness.table(rows, cols, extra=True)
 
 
 def main(argv=None) -> dict:
-    cfg = load_config("bench_mfcore", sys.argv[1:] if argv is None else argv)
+    """``python -m experiments.bench_mfcore key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("bench_mfcore", run, argv)
+
+
+def run(cfg) -> dict:
     if cfg.n_objects > cfg.max_objects:
         raise ValueError(f"n_objects={cfg.n_objects} > max_objects={cfg.max_objects}")
-    dev = jax.devices()[0]
-    hw = {"device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}", "jax": jax.__version__,
-          "host": platform.node(), "cpu_count": __import__("os").cpu_count(),
-          "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+    hw = harness.hardware()
     rows = []
     if "fuse" in cfg.workloads:
         rows += bench_fusion(cfg)

@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
-import sys
 import time
 
 import numpy as np
 
+from experiments import harness
 from experiments.config import combine_levers, lever_file
 
 LEVERS: dict[str, tuple[dict, str]] = {
@@ -69,10 +68,7 @@ def lever(name: str) -> tuple[dict, str]:
     return combine_levers(LEVERS, name)
 
 
-def hardware() -> dict:
-    from experiments.bench_drops import hardware as hw
-
-    return hw()
+hardware = harness.hardware
 
 
 def quality(res, ref) -> dict:
@@ -181,24 +177,21 @@ def fmt_table(rows, hw) -> str:
 
 
 def main(argv=None) -> dict:
-    from experiments.config import load_config
+    """``python -m experiments.bench_mjx_levers key=value ...`` (``argv``: a list raises instead of exiting). The
+    harness sets XLA_FLAGS (``xla_flags``) and the compile cache (``compile_cache``) before JAX starts."""
+    return harness.main("bench_mjx_levers", run, argv, resumable=True)
 
-    cfg = load_config("bench_mjx_levers", sys.argv[1:] if argv is None else argv)
-    if cfg.xla_flags:
-        os.environ["XLA_FLAGS"] = cfg.xla_flags  # before JAX starts (imported by sim below)
+
+def run(cfg) -> dict:
     from tqdm import tqdm
 
     from sim import objects, piles
-    from sim.piles import enable_jax_compilation_cache
-
-    if cfg.compile_cache:  # persistent XLA cache: a rerun of the same scene size skips compilation
-        enable_jax_compilation_cache(cfg.compile_cache)
-    from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json
+    from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json, progress
 
     levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)
     for lv in levers:
         lever(lv)  # raises ValueError naming unknown levers
-    oset = objects.load_object_set(cfg.object_set, cfg.objects_dir, cfg.cache_dir)
+    oset = objects.load_object_set(cfg.objects, cfg.objects_dir, cfg.cache_dir)
     if cfg.classes:
         oset = objects.ObjectSet(f"{oset.name}{list(cfg.classes)}", tuple(oset.by_id(int(i)) for i in cfg.classes))
     if cfg.composition == "per_batch":  # model with only one class combination (no parked slots), as bench_piles
@@ -208,7 +201,7 @@ def main(argv=None) -> dict:
     hw = hardware()
     meta = {k: v for k, v in cfg.to_dict().items() if k not in ("levers", "out", "nthread", "compile_cache")}
     meta["device"] = hw["device"]
-    out = ShardedOutput(cfg.out, meta)
+    out = ShardedOutput(cfg.out, meta, path_keys=("objects_dir", "cache_dir"))
     base_params = make_params(cfg, {})
     specs = (piles.sample_pile_specs(oset, cfg.batch, cfg.seed, base_params),
              piles.sample_pile_specs(oset, cfg.batch, cfg.seed + 1, base_params))
@@ -219,7 +212,7 @@ def main(argv=None) -> dict:
     gen = piles.PileGenerator(oset, base_params)
     ref = gen.run(specs[1].take(np.arange(nq)), backend="mujoco", render=False, nthread=cfg.nthread or None)
     print(f"reference: {nq} native piles in {time.perf_counter() - t:.1f}s, stable {ref.stable.mean():.3f}", flush=True)
-    for name in tqdm(levers, desc="levers"):
+    for name in progress(levers, desc="levers"):
         if name in out.done:
             continue
         try:

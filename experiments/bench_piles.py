@@ -42,22 +42,16 @@ its own MJX program. Writes ``out`` (JSON) atomically and prints a table.
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import dataclasses
 import logging
+import os
 import pathlib
 import platform
-import sys
 import time
 
 import numpy as np
 
-
-from experiments import gen_piles
-from experiments.config import load_config
+from experiments import gen_piles, harness
 from sim import io as sio
 from sim import piles
 from sim._warp import leave_gpu_memory_for_warp
@@ -153,7 +147,11 @@ def physics_params(cfg):
 
 
 def main(argv=None) -> dict:
-    cfg = load_config("bench_piles", sys.argv[1:] if argv is None else argv)
+    """``python -m experiments.bench_piles key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("bench_piles", run, argv)
+
+
+def run(cfg) -> dict:
     for b in cfg.backends:
         if b not in ("mujoco", "mjx"):
             raise ValueError(f"backends: unknown backend {b!r}; valid: mujoco, mjx")
@@ -166,8 +164,6 @@ def main(argv=None) -> dict:
         if cfg.mjx_collision == "warp":
             leave_gpu_memory_for_warp()  # before JAX's first device use (4096 piles ran out of memory without it)
         piles._require_mjx()
-        if cfg.jax_cache_dir:
-            piles.enable_jax_compilation_cache(cfg.jax_cache_dir)
     if cfg.composition not in ("per_pile", "per_batch"):
         raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
     oset = gen_piles.load_objects(cfg)
@@ -232,6 +228,7 @@ def main(argv=None) -> dict:
         "config": cfg.to_dict(),
         "object_set": {"name": oset.name, "ids": list(oset.ids), "hulls": int(sum(len(c.hulls) for c in oset.classes))},
         "host": {"cpu_count": os.cpu_count(), "machine": platform.machine(), "jax_device": _device()},
+        "hardware": harness.hardware(),
         "physics_model": {"nbody": gen.physics.nbody, "nv": gen.physics.nv, "ngeom": gen.physics.ngeom, "nmesh": gen.physics.nmesh},
         "rows": rows,
         "ratios": ratios,

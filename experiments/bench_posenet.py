@@ -22,13 +22,13 @@ from __future__ import annotations
 
 import dataclasses
 import pathlib
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments import harness
 from experiments.config import load_config
 from mf import posenet as pn
 from mf import train as tr
@@ -143,8 +143,11 @@ def bench_e2e(cfg, model_cfg, params, oset, diagonals, out: pathlib.Path) -> dic
 
 
 def main(argv=None):
-    cfg = load_config("bench_posenet", sys.argv[1:] if argv is None else argv)
-    tr.enable_compile_cache(cfg.compile_cache)
+    """``python -m experiments.bench_posenet key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("bench_posenet", run, argv)
+
+
+def run(cfg):
     from sim.objects import load_object_set
 
     out = pathlib.Path(cfg.out)
@@ -171,12 +174,10 @@ def main(argv=None):
             print(f"[bench] {v}: frame -> refined poses ...", flush=True)
             rows.append({"name": f"e2e_{v}", **bench_e2e(cfg, model_cfg, params, oset, diagonals, out)})
             e2e_done = True
-    keys = list(dict.fromkeys(k for r in rows for k in r))
-    lines = [f"device: {device}; model {kw}", "", "| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(str(r.get(k, "")) for k in keys) + " |" for r in rows]
-    md = "\n".join(lines) + "\n"
+    md = f"device: {device}; model {kw}\n\n" + harness.table(rows) + "\n"
     print(md)
-    sio.atomic_write_json(out / "bench_posenet.json", {"device": device, "config": cfg.to_dict(), "rows": rows})
+    sio.atomic_write_json(out / "bench_posenet.json", {"device": device, "hardware": harness.hardware(),
+                                                       "config": cfg.to_dict(), "rows": rows})
     sio.atomic_write_bytes(out / "bench_posenet.md", md.encode())
     print(f"[bench] wrote {out / 'bench_posenet.json'}", flush=True)
     return rows

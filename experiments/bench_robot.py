@@ -19,11 +19,7 @@ GPU command is in the README of experiments (IK on the accelerator, planning alw
 from __future__ import annotations
 
 import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import pathlib
-import sys
 import time
 
 import jax
@@ -31,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from experiments.config import load_config
+from experiments import harness
 from sim import io as sio
 from sim import objects as sobj
 from sim import piles
@@ -100,7 +96,7 @@ def bench_planning(cfg) -> dict:
     times, ok, msgs = [], [], []
     side = pp.Container("side", (0.25, 0.48))
     box = pp.Container("box", (0.25, -0.48))
-    for s in tqdm(range(cfg.plan_scenes), desc="plan scenes"):
+    for s in sio.progress(range(cfg.plan_scenes), desc="plan scenes"):
         res = piles.generate_piles(object_set, n=1, seed=cfg.seed + s, params=params, backend="mujoco", render=False, nthread=1)
         classes = [object_set.by_id(int(c)) for c in res.class_ids[0]]
         wc = pp.Workcell(classes, res.quat[0], res.pos[0] + np.array([0.5, 0.0, 0.0]), [side, box], object_set,
@@ -142,11 +138,15 @@ def bench_planning(cfg) -> dict:
 
 
 def main(argv=None):
-    cfg = load_config("bench_robot", sys.argv[1:] if argv is None else argv)
+    """``python -m experiments.bench_robot key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("bench_robot", run, argv)
+
+
+def run(cfg):
     out = pathlib.Path(cfg.out)
     dev = jax.devices()[0]
     device = f"{dev.platform}:{getattr(dev, 'device_kind', '')}"
-    summary = {"config": cfg.to_dict(), "jax_device": device, "cpu_count": os.cpu_count()}
+    summary = {"config": cfg.to_dict(), "jax_device": device, "cpu_count": os.cpu_count(), "hardware": harness.hardware()}
     if cfg.kinematics:
         summary["kinematics"] = bench_kinematics(cfg)
     if cfg.planning:

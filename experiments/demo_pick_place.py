@@ -15,12 +15,7 @@ Outputs in ``out``:
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import pathlib
-import sys
 import time
 
 import imageio.v2 as imageio
@@ -28,7 +23,7 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
-from experiments.config import load_config
+from experiments import harness
 from sim import io as sio
 from sim import objects as sobj
 from sim import piles
@@ -177,12 +172,16 @@ def imageio_png(img: np.ndarray) -> bytes:
 
 
 def main(argv=None):
-    cfg = load_config("demo_pick_place", sys.argv[1:] if argv is None else argv)
+    """``python -m experiments.demo_pick_place key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("demo_pick_place", run, argv)
+
+
+def run(cfg):
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     object_set = sobj.load_object_set(cfg.objects)
     results = []
-    for i in tqdm(range(cfg.n_piles), desc="piles"):
+    for i in sio.progress(range(cfg.n_piles), desc="piles"):
         seed = cfg.seed + i
         r = run_pile(object_set, cfg, seed, out / f"pile_{seed}")
         results.append(r)
@@ -200,7 +199,7 @@ def main(argv=None):
         "planning_time_p90_s": float(np.percentile(pt, 90)) if len(pt) else None,
         "n_plans": int(len(pt)),
         "wall_time_s": [r["wall_time"] for r in results],
-        "hardware": "native MuJoCo (CPU)",
+        "hardware": {"simulation": "native MuJoCo (CPU)", **harness.hardware()},
     }
     sio.atomic_write_json(out / "summary.json", summary)
     print(f"success {summary['n_success']}/{summary['n_piles']}; planning time median "

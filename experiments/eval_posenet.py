@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.config import load_config
+from experiments import harness
 from mf import posenet as pn
 from mf import train as tr
 from sim import io as sio
@@ -254,8 +254,11 @@ def markdown(results: dict, vis_threshold: float) -> str:
 
 
 def main(argv=None):
-    cfg = load_config("eval_posenet", sys.argv[1:] if argv is None else argv)
-    tr.enable_compile_cache(cfg.compile_cache)
+    """``python -m experiments.eval_posenet key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("eval_posenet", run, argv)
+
+
+def run(cfg):
     from mf import data as mdata
     from sim.objects import load_object_set
 
@@ -299,7 +302,7 @@ def main(argv=None):
           flush=True)
     cid = np.asarray(ref_cfg.class_ids)[arrays["class_index"]]
     vis = arrays["visibility"]
-    results = {"device": str(jax.devices()[0].device_kind), "n_instances": n,
+    results = {"device": str(jax.devices()[0].device_kind), "hardware": harness.hardware(), "n_instances": n,
                "n_frames": int(n_fr),
                "main_level": cfg.main_level, "variants": {}, "levels": {}, "refinement": {},
                "refine_variant": cfg.refine_variant, "timing_s": {}}

@@ -21,24 +21,19 @@ the perturbed (before) and each refined (after) pose.
 
 from __future__ import annotations
 
-import os
+import collections
+import pathlib
+import time
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import jax
+import jax.numpy as jnp
+import numpy as np
 
-import collections  # noqa: E402
-import pathlib  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-
-import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
-import numpy as np  # noqa: E402
-
-from experiments.config import load_config  # noqa: E402
-from mf import data as mfdata  # noqa: E402
-from mf import fusion, icc, icp, metrics  # noqa: E402
-from mf import geometry as geo  # noqa: E402
-from sim import io as sio  # noqa: E402
+from experiments import harness
+from mf import data as mfdata
+from mf import fusion, icc, icp, metrics
+from mf import geometry as geo
+from sim import io as sio
 
 METHODS = ("none", "icp", "icc", "icc+icp")
 
@@ -277,11 +272,13 @@ def format_summary(summary: dict, methods) -> str:
 
 
 def main(argv=None) -> dict:
-    from tqdm import tqdm
+    """``python -m experiments.eval_refinement key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("eval_refinement", run, argv, resumable=True)
 
+
+def run(cfg) -> dict:
     from sim import objects
 
-    cfg = load_config("eval_refinement", sys.argv[1:] if argv is None else argv)
     bad = [m for m in cfg.methods if m not in METHODS]
     if bad or not cfg.methods:
         raise ValueError(f"methods must be a non-empty subset of {METHODS}, got {cfg.methods}")
@@ -306,10 +303,10 @@ def main(argv=None) -> dict:
         scenes = dict(list(scenes.items())[: cfg.scenes])
     out = pathlib.Path(cfg.out)
     meta = {k: v for k, v in cfg.to_dict().items() if k not in ("out", "scenes", "n_png", "progress")}
-    shard = sio.ShardedOutput(out, meta)
+    shard = sio.ShardedOutput(out, meta, path_keys=("dataset", "objects_dir"))
     done = shard.done
     t_start = time.perf_counter()
-    for n, (s, idxs) in enumerate(tqdm(scenes.items(), desc="scenes", disable=not cfg.progress)):
+    for n, (s, idxs) in enumerate(sio.progress(scenes.items(), desc="scenes", disable=not cfg.progress)):
         key = f"{s:08d}"
         if key in done:
             continue
@@ -325,7 +322,7 @@ def main(argv=None) -> dict:
     dev = jax.devices()[0]
     result = {"config": cfg.to_dict(), "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
               "summary": summary, "records": records, "mean_scene_timing_s": timing,
-              "wall_s": time.perf_counter() - t_start}
+              "wall_s": time.perf_counter() - t_start, "hardware": harness.hardware()}
     table = format_summary(summary, methods)
     sio.atomic_write_json(out / "results.json", result)
     sio.atomic_write_bytes(out / "table.md", (f"device: {result['device']}, scenes: {len(scenes)}, objects: "

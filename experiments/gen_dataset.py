@@ -23,22 +23,17 @@ Visibility = visible pixels / pixels of the object rendered alone from the same 
 
 from __future__ import annotations
 
-import os
+import dataclasses
+import io
+import multiprocessing as mp
+import pathlib
+import time
+import zipfile
+from typing import Any, Callable
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
 
-import dataclasses  # noqa: E402
-import io  # noqa: E402
-import multiprocessing as mp  # noqa: E402
-import pathlib  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-import zipfile  # noqa: E402
-from typing import Any, Callable  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from sim import io as sio  # noqa: E402
+from sim import io as sio
 
 # RNG stream tags (np.random.default_rng([seed, scene, TAG])), disjoint from sim.piles' [seed, pile(, retry)]
 _TAG_N_OBJECTS = 1 << 20
@@ -405,14 +400,21 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
 
 
 def main(argv=None) -> dict:
-    from experiments.config import load_config
+    """``python -m experiments.gen_dataset key=value ...`` (``argv``: a list raises instead of exiting)."""
+    from experiments import harness
 
-    cfg = load_config("gen_dataset", sys.argv[1:] if argv is None else argv).to_dict()
+    return harness.main("gen_dataset", run, argv, resumable=True)
+
+
+def run(config) -> dict:
+    from experiments import harness
+
+    cfg = config.to_dict()
     summary = generate(cfg)
     width = max(len(k) for k in summary)
     print(f"{'metric':<{width}} | value")
     for k, v in summary.items():
-        print(f"{k:<{width}} | {v}")
+        print(f"{k:<{width}} | {harness.fmt(v)}")
     print(f"summary written to {pathlib.Path(cfg['out']) / 'generate_summary.json'}")
     return summary
 

@@ -30,27 +30,22 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import json
+import os
 import pathlib
-import sys
 import time
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
-from experiments.config import Config, load_config
+from experiments import harness
 from sim import io as sio
 from sim import objects as sobj
 from sim import piles, scene
 from sim._warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
-_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir", "slots", "workers")  # do not change piles
+_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "compile_cache", "slots", "workers")  # do not change piles
 
 
 STREAM_MAX_PILES = 1 << 18  # piles of one streamed group of shards (host memory: specs and final states, ~1 GB)
@@ -127,7 +122,11 @@ def read_shards(out: pathlib.Path, keys) -> dict[str, np.ndarray]:
 
 
 def main(argv=None) -> dict:
-    cfg = load_config("gen_piles", sys.argv[1:] if argv is None else argv)
+    """``python -m experiments.gen_piles key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("gen_piles", run, argv, resumable=True)
+
+
+def run(cfg) -> dict:
     if cfg.n < 1 or cfg.batch < 0:
         raise ValueError(f"n must be >= 1 and batch >= 1 (or 0: by backend), got n={cfg.n}, batch={cfg.batch}")
     if cfg.slots < -1 or cfg.workers < 0:
@@ -139,8 +138,6 @@ def main(argv=None) -> dict:
     print(f"backend: {backend}" + (f" ({collision} collision)" if backend == "mjx" else "") + f" [{why}]", flush=True)
     if backend == "mjx":
         piles._require_mjx()
-        if cfg.jax_cache_dir:
-            piles.enable_jax_compilation_cache(cfg.jax_cache_dir)
     if cfg.composition not in ("per_pile", "per_batch"):
         raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
     oset = load_objects(cfg)
@@ -164,13 +161,13 @@ def main(argv=None) -> dict:
     batch = cfg.batch or resume_batch(out) or piles.default_batch(backend, collision, platform, cfg.composition)
     if not cfg.batch:
         print(f"batch: {batch} piles per shard (batch=0: the job's own, or the measured best for {backend})", flush=True)
-    cfg = Config({**cfg.to_dict(), "batch": batch})  # the manifest records the resolved batch
+    cfg = cfg.replace(batch=batch)  # the manifest records the resolved batch
     slots = piles.default_slots(backend, collision, platform) if cfg.slots == 0 else (None if cfg.slots < 0 else cfg.slots)
     if slots:
         print(f"slots: each shard streams through {slots} worlds" + (" (slots=0: by backend)" if not cfg.slots else ""), flush=True)
     meta = {k: v for k, v in cfg.to_dict().items() if k not in _NOT_IN_META}
     meta["object_set"] = {"name": oset.name, "ids": list(oset.ids), "names": list(oset.names)}
-    shards = sio.ShardedOutput(out, meta)
+    shards = sio.ShardedOutput(out, meta, path_keys=("objects_dir", "cache_dir"))
     nshard = -(-cfg.n // cfg.batch)
     keys = [f"piles_{k:05d}.npz" for k in range(nshard)]
     counts = [min(cfg.batch, cfg.n - k * cfg.batch) for k in range(nshard)]
@@ -233,7 +230,7 @@ def main(argv=None) -> dict:
 
     # a worker's error re-raises at its shard's finish(); leaving the block then stops the other renders
     with piles.PileWorkers(oset, params, workers) if workers > 1 else contextlib.nullcontext() as pool, \
-            tqdm(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
+            sio.progress(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
         if streamed and todo:
             # one stream per group of shards (one model for the whole job): worlds refill across shard boundaries,
             # so only a group's last piles leave worlds idle; each shard is measured and written as soon as all its

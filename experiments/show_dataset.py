@@ -2,7 +2,7 @@
 (object meshes at their poses, camera frustums, back-projected depth of one frame) and an optional loader
 benchmark (table + JSON).
 
-    python -m experiments.show_dataset root=DIR frames=0,1,2 scene=0 [bench_batches=20]
+    python -m experiments.show_dataset dataset=DIR frames=0,1,2 scene=0 [bench_batches=20]
 
 Writes ``<out>/contact_sheet.png``, ``<out>/scene_{scene:08d}.glb`` and ``<out>/loader_bench.json``.
 """
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import pathlib
-import sys
 import time
 
 import cv2
@@ -178,11 +177,18 @@ def bench_loader(root: pathlib.Path, cfg: dict) -> list[dict]:
 
 
 def main(argv=None) -> dict:
-    from experiments.config import load_config
+    """``python -m experiments.show_dataset key=value ...`` (``argv``: a list raises instead of exiting)."""
+    from experiments import harness
+
+    return harness.main("show_dataset", run, argv)
+
+
+def run(config) -> dict:
+    from experiments import harness
     from sim import objects
 
-    cfg = load_config("show_dataset", sys.argv[1:] if argv is None else argv).to_dict()
-    root = pathlib.Path(cfg["root"])
+    cfg = config.to_dict()
+    root = pathlib.Path(cfg["dataset"])
     fds = data.FrameDataset(root, "all")
     out = pathlib.Path(cfg["out"]) if cfg["out"] else root / "show"
     out.mkdir(parents=True, exist_ok=True)
@@ -201,10 +207,7 @@ def main(argv=None) -> dict:
     result = {"contact_sheet": str(out / "contact_sheet.png"), "glb": str(glb), "frames": len(fds)}
     if int(cfg["bench_batches"]) > 0:
         rows = bench_loader(root, cfg)
-        keys = list(rows[0])
-        print(" | ".join(f"{k:>13}" for k in keys))
-        for r in rows:
-            print(" | ".join(f"{r[k]:>13}" for k in keys))
+        print(harness.table(rows))
         sio.atomic_write_json(out / "loader_bench.json", rows)
         result["loader_bench"] = rows
     print(json.dumps({k: v for k, v in result.items() if k != "loader_bench"}, indent=2))

@@ -24,14 +24,13 @@ import dataclasses
 import hashlib
 import json
 import pathlib
-import sys
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments.config import load_config
+from experiments import harness
 from mf import posenet as pn
 from mf import train as tr
 from sim import io as sio
@@ -160,9 +159,7 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     t_steady, n_steady = 0.0, 0
     losses = []
     try:
-        from tqdm import tqdm
-
-        bar = tqdm(total=max_steps - step0, desc=variant, disable=not cfg.progress)
+        bar = sio.progress(total=max_steps - step0, desc=variant, disable=not cfg.progress)
         t_prev = time.time()
         for batch in loader:
             adds = jnp.asarray(step >= warmup)
@@ -239,15 +236,15 @@ def pack_dir(src: pathlib.Path, dst: pathlib.Path, name: str, max_part_mib: floa
 def format_summary(rows) -> str:
     keys = ["variant", "n_params", "n_train", "batch_size", "start_step", "end_step", "epochs", "wall_s",
             "compile_and_first_step_s", "step_s", "images_per_s", "loss_first", "loss_last10", "params_mib"]
-    fmt = lambda v: f"{v:.4g}" if isinstance(v, float) else ("" if v is None else str(v))
-    lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-    lines += ["| " + " | ".join(fmt(r.get(k)) for k in keys) + " |" for r in rows]
-    return "\n".join(lines)
+    return harness.table(rows, keys)
 
 
 def main(argv=None):
-    cfg = load_config("train_posenet", sys.argv[1:] if argv is None else argv)
-    tr.enable_compile_cache(cfg.compile_cache)
+    """``python -m experiments.train_posenet key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("train_posenet", run, argv, resumable=True)
+
+
+def run(cfg):
     from sim.objects import load_object_set
 
     for v in cfg.variants:
@@ -285,7 +282,7 @@ def main(argv=None):
         print(f"[export] params of all variants packed into {len(parts)} part(s) under {out / 'carry'} "
               f"(restore: cat {out}/carry/params.tar.part* > params.tar && tar xf params.tar)", flush=True)
     summary = {"dataset": str(root), "gen_s": round(t_gen, 2), "data_s": round(t_data, 2),
-               "device": str(jax.devices()[0].device_kind), "n_devices": jax.device_count(), "variants": rows,
+               "device": str(jax.devices()[0].device_kind), "n_devices": jax.device_count(), "hardware": harness.hardware(), "variants": rows,
                "config": cfg.to_dict()}
     sio.atomic_write_json(out / "train_summary.json", summary)
     table = format_summary(rows)

@@ -240,7 +240,7 @@ def test_show_dataset_outputs(dataset, oset):
 
     root, _, _ = dataset
     out = root / "show"
-    res = show_dataset.main([f"root={root}", f"out={out}", "frames=0,3", "scene=1", "sheet_width=160",
+    res = show_dataset.main([f"dataset={root}", f"out={out}", "frames=0,3", "scene=1", "sheet_width=160",
                              "cloud_points=500", "bench_batches=2", "bench_batch_size=2", "bench_threads=[2]",
                              "bench_step_s=0.0", "crop_size=32", "n_points=16"])
     import imageio.v2 as imageio
@@ -266,7 +266,7 @@ def test_show_dataset_outputs(dataset, oset):
     assert res["loader_bench"][0]["batches"] == 2
     assert json.loads((out / "loader_bench.json").read_text())[0]["threads"] == 2
     with pytest.raises(ValueError, match="out of range"):
-        show_dataset.main([f"root={root}", f"out={out}", "frames=99"])
+        show_dataset.main([f"dataset={root}", f"out={out}", "frames=99"])
 
 
 def test_top_down_frame(tmp_path):

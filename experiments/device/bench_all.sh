@@ -8,7 +8,7 @@ left() { echo $(( B - ($(date +%s) - T0) )); }
 step() { name=$1; t=$2; shift 2; l=$(left); [ $t -gt $l ] && t=$l; [ $t -lt 15 ] && { echo "skip $name"; return; }
   echo "=== $name (${t}s, $(date +%T))"; timeout $t "$@" > $R/$name.log 2>&1; echo "rc=$?"; tail -25 $R/$name.log
   tar czf $OUT/$name.tgz -C $R $(ls $R | grep "^$name") 2>/dev/null; }
-step piles $(( B * P[0] / 100 )) python3 -m experiments.bench_piles batches=[2048] classes=[] objects_per_pile=8 composition=per_batch time_budget_s=$(( B * P[1] / 100 )) jax_cache_dir=/tmp/jc out=$R/piles/bench_piles.json
+step piles $(( B * P[0] / 100 )) python3 -m experiments.bench_piles batches=[2048] classes=[] objects_per_pile=8 composition=per_batch time_budget_s=$(( B * P[1] / 100 )) compile_cache=/tmp/jc out=$R/piles/bench_piles.json
 step drops $(( B * P[2] / 100 )) python3 -m experiments.bench_drops batch=65536 native_drops=8192 quality_drops=2048 levers=[base,stop99] batch_sweep=[262144] compile_cache=/tmp/jc out=$R/drops
 step mfcore $(( B * P[3] / 100 )) python3 -m experiments.bench_mfcore n_objects=10 width=640 height=480 n_points=1000 icc_batch=[1,8] repeats=20 out=$R/mfcore
 step robot $(( B * P[4] / 100 )) python3 -m experiments.bench_robot ik_batch=[1024,4096] plan_scenes=2 plan_queries=8 out=$R/robot

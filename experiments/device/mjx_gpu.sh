@@ -50,7 +50,7 @@ else
   PB=${PILES_B:-1024}; PY=${YCB_B:-1024}; WB=${WARP_B:-6144}; DB=65536; DN=8192; DQ=2048; OBJ=8; NT=0; PS=""; GS=""
   DS="stream_factor=8"
 fi
-P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT jax_cache_dir=$J $PS"
+P="python3 -m experiments.bench_piles classes=[] objects_per_pile=$OBJ composition=per_batch nthread=$NT compile_cache=$J $PS"
 BEST="max_contact_points=96 iterations=10 ls_iterations=4 stop_fraction=0.98"
 step piles 330 $P batches=[$PB] backends=[mjx,mujoco] $BEST out=$R/piles/bench_piles.json
 # MuJoCo Warp through MJX (impl="warp"), when warp-lang is installed (experiments/device/warp_parts.sh)
@@ -78,24 +78,24 @@ if python3 -c "import warp" 2>/dev/null; then
   step piles_warp_nograph 200 $P batches=[$WB] backends=[mjx,mujoco] native_piles=$PB mjx_collision=warp \
     warp_graph_mode=none out=$R/piles_warp_nograph/bench_piles.json
   # the label job (shards stay in /tmp: 24576 piles are over the 16 MiB a returned file may have; manifest + sheet come back)
-  GP="python3 -m experiments.gen_piles n=$(( WB * 4 )) objects_per_pile=$OBJ nthread=$NT jax_cache_dir=$J $GS"
+  GP="python3 -m experiments.gen_piles n=$(( WB * 4 )) objects_per_pile=$OBJ nthread=$NT compile_cache=$J $GS"
   for g in gen_piles_warp:per_pile gen_piles_warp_batch:per_batch; do n=${g%%:*}; c=${g##*:}
     step $n 560 bash -c "$GP composition=$c out=/tmp/$n && mkdir -p $R/$n && cp /tmp/$n/*.json /tmp/$n/*.png $R/$n/"; done
   # reorientation drops on MuJoCo Warp (one batch per class) against the best MJX-JAX lever, same run
   # (per-class groups of a mixed batch: 2x the MJX-JAX batch so that each of the 14 groups has ~9k drops)
   step drops_warp 180 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
-    native_threads=$NT $DS levers=[warp,warp+stop99] compile_cache=$J out=$R/drops_warp
+    nthread=$NT $DS levers=[warp,warp+stop99] compile_cache=$J out=$R/drops_warp
   # Warp's compiled CUDA kernels (177 s to build for the piles in session 5): brought back so that a later session can
   # carry them (setup.sh unpacks .warp/kernels.tgz into ~/.cache/warp)
   if [ -d ~/.cache/warp ]; then tar czf /tmp/warp_kernels.tgz -C ~/.cache warp && \
     [ $(stat -c %s /tmp/warp_kernels.tgz) -lt 16000000 ] && cp /tmp/warp_kernels.tgz $OUT/warp_kernels.tgz; fi
 else echo "no warp-lang: skip piles_warp"; fi
 # (session 4, H100: stream 90.9k/s, +chunk10 98.2k, +dt6ms 103.5k, +tol2x 96.8k, +maxt1.5 98.9k, +ls4 88.8k, base 42.0k)
-step drops 120 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ native_threads=$NT $DS \
+step drops 120 python3 -m experiments.bench_drops batch=$DB native_drops=$DN quality_drops=$DQ nthread=$NT $DS \
   levers=[stream+chunk10+dt6ms,stream+chunk10+dt6ms+maxt1.5,stream] compile_cache=$J out=$R/drops
 # is the GPU full at 65536 slots? the best streaming lever with twice the slots
 step drops_slots 90 python3 -m experiments.bench_drops batch=$(( DB * 2 )) native_drops=$DN quality_drops=$DQ \
-  native_threads=$NT $DS levers=[stream+chunk10+dt6ms] compile_cache=$J out=$R/drops_slots
+  nthread=$NT $DS levers=[stream+chunk10+dt6ms] compile_cache=$J out=$R/drops_slots
 # pose network speed (issue "pose network"), random parameters (speed does not depend on them), 1 generated scene:
 # the reduced network that was trained on the device and the thesis' full-size one
 PN="python3 -m experiments.bench_posenet train_steps=20 infer_reps=20 e2e.reps=5 variants=[morefusion,densefusion] compile_cache=$J"
