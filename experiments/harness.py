@@ -132,8 +132,7 @@ def help_text(name: str, cls) -> str:
                 rows[key] = f"{key} = {default}  [{cfgmod._type_name(tp)}]"
 
     walk(cls, raw, "")
-    mod = sys.modules.get(f"experiments.{name}")
-    doc = " ".join(((mod.__doc__ or "") if mod else "").strip().split("\n\n")[0].split())
+    doc = " ".join(_script_doc(name).strip().split("\n\n")[0].split())
     lines = [f"usage: python -m experiments.{name} [key=value ...]   (dotted keys set a group's members: a.b=1)", ""]
     if doc:
         lines += [textwrap.fill(doc, 110), ""]
@@ -145,6 +144,40 @@ def help_text(name: str, cls) -> str:
             lines.append(f"  {rows.pop(key)}" + (f"  {comment}" if comment else ""))
     lines += [f"  {r}" for r in rows.values()]  # keys the YAML leaves to a library dataclass's default
     return "\n".join(lines) + "\n"
+
+
+def _script_doc(name: str) -> str:
+    """The docstring of ``experiments/<name>.py``, read without running the script (its imports are slow)."""
+    import ast
+    import importlib.util
+
+    spec = importlib.util.find_spec(f"experiments.{name}")
+    if spec is None or not spec.origin:
+        return ""
+    with open(spec.origin, encoding="utf-8") as f:
+        return ast.get_docstring(ast.parse(f.read())) or ""
+
+
+def early_help() -> None:
+    """``python -m experiments.<name> --help``: print the help and exit before the script's module (and its heavy
+    imports: JAX, MuJoCo) loads. Called when the ``experiments`` package is imported; a no-op otherwise."""
+    argv = list(getattr(sys, "orig_argv", []))
+    if "-m" not in argv:
+        return
+    i = argv.index("-m")
+    mod, rest = (argv[i + 1] if i + 1 < len(argv) else ""), argv[i + 2:]
+    if not mod.startswith("experiments.") or not any(a in ("-h", "--help") for a in rest):
+        return
+    name = mod.split(".", 1)[1]
+    if name in ("config", "harness"):
+        return
+    try:
+        text = help_text(name, cfgmod.schema(name))
+    except ConfigError:
+        return  # not a script with a config: let Python run (and report) it as usual
+    sys.stdout.write(text)
+    sys.stdout.flush()
+    raise SystemExit(0)
 
 
 # ------------------------------------------------------------------------------------------------ entry
