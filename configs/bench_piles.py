@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal, Optional
+from typing import Literal, Optional
 
-from experiments import config
+from configs.gen_piles import PileSettings
 
 
 @dataclasses.dataclass(frozen=True)
-class Config(config.Config):
+class Config(PileSettings):
     out: str
     objects: str
     objects_dir: Optional[str]
@@ -26,18 +26,6 @@ class Config(config.Config):
     time_budget_s: int
     xla_fast_compile: bool
     height_tolerance: float
-    collision: Literal["hulls", "convex"]
-    bin_half_size: list[float]
-    bin_height: float
-    region_margin: float
-    chunk_steps: int
-    drop_steps: int
-    settle_steps: int
-    speed_threshold: float
-    max_retries: int
-    timestep: float
-    cone: Literal["pyramidal", "elliptic"]
-    render_size: int
     iterations: int
     ls_iterations: int
     stop_fraction: float

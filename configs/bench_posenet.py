@@ -3,18 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal, Optional
+from typing import Optional
 
+from configs.train_posenet import Model
 from experiments import config
-
-
-@dataclasses.dataclass(frozen=True)
-class Model(config.Config):
-    image_size: int
-    grid_size: int
-    width_mult: float
-    trunk_blocks: list[int]
-    compute_dtype: str
 
 
 @dataclasses.dataclass(frozen=True)

@@ -3,13 +3,31 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal, Optional
+from typing import Literal, Optional
 
 from experiments import config
 
 
 @dataclasses.dataclass(frozen=True)
-class Config(config.Config):
+class PileSettings(config.Config):
+    """Pile physics keys shared by gen_piles and bench_piles (sim.piles.PileParams)."""
+
+    collision: Literal["hulls", "convex"]
+    bin_half_size: list[float]
+    bin_height: float
+    region_margin: float
+    chunk_steps: int
+    drop_steps: int
+    settle_steps: int
+    speed_threshold: float
+    max_retries: int
+    timestep: float
+    cone: Literal["pyramidal", "elliptic"]
+    render_size: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(PileSettings):
     out: str
     n: int
     objects: str
@@ -30,15 +48,3 @@ class Config(config.Config):
     render: bool
     contact_sheet: int
     sheet_tile: int
-    collision: Literal["hulls", "convex"]
-    bin_half_size: list[float]
-    bin_height: float
-    region_margin: float
-    chunk_steps: int
-    drop_steps: int
-    settle_steps: int
-    speed_threshold: float
-    max_retries: int
-    timestep: float
-    cone: Literal["pyramidal", "elliptic"]
-    render_size: int

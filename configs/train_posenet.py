@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Literal, Optional
+from typing import Literal, Optional
 
 from experiments import config
 
@@ -22,11 +22,13 @@ class Gen(config.Config):
 
 @dataclasses.dataclass(frozen=True)
 class Model(config.Config):
+    """Network size keys shared by train_posenet and bench_posenet (mf.posenet.NetworkConfig)."""
+
     image_size: int
     grid_size: int
     width_mult: float
     trunk_blocks: list[int]
-    compute_dtype: str
+    compute_dtype: Literal["float32", "bfloat16"]
 
 
 @dataclasses.dataclass(frozen=True)
