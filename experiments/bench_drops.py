@@ -31,7 +31,7 @@ import time
 import numpy as np
 
 from experiments import harness
-from experiments.config import combine_levers, lever_file
+from experiments.config import combine_levers, from_mapping, lever_file
 
 # prediction for each lever, written before measuring (the outcome and why go in experiments/README.md)
 LEVERS: dict[str, tuple[dict, str]] = {
@@ -254,7 +254,7 @@ def run_lever(name, cfg, classes, base_dcfg, ids, ref_cache) -> dict:
     stream = over.pop("_stream", None)
     d = dataclasses.asdict(base_dcfg)
     d.update(over)
-    dcfg = drops.DropConfig.from_mapping(d)
+    dcfg = from_mapping(drops.DropConfig, d, prefix="drop.")
     row = {"lever": name, "prediction": prediction, "overrides": lever(name)[0]}
     if layout is not None:
         row.update(layout_rate(classes, dcfg, cfg.layout_drops, cfg.layout_steps, layout))
@@ -383,7 +383,7 @@ def run(cfg) -> dict:
     nq = min(cfg.quality_drops, cfg.batch)
     ref_d = dataclasses.asdict(base)
     ref_d.update(cfg.reference.to_dict())
-    ref_scene = drops.make_drop_scene(classes, drops.DropConfig.from_mapping(ref_d), mjx_backend=False)
+    ref_scene = drops.make_drop_scene(classes, from_mapping(drops.DropConfig, ref_d, prefix="reference."), mjx_backend=False)
     t = time.perf_counter()
     ref = drops.drop_native(ref_scene, req2[0][:nq], req2[1][:nq], req2[2][:nq], nthread=cfg.nthread or None)
     print(f"reference: {nq} native drops ({cfg.reference.to_dict()}) in {time.perf_counter() - t:.1f}s, "
