@@ -46,7 +46,7 @@ class Config(config.Config):
     threads: int
     n_model_points: int
     batch_size: int
-    compute_dtype: Optional[Literal["float32", "bfloat16"]]
+    compute_dtype: Optional[str]  # checked by the script (null, float32 or bfloat16)
     seed: int
     icp: Icp
     icc: Icc
