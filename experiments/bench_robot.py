@@ -162,8 +162,8 @@ def run(cfg):
     if "planning" in summary:
         p = summary["planning"]
         lines += ["| planning (RRT-Connect, native MuJoCo checks, 1 CPU thread) | value |", "|---|---|",
-                  f"| queries | {p['n_queries']} |", f"| success rate | {p['success_rate']} |",
-                  f"| median s | {p['planning_time_median_s']} |", f"| p90 s | {p['planning_time_p90_s']} |"]
+                  f"| queries | {p['n_queries']} |", f"| success rate | {harness.fmt(p['success_rate'])} |",
+                  f"| median s | {harness.fmt(p['planning_time_median_s'])} |", f"| p90 s | {harness.fmt(p['planning_time_p90_s'])} |"]
     table = "\n".join(lines) + "\n"
     print(table)
     sio.atomic_write_bytes(out / "table.md", table.encode())

@@ -203,7 +203,8 @@ def run(cfg):
     }
     sio.atomic_write_json(out / "summary.json", summary)
     print(f"success {summary['n_success']}/{summary['n_piles']}; planning time median "
-          f"{summary['planning_time_median_s']} s, p90 {summary['planning_time_p90_s']} s over {len(pt)} plans")
+          f"{harness.fmt(summary['planning_time_median_s'])} s, p90 {harness.fmt(summary['planning_time_p90_s'])} s "
+          f"over {len(pt)} plans")
     return summary
 
 
