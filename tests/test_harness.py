@@ -57,7 +57,7 @@ def _assert_one_paragraph(r, *needles):
 
 def test_user_errors_are_one_paragraph_exit_2(tmp_path):
     r = run_script("gen_piles", "bogus=1", cwd=tmp_path)
-    _assert_one_paragraph(r, "gen_piles: error: unknown config key 'bogus'; valid keys: out, n,", "--help")
+    _assert_one_paragraph(r, "gen_piles: error: unknown config key 'bogus'; valid keys: ", "objects_per_pile", "--help")
     r = run_script("gen_piles", "n=-3", f"out={tmp_path / 'o'}", cwd=tmp_path)
     _assert_one_paragraph(r, "n must be >= 1")
     (tmp_path / "empty").mkdir()
