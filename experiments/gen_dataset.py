@@ -23,22 +23,17 @@ Visibility = visible pixels / pixels of the object rendered alone from the same 
 
 from __future__ import annotations
 
-import os
+import dataclasses
+import io
+import multiprocessing as mp
+import pathlib
+import time
+import zipfile
+from typing import Any, Callable
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import numpy as np
 
-import dataclasses  # noqa: E402
-import io  # noqa: E402
-import multiprocessing as mp  # noqa: E402
-import pathlib  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-import zipfile  # noqa: E402
-from typing import Any, Callable  # noqa: E402
-
-import numpy as np  # noqa: E402
-
-from sim import io as sio  # noqa: E402
+from sim import io as sio
 
 # RNG stream tags (np.random.default_rng([seed, scene, TAG])), disjoint from sim.piles' [seed, pile(, retry)]
 _TAG_N_OBJECTS = 1 << 20
@@ -307,7 +302,7 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
     meta = {k: v for k, v in cfg.items() if k not in _NON_CONTENT_KEYS}
     meta["object_set_ids"] = list(oset.ids)
     meta["format"] = "morefusion-frames-v1"
-    shard = sio.ShardedOutput(root, meta)
+    shard = sio.ShardedOutput(root, meta, path_keys=("objects_dir",))
     splits = split_scenes(int(cfg["scenes"]), float(cfg["val_ratio"]))
     split_of = {s: name for name, ids in splits.items() for s in ids}
     sio.atomic_write_json(root / "splits.json", splits)
@@ -351,9 +346,7 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
             pending.clear()
             last_flush = time.perf_counter()
 
-    from tqdm import tqdm
-
-    bar = tqdm(total=total, desc="frames", unit="frame", disable=not progress or total == 0)
+    bar = sio.progress(total=total, desc="frames", unit="frame", disable=not progress or total == 0)
     t1 = time.perf_counter()
     workers = int(cfg["workers"])
     try:
@@ -373,7 +366,9 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
             if write_bytes is not None:
                 raise ValueError("write_bytes can only be injected with workers=1")
             ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,)) as pool:
+            with sio.sigint_ignored_in_children():  # Ctrl-C: the parent reports it, leaving the block terminates them
+                pool = ctx.Pool(workers, initializer=_init_worker, initargs=(cfg,))
+            with pool:
                 for res in pool.imap_unordered(_render_scene_worker, jobs, chunksize=1):
                     record(res)
                     bar.update(len(res[0]))
@@ -405,14 +400,21 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
 
 
 def main(argv=None) -> dict:
-    from experiments.config import load_config
+    """``python -m experiments.gen_dataset key=value ...`` (``argv``: a list raises instead of exiting)."""
+    from experiments import harness
 
-    cfg = load_config("gen_dataset", sys.argv[1:] if argv is None else argv).to_dict()
+    return harness.main("gen_dataset", run, argv, resumable=True)
+
+
+def run(config) -> dict:
+    from experiments import harness
+
+    cfg = config.to_dict()
     summary = generate(cfg)
     width = max(len(k) for k in summary)
     print(f"{'metric':<{width}} | value")
     for k, v in summary.items():
-        print(f"{k:<{width}} | {v}")
+        print(f"{k:<{width}} | {harness.fmt(v)}")
     print(f"summary written to {pathlib.Path(cfg['out']) / 'generate_summary.json'}")
     return summary
 
