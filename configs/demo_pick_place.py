@@ -6,6 +6,7 @@ import dataclasses
 from typing import Literal
 
 from experiments import config
+from skills.grasping import GraspConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,6 +33,7 @@ class Config(config.Config):
     plan_timeout: float
     speed: float
     n_candidates: int
+    grasp: GraspConfig
     video: bool
     width: int
     height: int

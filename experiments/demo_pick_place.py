@@ -87,7 +87,7 @@ def run_pile(object_set, cfg, seed: int, out: pathlib.Path) -> dict:
     spare = pp.Container("spare", (cfg.spare_x, cfg.spare_y), half_size=tuple(cfg.spare_half_size), height=0.03,
                          rgba=(0.5, 0.6, 0.5, 1.0))  # low tray: overflow for blockers when the side container is full
     skill = pp.SkillConfig(plan_timeout=cfg.plan_timeout, speed=cfg.speed, n_candidates=cfg.n_candidates,
-                           grasp=grasping.GraspConfig(**cfg.grasp))
+                           grasp=cfg.grasp)
     wc = pp.Workcell(classes, quat, pos, [side, box, spare], object_set, tool=cfg.tool, cfg=skill, seed=seed)
     rec = FrameRecorder(wc.model, cfg.width, cfg.height, cfg.fps, enabled=cfg.video)
     wc.callbacks.append(rec)

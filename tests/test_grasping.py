@@ -152,9 +152,10 @@ def test_tip_targets_point_the_cup_into_the_surface():
 def test_config_group_is_the_dataclass_and_overrides_reach_it():
     fields = {f.name: f.default for f in dataclasses.fields(gr.GraspConfig)}
     cfg = load_config("demo_pick_place")
-    assert dict(cfg.grasp) == fields  # same keys and defaults: the dataclass is the schema
+    assert isinstance(cfg.grasp, gr.GraspConfig)  # the dataclass is the schema
+    assert dataclasses.asdict(cfg.grasp) == fields  # the YAML states the library defaults
     over = load_config("demo_pick_place", ["grasp.w_center=1.5", "grasp.n_samples=200"])
-    g = gr.GraspConfig(**over.grasp)
+    g = over.grasp
     assert g == dataclasses.replace(gr.GraspConfig(), w_center=1.5, n_samples=200)
     with pytest.raises(ConfigError, match="grasp.w_height"):
         load_config("demo_pick_place", ["grasp.w_foo=1"])
