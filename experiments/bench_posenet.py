@@ -30,6 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.config import load_config
+from mf import instances as inst
+from mf import learning
 from mf import posenet as pn
 from mf import train as tr
 from sim import io as sio
@@ -47,7 +49,7 @@ def _median_ms(f, reps: int) -> float:
 def bench_train(cfg, model_cfg, model_points, params=None) -> dict:
     B, P = cfg.batch_size, cfg.n_points
     batches = [pn.synthetic_batch(model_cfg, cfg.seed + i, B, P, model_points) for i in range(2)]
-    opt = tr.OptimConfig()
+    opt = learning.OptimConfig()
     aug = tr.AugmentConfig(enabled=cfg.augment)
     state = tr.init_train_state(model_cfg, opt, jax.random.key(cfg.seed), batches[0], params=params)
     mp = jnp.asarray(model_points)
@@ -93,7 +95,7 @@ def bench_e2e(cfg, model_cfg, params, oset, diagonals, out: pathlib.Path) -> dic
         raise ValueError(f"dataset {root} has no frames")
     scfg = mdata.SampleConfig(crop_size=model_cfg.image_size, n_points=cfg.n_points)
     D = model_cfg.grid_size
-    occ = tr.OccupancyBuilder(D, max_objects=16)
+    occ = inst.OccupancyBuilder(D, max_objects=16)
     ecfg = load_config("eval_posenet", [f"icp.max_iters={cfg.e2e.icp_iters}", f"icc.n_iters={cfg.e2e.icc_iters}",
                                         "max_objects=16"])
     B = cfg.infer_objects
@@ -107,7 +109,7 @@ def bench_e2e(cfg, model_cfg, params, oset, diagonals, out: pathlib.Path) -> dic
         samples = [mdata.instance_sample(fr, i, scfg, rng) for i in mdata.eligible_instances(fr, scfg)][:B]
         if not samples:
             raise ValueError("the benchmark frame has no eligible instance")
-        _, info = tr.instance_batch(samples, model_cfg, diagonals, min_points=1)
+        _, info = inst.instance_batch(samples, model_cfg, diagonals, min_points=1)
         origin, pitch = info["origin"], info["pitch"]
         t1 = time.perf_counter()
         T = fr["T_cam2world"]
@@ -118,7 +120,7 @@ def bench_e2e(cfg, model_cfg, params, oset, diagonals, out: pathlib.Path) -> dic
         no_entry, target = occ.grids(st, ids, origin, pitch, T)
         t2 = time.perf_counter()
         n = len(samples)
-        batch_np, info = tr.instance_batch(samples, model_cfg, diagonals, min_points=1, grids=no_entry, pad_to=B)
+        batch_np, info = inst.instance_batch(samples, model_cfg, diagonals, min_points=1, grids=no_entry, pad_to=B)
         pad = info["index"]
         batch = jax.tree_util.tree_map(jnp.asarray, batch_np)
         arrays = {"class_index": np.asarray(batch_np.class_index), "points": np.asarray(batch_np.points),
@@ -144,7 +146,7 @@ def bench_e2e(cfg, model_cfg, params, oset, diagonals, out: pathlib.Path) -> dic
 
 def main(argv=None):
     cfg = load_config("bench_posenet", sys.argv[1:] if argv is None else argv)
-    tr.enable_compile_cache(cfg.compile_cache)
+    learning.enable_compile_cache(cfg.compile_cache)
     from sim.objects import load_object_set
 
     out = pathlib.Path(cfg.out)
@@ -156,8 +158,8 @@ def main(argv=None):
     device = f"{jax.devices()[0].device_kind} x{jax.device_count()}"
     e2e_done = False
     for v in cfg.variants:
-        model_cfg = tr.network_config_for(oset, v, **kw)
-        model_points, diagonals = tr.class_tables(model_cfg, oset, cfg.n_model_points, seed=cfg.seed)
+        model_cfg = inst.network_config_for(oset, v, **kw)
+        model_points, diagonals = inst.class_tables(model_cfg, oset, cfg.n_model_points, seed=cfg.seed)
         params = tr.load_params(model_cfg, cfg.params_dir, prefix=v) if cfg.params_dir else None
         print(f"[bench] {v}: train step ...", flush=True)
         r = bench_train(cfg, model_cfg, model_points, params)

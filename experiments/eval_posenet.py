@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.config import load_config
+from mf import instances as inst
+from mf import learning
 from mf import posenet as pn
 from mf import train as tr
 from sim import io as sio
@@ -52,7 +54,7 @@ def predict_all(model_cfg, params, arrays, level: str, B: int):
     T = np.zeros((n, 4, 4), np.float32)
     conf = np.zeros((n,), np.float32)
     for idx, pidx in _padded_batches(n, B):
-        b = jax.tree_util.tree_map(jnp.asarray, tr.batch_from_arrays(arrays, pidx, level))
+        b = jax.tree_util.tree_map(jnp.asarray, inst.batch_from_arrays(arrays, pidx, level))
         t, c = tr.predict(model_cfg, params, b)
         T[idx], conf[idx] = np.asarray(t)[: len(idx)], np.asarray(c)[: len(idx)]
     return T, conf
@@ -255,7 +257,7 @@ def markdown(results: dict, vis_threshold: float) -> str:
 
 def main(argv=None):
     cfg = load_config("eval_posenet", sys.argv[1:] if argv is None else argv)
-    tr.enable_compile_cache(cfg.compile_cache)
+    learning.enable_compile_cache(cfg.compile_cache)
     from mf import data as mdata
     from sim.objects import load_object_set
 
@@ -264,8 +266,8 @@ def main(argv=None):
     ev = out / "eval"
     ev.mkdir(parents=True, exist_ok=True)
     for lv in [*cfg.levels, cfg.main_level]:
-        if lv not in tr.OCCUPANCY_LEVELS:
-            raise ValueError(f"unknown occupancy level {lv!r}; expected one of {tr.OCCUPANCY_LEVELS}")
+        if lv not in inst.OCCUPANCY_LEVELS:
+            raise ValueError(f"unknown occupancy level {lv!r}; expected one of {inst.OCCUPANCY_LEVELS}")
     for r in cfg.refine:
         if r not in ("none", "icp", "icc", "icc+icp"):
             raise ValueError(f"unknown refinement {r!r}; expected none, icp, icc, icc+icp")
@@ -285,12 +287,12 @@ def main(argv=None):
         if (mc.image_size, mc.grid_size, mc.class_ids) != (ref_cfg.image_size, ref_cfg.grid_size, ref_cfg.class_ids):
             raise ValueError(f"variant {v} was trained with another crop / grid size / class set than "
                              f"{ref_cfg.variant}; evaluate them separately")
-    model_points, diagonals = tr.class_tables(ref_cfg, oset, cfg.n_model_points, seed=cfg.seed)
+    model_points, diagonals = inst.class_tables(ref_cfg, oset, cfg.n_model_points, seed=cfg.seed)
     frames = mdata.FrameDataset(cfg.dataset, cfg.split)
     levels = tuple(dict.fromkeys(["none", cfg.main_level, *(cfg.levels if "morefusion" in nets else [])]))
     scfg = mdata.SampleConfig(crop_size=ref_cfg.image_size, n_points=cfg.n_points,
                               min_visible_pixels=cfg.min_visible_pixels)
-    arrays = tr.build_instance_arrays(frames, ref_cfg, scfg, diagonals, levels, max_frames=cfg.max_frames,
+    arrays = inst.build_instance_arrays(frames, ref_cfg, scfg, diagonals, levels, max_frames=cfg.max_frames,
                                       seed=cfg.seed, progress=cfg.progress, max_objects=cfg.max_objects,
                                       with_target=True, workers=cfg.threads)
     n = len(arrays["rgb"])

@@ -1,7 +1,7 @@
 """Pose refinement experiment (MoreFusion thesis Fig. 3.8): ``python -m experiments.eval_refinement key=value ...``
 (configs/eval_refinement.yaml).
 
-For every scene of a dataset written by ``experiments.gen_dataset``:
+For every scene of a dataset written by ``experiments.gen_dataset`` (steps 1 and 3 are ``mf.pipeline.run``):
 
 1. fuse its views (``frames``) into the object-level map (``mf.fusion``: ground-truth instance masks tracked by
    IoU against masks rendered from the map, camera poses from the dataset);
@@ -14,7 +14,8 @@ For every scene of a dataset written by ``experiments.gen_dataset``:
 4. ADD(-S) and ADD-S (``mf.metrics``) per object, binned by the object's mean visibility over the fused views.
 
 Outputs in ``out``: ``manifest.json`` (per-scene object records; rerunning resumes, finished scenes are skipped),
-``results.json`` (records + AUC per method x visibility bin), ``table.md`` (printed too) and, for the first
+``results.json`` (records + AUC per method x visibility bin + ``frames_fused``, the views fused per scene; a scene
+with fewer frames than ``frames`` is an error), ``table.md`` (printed too) and, for the first
 ``n_png`` scenes, ``png/scene_XXXXXXXX.png``: the last view with the model points projected at the ground truth,
 the perturbed (before) and each refined (after) pose.
 """
@@ -38,20 +39,30 @@ from experiments.config import load_config  # noqa: E402
 from mf import data as mfdata  # noqa: E402
 from mf import fusion, icc, icp, metrics  # noqa: E402
 from mf import geometry as geo  # noqa: E402
+from mf import pipeline  # noqa: E402
 from sim import io as sio  # noqa: E402
 
-METHODS = ("none", "icp", "icc", "icc+icp")
+METHODS = pipeline.METHODS
 
 
 # ------------------------------------------------------------------------------------------------ pieces
 
 
 def scene_frames(ds: mfdata.FrameDataset, n_frames: int) -> dict[int, list[int]]:
-    """{scene id: dataset indices of its first n_frames frames (frame order)}."""
+    """{scene id: dataset indices of its first n_frames frames (frame order)}. ValueError when a scene has fewer
+    frames than asked (the fusion would silently use fewer views than the config records)."""
+    if n_frames < 1:
+        raise ValueError(f"frames must be >= 1 (views fused per scene), got {n_frames}")
     by_scene: dict[int, list[int]] = collections.defaultdict(list)
     for i, k in enumerate(ds.keys):
         by_scene[int(k.split("/")[0])].append(i)
-    return {s: sorted(v, key=lambda i: ds.keys[i])[: max(n_frames, 1)] for s, v in sorted(by_scene.items())}
+    short = {s: len(v) for s, v in sorted(by_scene.items()) if len(v) < n_frames}
+    if short:
+        few = ", ".join(f"{s}: {n}" for s, n in list(short.items())[:5])
+        raise ValueError(f"frames={n_frames} views per scene were asked, but {len(short)} scene(s) of {ds.root} "
+                         f"(split {ds.split!r}) have fewer ({few}{', ...' if len(short) > 5 else ''}); pass "
+                         f"frames={min(short.values())} or regenerate the dataset with more frames per scene")
+    return {s: sorted(v, key=lambda i: ds.keys[i])[:n_frames] for s, v in sorted(by_scene.items())}
 
 
 def perturb(T: np.ndarray, rng: np.random.Generator, rot_deg: float, trans: float) -> np.ndarray:
@@ -67,85 +78,17 @@ def perturb(T: np.ndarray, rng: np.random.Generator, rot_deg: float, trans: floa
     return out
 
 
-def fuse_scene(cfg, fp: fusion.FusionParams, frames: list[dict], diags: dict[int, float]):
-    """Fuse the views; returns (state, {gt instance id: slot}, {gt id: world points (M, 3)}, {gt id: [visibility]})."""
-    pts_all = [f["T_cam2world"][:3, 3] for f in frames]
-    center = np.mean(pts_all, axis=0)
-    # background grid centred below the cameras' mean position, on the look-at region
-    look = []
-    for f in frames:
-        T = f["T_cam2world"]
-        look.append(T[:3, 3] + T[:3, 2] * float(np.nanmedian(f["depth"])))
-    c = np.mean(look, axis=0) if look else center
-    bg_pitch = cfg.bg_extent / cfg.bg_dim
-    state = fusion.init_state(fp, c - bg_pitch * (cfg.bg_dim - 1) / 2, bg_pitch)
-    votes: dict[int, collections.Counter] = collections.defaultdict(collections.Counter)
-    obs_pts: dict[int, list] = collections.defaultdict(list)
-    vis: dict[int, list] = collections.defaultdict(list)
-    for f in frames:
-        K, T = f["intrinsic_matrix"], f["T_cam2world"]
-        state, slot_label, assign = fusion.associate(fp, state, f["depth"], f["instance_label"], f["class_label"], K, T,
-                                                     diags)
-        state = fusion.fuse_frame(fp, state, f["depth"], slot_label, K, T)
-        for gid, k in assign.items():
-            votes[gid][k] += 1
-        pc = np.asarray(geo.depth_to_points(jnp.asarray(f["depth"]), jnp.asarray(K)))
-        s = cfg.icp_pixel_stride
-        lab = f["instance_label"][::s, ::s]
-        pw = pc[::s, ::s] @ T[:3, :3].T + T[:3, 3]
-        for gid in np.unique(lab[lab > 0]):
-            m = (lab == gid) & np.all(np.isfinite(pw), -1)
-            obs_pts[int(gid)].append(pw[m])
-        for gid, v in zip(f["instance_ids"], f["visibility"]):
-            vis[int(gid)].append(float(v))
-    slot_of = {gid: c.most_common(1)[0][0] for gid, c in votes.items()}
-    # one GT instance per slot: keep the instance with most votes for a slot
-    by_slot: dict[int, tuple[int, int]] = {}
-    for gid, k in slot_of.items():
-        n = votes[gid][k]
-        if k not in by_slot or n > by_slot[k][1]:
-            by_slot[k] = (gid, n)
-    slot_of = {gid: k for k, (gid, _) in by_slot.items()}
-    obs = {gid: np.concatenate(v) if v else np.zeros((0, 3)) for gid, v in obs_pts.items()}
-    return state, slot_of, obs, vis
-
-
-def build_icc_problem(cfg, fp, state, slots, objs, pad_to: int):
-    pts, sdf, msk, tgt, ne, org, pit = [], [], [], [], [], [], []
-    for k, oc in zip(slots, objs):
-        p, s, m = icc.object_points_sdf(oc.solid_points, oc.surface_points, cfg.icc_points, seed=cfg.seed)
-        g = fusion.target_grids(fp, state, int(k))
-        pts.append(p), sdf.append(s), msk.append(m)
-        tgt.append(np.asarray(g.target)), ne.append(np.asarray(g.no_entry))
-        org.append(np.asarray(g.origin)), pit.append(float(g.pitch))
-    n = len(slots)
-    active = [True] * n + [False] * (pad_to - n)
-    for lst in (pts, sdf, msk, tgt, ne, org):
-        lst.extend([lst[0]] * (pad_to - n))
-    pit.extend([pit[0]] * (pad_to - n))
-    return icc.make_problem(np.stack(pts), np.stack(sdf), np.stack(msk), np.stack(tgt), np.stack(ne), np.stack(org),
-                            np.array(pit), active)
-
-
-def run_icp(cfg, T_init: np.ndarray, objs, obs: list[np.ndarray]) -> np.ndarray:
-    models, mmasks, scenes, smasks, ok = [], [], [], [], []
-    for oc, pts in zip(objs, obs):
-        mp, mm = icp.prepare_points(oc.surface_points, cfg.icp_model_points, voxel_size=None, seed=cfg.seed)
-        sp, sm = icp.prepare_points(pts if len(pts) else np.zeros((0, 3)), cfg.icp_scene_points,
-                                    voxel_size=cfg.icp_voxel, seed=cfg.seed)
-        models.append(mp), mmasks.append(mm), scenes.append(sp), smasks.append(sm)
-        ok.append(int(sm.sum()) >= 3)
-    ok = np.array(ok)
-    out = T_init.copy()
-    if not ok.any():
-        return out
-    idx = np.flatnonzero(ok)
-    T, _ = icp.icp_batched(jnp.asarray(T_init[idx], jnp.float32), jnp.asarray(np.stack(models)[idx]),
-                           jnp.asarray(np.stack(mmasks)[idx]), jnp.asarray(np.stack(scenes)[idx]),
-                           jnp.asarray(np.stack(smasks)[idx]), max_iters=cfg.icp_iters,
-                           max_corr_dist=cfg.icp_max_corr_dist)
-    out[idx] = np.asarray(T, np.float64)
-    return out
+def pipeline_config(cfg, methods) -> pipeline.PipelineConfig:
+    """The pipeline settings of this experiment's config."""
+    fp = fusion.FusionParams(dim=cfg.dim, max_objects=cfg.max_objects, bg_dim=cfg.bg_dim, free_space=cfg.free_space,
+                             ray_samples=cfg.ray_samples, ray_stride=cfg.ray_stride, ray_window=cfg.ray_window,
+                             render_stride=cfg.render_stride)
+    ip = icc.ICCParams(dim=cfg.dim, n_iters=cfg.icc_iters, lr_quat=cfg.icc_lr_quat, lr_trans=cfg.icc_lr_trans)
+    return pipeline.PipelineConfig(
+        fusion=fp, icc=ip, methods=tuple(methods), bg_extent=cfg.bg_extent, obs_pixel_stride=cfg.icp_pixel_stride,
+        icc_points=cfg.icc_points, icc_pad=cfg.icc_pad, icp_model_points=cfg.icp_model_points,
+        icp_scene_points=cfg.icp_scene_points, icp_voxel=cfg.icp_voxel, icp_iters=cfg.icp_iters,
+        icp_max_corr_dist=cfg.icp_max_corr_dist)
 
 
 def errors(T_pred: np.ndarray, T_gt: np.ndarray, objs, n_points: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -189,59 +132,40 @@ def draw_png(path, frame: dict, poses: dict[str, np.ndarray], objs, max_points: 
 # ------------------------------------------------------------------------------------------------ main
 
 
-def evaluate_scene(cfg, fp, ip, ds, idxs, oset, diags, scene: int, png_path=None) -> dict:
+def evaluate_scene(cfg, pcfg: pipeline.PipelineConfig, tables: pipeline.ObjectTables, ds, idxs, oset, scene: int,
+                   png_path=None) -> dict:
     frames = [ds[i] for i in idxs]
-    t0 = time.perf_counter()
-    state, slot_of, obs, vis = fuse_scene(cfg, fp, frames, diags)
-    t_fuse = time.perf_counter() - t0
     f0 = frames[-1]
     T_world_cam = f0["T_cam2world"]
     gt_of = {int(g): T_world_cam @ T for g, T in zip(f0["instance_ids"], f0["Ts_cad2cam"])}
-    cls_of = {int(g): int(c) for g, c in zip(f0["instance_ids"], f0["class_ids"])}
-    gids = sorted(g for g in slot_of if g in gt_of)
-    if not gids:
-        return {"objects": [], "fuse_s": t_fuse, "icc_s": 0.0}
-    objs = [oset.by_id(cls_of[g]) for g in gids]
-    slots = [slot_of[g] for g in gids]
-    T_gt = np.stack([gt_of[g] for g in gids])
-    rng = np.random.default_rng([cfg.seed, scene])
-    T_init = perturb(T_gt, rng, cfg.noise_rot_deg, cfg.noise_trans)
 
-    poses = {"none": T_init}
-    obs_list = [obs.get(g, np.zeros((0, 3))) for g in gids]
-    if "icp" in cfg.methods:
-        poses["icp"] = run_icp(cfg, T_init, objs, obs_list)
-    t_icc = 0.0
-    if "icc" in cfg.methods or "icc+icp" in cfg.methods:
-        n = len(gids)
-        pad = int(np.ceil(n / cfg.icc_pad) * cfg.icc_pad)
-        prob = build_icc_problem(cfg, fp, state, slots, objs, pad)
-        T0 = np.concatenate([T_init, np.repeat(T_init[:1], pad - n, 0)]).astype(np.float32)
-        t0 = time.perf_counter()
-        res = icc.refine(ip, prob, T0)
-        jax.block_until_ready(res)
-        t_icc = time.perf_counter() - t0
-        poses["icc"] = np.asarray(res.T_world_cad, np.float64)[:n]
-        icc_info = {"loss_init": float(res.loss_init), "loss_final": float(res.loss_final),
-                    "iters": int(res.n_iters)}
-        if "icc+icp" in cfg.methods:
-            poses["icc+icp"] = run_icp(cfg, poses["icc"], objs, obs_list)
-    else:
-        icc_info = {}
+    def init_poses(ids, _class_ids):  # ground truth perturbed with noise "typical of a network", seeded per scene
+        return perturb(np.stack([gt_of[int(g)] for g in ids]), np.random.default_rng([cfg.seed, scene]),
+                       cfg.noise_rot_deg, cfg.noise_trans)
+
+    res = pipeline.run(frames, tables, pcfg, jax.random.fold_in(jax.random.key(cfg.seed), scene),
+                       init_poses=init_poses)
+    if len(res.instance_ids) == 0:
+        return {"objects": [], "fuse_s": res.timings_s["fuse_s"], "icc_s": 0.0, "frames": res.n_frames}
+    gids = [int(g) for g in res.instance_ids]
+    objs = [oset.by_id(int(c)) for c in res.class_ids]
+    T_gt = np.stack([gt_of[g] for g in gids])
+    poses = res.poses
+    icc_info = {k: res.icc[0][k] for k in ("loss_init", "loss_final", "iters")} if res.icc else {}
     records = []
     errs = {m: errors(poses[m], T_gt, objs, cfg.eval_points, cfg.seed) for m in poses}
     for i, g in enumerate(gids):
-        v = vis.get(g, [0.0])
-        rec = {"scene": scene, "instance_id": g, "class_id": cls_of[g], "slot": int(slots[i]),
-               "visibility": float(np.nanmean(v)) if np.any(np.isfinite(v)) else 0.0}
+        rec = {"scene": scene, "instance_id": g, "class_id": int(res.class_ids[i]), "slot": int(res.slots[i]),
+               "visibility": float(res.visibility[i])}
         for m in poses:
             rec[f"add_or_adds/{m}"] = float(errs[m][0][i])
             rec[f"add_s/{m}"] = float(errs[m][1][i])
         records.append(rec)
     if png_path is not None:
-        draw_png(png_path, f0, {"ground truth": T_gt, "before (noisy)": T_init,
+        draw_png(png_path, f0, {"ground truth": T_gt, "before (noisy)": poses["none"],
                                 **{f"after {m}": poses[m] for m in poses if m != "none"}}, objs)
-    return {"objects": records, "fuse_s": t_fuse, "icc_s": t_icc, "icc": icc_info}
+    return {"objects": records, "fuse_s": res.timings_s["fuse_s"], "icc_s": res.timings_s["icc_s"], "icc": icc_info,
+            "frames": res.n_frames}
 
 
 def summarize(records: list[dict], methods, bins) -> dict:
@@ -296,11 +220,8 @@ def main(argv=None) -> dict:
     set_name = cfg.objects if cfg.objects is not None else ds.meta.get("objects", "primitives")
     set_dir = cfg.objects_dir if cfg.objects is not None else ds.meta.get("objects_dir")
     oset = objects.load_object_set(set_name, set_dir)
-    diags = {oc.class_id: float(oc.bbox_diagonal) for oc in oset}
-    fp = fusion.FusionParams(dim=cfg.dim, max_objects=cfg.max_objects, bg_dim=cfg.bg_dim, free_space=cfg.free_space,
-                             ray_samples=cfg.ray_samples, ray_stride=cfg.ray_stride, ray_window=cfg.ray_window,
-                             render_stride=cfg.render_stride)
-    ip = icc.ICCParams(dim=cfg.dim, n_iters=cfg.icc_iters, lr_quat=cfg.icc_lr_quat, lr_trans=cfg.icc_lr_trans)
+    pcfg = pipeline_config(cfg, methods)
+    tables = pipeline.object_tables(oset, pcfg, seed=cfg.seed)
     scenes = scene_frames(ds, cfg.frames)
     if cfg.scenes > 0:
         scenes = dict(list(scenes.items())[: cfg.scenes])
@@ -314,17 +235,16 @@ def main(argv=None) -> dict:
         if key in done:
             continue
         png = out / "png" / f"scene_{key}.png" if n < cfg.n_png else None
-        res = evaluate_scene(cfg, fp, ip, ds, idxs, oset, diags, s, png)
-        res["frames"] = len(idxs)
-        shard.add(key, res)
+        shard.add(key, evaluate_scene(cfg, pcfg, tables, ds, idxs, oset, s, png))
     records = [r for k in sorted(shard.items) if k in {f"{s:08d}" for s in scenes} for r in shard.items[k]["objects"]]
     if not records:
         raise ValueError("no object was mapped in the evaluated scenes (nothing to evaluate)")
     summary = summarize(records, methods, list(cfg.visibility_bins))
     timing = {k: float(np.mean([shard.items[f"{s:08d}"][k] for s in scenes])) for k in ("fuse_s", "icc_s")}
     dev = jax.devices()[0]
+    frames_fused = {f"{s:08d}": shard.items[f"{s:08d}"].get("frames") for s in scenes}
     result = {"config": cfg.to_dict(), "device": f"{dev.platform}:{getattr(dev, 'device_kind', '')}",
-              "summary": summary, "records": records, "mean_scene_timing_s": timing,
+              "frames_fused": frames_fused, "summary": summary, "records": records, "mean_scene_timing_s": timing,
               "wall_s": time.perf_counter() - t_start}
     table = format_summary(summary, methods)
     sio.atomic_write_json(out / "results.json", result)

@@ -32,6 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.config import load_config
+from mf import instances as inst
+from mf import learning
 from mf import posenet as pn
 from mf import train as tr
 from sim import io as sio
@@ -81,14 +83,14 @@ def instance_arrays(cfg, root, split, model_cfg, diagonals, levels, out_dir, max
             "with_target": with_target}
     key = hashlib.sha1(json.dumps(meta, sort_keys=True).encode()).hexdigest()[:12]
     path = pathlib.Path(out_dir) / "cache" / f"{split}_{key}.npz"
-    arrays = tr.load_arrays(path, meta)
+    arrays = inst.load_arrays(path, meta)
     if arrays is None:
         t, st = time.time(), {}
-        arrays = tr.build_instance_arrays(frames, model_cfg, scfg, diagonals, tuple(levels), max_frames=max_frames,
+        arrays = inst.build_instance_arrays(frames, model_cfg, scfg, diagonals, tuple(levels), max_frames=max_frames,
                                           seed=cfg.seed, progress=progress, max_objects=cfg.data.max_objects,
                                           with_target=with_target, workers=cfg.data.cache_threads, stats=st)
         t_build = time.time() - t
-        tr.save_arrays(path, arrays, meta)
+        inst.save_arrays(path, arrays, meta)
         print(f"[data] {split}: {len(arrays['rgb'])} instances from {st['frames']} of {len(frames)} frames in "
               f"{time.time() - t:.1f} s (build {t_build:.1f} s with {st['workers']} threads; summed over threads: "
               f"read {st['read_s']:.1f} s, sample {st['sample_s']:.1f} s, occupancy {st['occupancy_s']:.1f} s; "
@@ -100,8 +102,8 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     """Train (or resume) one variant; returns its summary dict."""
     from mf import data as mdata
 
-    model_cfg = tr.network_config_for(object_set, variant, **model_kwargs(cfg))
-    opt_cfg = tr.OptimConfig(lr=cfg.train.lr, grad_clip=cfg.train.grad_clip, warmup_steps=cfg.train.warmup_steps)
+    model_cfg = inst.network_config_for(object_set, variant, **model_kwargs(cfg))
+    opt_cfg = learning.OptimConfig(lr=cfg.train.lr, grad_clip=cfg.train.grad_clip, warmup_steps=cfg.train.warmup_steps)
     aug_cfg = tr.AugmentConfig(**cfg.augment.to_dict())
     loss_cfg = tr.LossSettings()
     run = out / variant
@@ -109,26 +111,26 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     N = len(arrays["rgb"])
     if N < B:
         raise ValueError(f"{N} training instances < batch_size {B}; generate more scenes (gen.scenes)")
-    mesh = tr.make_mesh()
+    mesh = learning.make_mesh()
     n_dev = mesh.devices.size
     if B % n_dev:
         raise ValueError(f"train.batch_size {B} is not divisible by the {n_dev} local devices")
     level = cfg.data.occupancy
 
-    example = jax.tree_util.tree_map(jnp.asarray, tr.batch_from_arrays(arrays, np.arange(B), level))
-    pn.check_batch_values(model_cfg, tr.batch_from_arrays(arrays, np.arange(N), level))  # NaN / range check once
+    example = jax.tree_util.tree_map(jnp.asarray, inst.batch_from_arrays(arrays, np.arange(B), level))
+    pn.check_batch_values(model_cfg, inst.batch_from_arrays(arrays, np.arange(N), level))  # NaN / range check once
     init = None
     if cfg.train.init_params is not None:
         init = tr.load_params(model_cfg, cfg.train.init_params, prefix=variant)
     state = tr.init_train_state(model_cfg, opt_cfg, jax.random.key(cfg.seed), example, params=init)
-    ck = tr.Checkpointer(run / "ckpt", model_cfg)
+    ck = learning.Checkpointer(run / "ckpt", model_cfg.to_dict())
     restored = ck.restore(state)
     if restored is not None:
         state = restored[0]
         print(f"[{variant}] resumed from step {int(state.step)}", flush=True)
     if n_dev > 1:
-        state = tr.replicate(state, mesh)
-    mp = tr.replicate(jnp.asarray(model_points), mesh) if n_dev > 1 else jnp.asarray(model_points)
+        state = learning.replicate(state, mesh)
+    mp = learning.replicate(jnp.asarray(model_points), mesh) if n_dev > 1 else jnp.asarray(model_points)
     step0 = int(state.step)
     steps_per_epoch = max(1, N // B)
     warmup = int(round(cfg.train.adds_warmup_epochs * steps_per_epoch))
@@ -141,8 +143,8 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
         return {**summary, "end_step": step0, "skipped": True}
 
     def to_device(b):
-        pb = tr.batch_from_arrays(b, slice(None), level)
-        return tr.shard_batch(pb, mesh) if n_dev > 1 else jax.device_put(pb)
+        pb = inst.batch_from_arrays(b, slice(None), level)
+        return learning.shard_batch(pb, mesh) if n_dev > 1 else jax.device_put(pb)
 
     def get(i, rng):
         return {k: arrays[k][i] for k in ("rgb", "pix", "points", "class_index", "origin", "pitch", "T_cam_obj",
@@ -150,7 +152,7 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
 
     loader = mdata.Loader(N, get, B, seed=cfg.seed + step0, epochs=None, num_threads=cfg.data.threads,
                           prefetch=8, transform=to_device)
-    logger = tr.JsonlLogger(run / "metrics.jsonl", flush_every=10)
+    logger = learning.JsonlLogger(run / "metrics.jsonl", flush_every=10)
     base_key = jax.random.key(cfg.seed + 1)
     t_start = time.time()
     deadline = None if budget_s is None else t_start + budget_s
@@ -247,14 +249,14 @@ def format_summary(rows) -> str:
 
 def main(argv=None):
     cfg = load_config("train_posenet", sys.argv[1:] if argv is None else argv)
-    tr.enable_compile_cache(cfg.compile_cache)
+    learning.enable_compile_cache(cfg.compile_cache)
     from sim.objects import load_object_set
 
     for v in cfg.variants:
         if v not in pn.VARIANTS:
             raise ValueError(f"unknown variant {v!r}; expected some of {pn.VARIANTS}")
-    if cfg.data.occupancy not in tr.OCCUPANCY_LEVELS:
-        raise ValueError(f"data.occupancy must be one of {tr.OCCUPANCY_LEVELS}, got {cfg.data.occupancy!r}")
+    if cfg.data.occupancy not in inst.OCCUPANCY_LEVELS:
+        raise ValueError(f"data.occupancy must be one of {inst.OCCUPANCY_LEVELS}, got {cfg.data.occupancy!r}")
     if not cfg.train.max_minutes >= 0:
         raise ValueError(f"train.max_minutes must be >= 0 (0 = no time limit), got {cfg.train.max_minutes}")
     if cfg.data.cache_threads < 1:
@@ -265,8 +267,8 @@ def main(argv=None):
     root = ensure_dataset(cfg)
     t_gen = time.time() - t0
     oset = load_object_set(cfg.objects, cfg.objects_dir)
-    ref_cfg = tr.network_config_for(oset, cfg.variants[0], **model_kwargs(cfg))
-    model_points, diagonals = tr.class_tables(ref_cfg, oset, cfg.data.n_model_points, seed=cfg.seed)
+    ref_cfg = inst.network_config_for(oset, cfg.variants[0], **model_kwargs(cfg))
+    model_points, diagonals = inst.class_tables(ref_cfg, oset, cfg.data.n_model_points, seed=cfg.seed)
     t1 = time.time()
     arrays = instance_arrays(cfg, root, "train", ref_cfg, diagonals, (cfg.data.occupancy,), out,
                              max_frames=cfg.data.max_frames, progress=cfg.progress)

@@ -10,12 +10,16 @@ Modules (imported lazily):
   cad_alignment  -- accept CAD models once pose hypotheses across views agree
   data           -- dataset frame reader, per-instance samples, prefetching loader
   posenet        -- the MoreFusion pose network (and DenseFusion-style baseline), loss
-  train          -- train state, jit-compiled train step, checkpoints
+  instances      -- dataset glue of the pose network: instance arrays, occupancy grids, class tables
+  learning       -- shared learning plumbing: optimizer, train state, checkpoints, parameter files, metrics log
+  train          -- pose-network training: augmentation, loss, jit-compiled train step, parameter files
+  pipeline       -- the MoreFusion pipeline: frames -> fused map -> network poses -> ICP / ICC refinement
 """
 
 import importlib
 
-_MODULES = ("geometry", "metrics", "voxel", "fusion", "icc", "icp", "cad_alignment", "data", "posenet", "train")
+_MODULES = ("geometry", "metrics", "voxel", "fusion", "icc", "icp", "cad_alignment", "data", "posenet", "instances", "learning",
+            "train", "pipeline")
 __all__ = list(_MODULES)
 
 

@@ -9,6 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mf import instances as inst
+from mf import learning
 from mf import posenet as pn
 from mf import train as tr
 from sim.objects import load_object_set
@@ -17,9 +19,9 @@ from sim.objects import load_object_set
 # training share one compiled train step
 OSET = load_object_set("primitives")
 TINY = dict(image_size=32, grid_size=8, width_mult=0.125, trunk_blocks=(1, 1, 1, 1))
-CFG = tr.network_config_for(OSET, "morefusion", **TINY)
-MODEL_POINTS, DIAGONALS = tr.class_tables(CFG, OSET, 48)
-OPT = tr.OptimConfig(lr=2e-3)
+CFG = inst.network_config_for(OSET, "morefusion", **TINY)
+MODEL_POINTS, DIAGONALS = inst.class_tables(CFG, OSET, 48)
+OPT = learning.OptimConfig(lr=2e-3)
 NO_AUG = tr.AugmentConfig(enabled=False)
 LOSS = tr.LossSettings()
 
@@ -67,11 +69,11 @@ def test_resume_from_checkpoint_continues_identically(trained, tmp_path):
     s = s0
     for i in range(2):
         s, _ = _step(s, batch, i)
-    ck = tr.Checkpointer(tmp_path / "ckpt", CFG)
+    ck = learning.Checkpointer(tmp_path / "ckpt", CFG.to_dict())
     ck.save(s, extra={"epoch": 0})
     ck.close()
     template = tr.init_train_state(CFG, OPT, jax.random.key(2), batch)
-    ck = tr.Checkpointer(tmp_path / "ckpt", CFG)
+    ck = learning.Checkpointer(tmp_path / "ckpt", CFG.to_dict())
     restored, extra = ck.restore(template)
     assert int(restored.step) == 2 and extra == {"epoch": 0}
     for i in range(2, 4):
@@ -81,10 +83,10 @@ def test_resume_from_checkpoint_continues_identically(trained, tmp_path):
     # a checkpoint of another variant is refused with a clear error
     other = dataclasses.replace(CFG, variant="densefusion")
     with pytest.raises(ValueError, match="holds a 'morefusion' network but a 'densefusion' network"):
-        tr.Checkpointer(tmp_path / "ckpt", other).restore(template)
+        learning.Checkpointer(tmp_path / "ckpt", other.to_dict()).restore(template)
     with pytest.raises(ValueError, match="width_mult"):
-        tr.Checkpointer(tmp_path / "ckpt", dataclasses.replace(CFG, width_mult=0.25)).restore(template)
-    assert tr.Checkpointer(tmp_path / "empty", CFG).restore(template) is None
+        learning.Checkpointer(tmp_path / "ckpt", dataclasses.replace(CFG, width_mult=0.25).to_dict()).restore(template)
+    assert learning.Checkpointer(tmp_path / "empty", CFG.to_dict()).restore(template) is None
 
 
 def test_bf16_export_round_trip_in_parts(trained, tmp_path):
@@ -165,7 +167,7 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     # parameters exported and loadable; the checkpoint is at the last step
     params = tr.load_params(CFG, out / "params", prefix="morefusion")
     assert pn.count_params(params) == row["n_params"]
-    ck = tr.Checkpointer(out / "morefusion" / "ckpt", CFG)
+    ck = learning.Checkpointer(out / "morefusion" / "ckpt", CFG.to_dict())
     assert ck.latest_step() == 3
     ck.close()
     # evaluation wrote its table with every section and finite AUCs in [0, 1]
@@ -212,14 +214,14 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     fr = frames[0]
     scfg = mdata.SampleConfig(crop_size=32, n_points=32, min_visible_pixels=1)
     samples = [mdata.instance_sample(fr, i, scfg, np.random.default_rng(0)) for i in mdata.eligible_instances(fr, scfg)]
-    batch, info = tr.instance_batch(samples, CFG, DIAGONALS, min_points=1, pad_to=len(samples) + 1)
+    batch, info = inst.instance_batch(samples, CFG, DIAGONALS, min_points=1, pad_to=len(samples) + 1)
     assert batch.points.shape == (len(samples) + 1, 32, 3) and info["n"] == len(samples)
     pn.check_batch_values(CFG, jax.tree_util.tree_map(jnp.asarray, batch))
     few = min(int(s["n_pixels"]) for s in samples)
     with pytest.raises(ValueError, match=f"has {few} visible points with depth, fewer than the required"):
-        tr.instance_batch(samples, CFG, DIAGONALS, min_points=few + 1)
+        inst.instance_batch(samples, CFG, DIAGONALS, min_points=few + 1)
     with pytest.raises(ValueError, match=r"class id\(s\) \[99\] not in the network's class set"):
-        tr.instance_batch([{**samples[0], "class_id": np.int32(99)}], CFG, DIAGONALS, min_points=1)
+        inst.instance_batch([{**samples[0], "class_id": np.int32(99)}], CFG, DIAGONALS, min_points=1)
     # a checkpoint of another variant in the run folder is refused
     with pytest.raises(ValueError, match="holds a 'morefusion' network but a 'densefusion'"):
         tr.load_params(dataclasses.replace(CFG, variant="densefusion"), out / "params", prefix="morefusion")
@@ -227,14 +229,14 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     # the number of fusion slots beyond the instance ids (16 vs 24: inactive slots and padded rows are ignored)
     scfg = mdata.SampleConfig(crop_size=32, n_points=32)
     st = {}
-    a1, a2 = (tr.build_instance_arrays(frames, CFG, scfg, DIAGONALS, ("single_bg", "fused_bg"), progress=False,
+    a1, a2 = (inst.build_instance_arrays(frames, CFG, scfg, DIAGONALS, ("single_bg", "fused_bg"), progress=False,
                                        workers=w, max_objects=k, with_target=True, stats=st) for w, k in ((1, 16), (2, 24)))
     assert st["frames"] == len(frames) and st["workers"] == 2 and st["occupancy_s"] > 0
     assert set(a1) == set(a2) and len(a1["rgb"]) >= 1
     for k in a1:
         np.testing.assert_array_equal(a1[k], a2[k], err_msg=k)
     with pytest.raises(ValueError, match="workers must be >= 1"):
-        tr.build_instance_arrays(frames, CFG, scfg, DIAGONALS, workers=0)
+        inst.build_instance_arrays(frames, CFG, scfg, DIAGONALS, workers=0)
 
 
 def test_train_config_bad_values_raise(tmp_path):
