@@ -5,7 +5,7 @@
 * Table 3.2: every variant (morefusion, morefusion-occ, densefusion) at ``main_level`` occupancy: ADD(-S) AUC and
   ADD-S AUC (0-10 cm, YCB-Video VOCap, class-averaged) for all visible objects and for visibility < ``vis_threshold``.
 * Table 3.3: morefusion with each occupancy input (``levels``: none, single-view / fused multi-view, +target / +bg).
-* Refinement: ``refine_variant`` predictions refined with ICP (mf.icp), ICC (mf.icc), ICC+ICP.
+* Refinement: ``refine_variant`` predictions refined with ICP, ICC, ICC+ICP (``mf.pipeline.refine``).
 Writes ``<out>/eval/``: ``table.md``, ``results.json``, ``accuracy_vs_threshold.png`` (accuracy vs ADD-S threshold
 curves), ``overlays.png`` (predicted model points on the RGB: green = prediction, red = ground truth) and
 ``predictions.npz``. Parameters come from ``<out>/params/<variant>.json`` (written by experiments.train_posenet).
@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments.config import load_config
+from mf import fusion, icc, pipeline
 from mf import instances as inst
 from mf import learning
 from mf import posenet as pn
@@ -46,18 +47,6 @@ def _padded_batches(n: int, B: int):
     for s in range(0, n, B):
         idx = np.arange(s, min(s + B, n))
         yield idx, np.concatenate([idx, np.full(B - len(idx), idx[0])])
-
-
-def predict_all(model_cfg, params, arrays, level: str, B: int):
-    """Most-confident-point poses of all instances -> (T_cam_obj (N, 4, 4), confidence (N,))."""
-    n = len(arrays["rgb"])
-    T = np.zeros((n, 4, 4), np.float32)
-    conf = np.zeros((n,), np.float32)
-    for idx, pidx in _padded_batches(n, B):
-        b = jax.tree_util.tree_map(jnp.asarray, inst.batch_from_arrays(arrays, pidx, level))
-        t, c = tr.predict(model_cfg, params, b)
-        T[idx], conf[idx] = np.asarray(t)[: len(idx)], np.asarray(c)[: len(idx)]
-    return T, conf
 
 
 @jax.jit
@@ -96,69 +85,30 @@ def auc_summary(errors: dict, class_ids: np.ndarray, visibility: np.ndarray, vis
 # ---------------------------------------------------------------------------------------------- refinement
 
 
-def refine_icp(T_init, arrays, oset, model_cfg, cfg, B: int = 16):
-    from mf import icp
-
-    n = len(T_init)
-    M, S = cfg.icp.n_model_points, cfg.icp.n_scene_points
-    model = {}
-    for ci, cid in enumerate(model_cfg.class_ids):
-        model[ci] = icp.prepare_points(oset.by_id(cid).surface_points, M, voxel_size=None, seed=ci)
-    out = np.array(T_init, np.float32)
-    for idx, pidx in _padded_batches(n, B):
-        mp = np.stack([model[int(arrays["class_index"][i])][0] for i in pidx])
-        mm = np.stack([model[int(arrays["class_index"][i])][1] for i in pidx])
-        sp, sm = zip(*[icp.prepare_points(arrays["points"][i], S, voxel_size=0.005, seed=int(i)) for i in pidx])
-        T, _ = icp.icp_batched(jnp.asarray(T_init[pidx]), jnp.asarray(mp), jnp.asarray(mm), jnp.asarray(np.stack(sp)),
-                               jnp.asarray(np.stack(sm)), max_iters=cfg.icp.max_iters,
-                               max_corr_dist=cfg.icp.max_corr_dist)
-        out[idx] = np.asarray(T)[: len(idx)]
-    return out
+def pipeline_config(cfg, model_cfg) -> pipeline.PipelineConfig:
+    """Refinement settings of this evaluation (camera-frame grids of the instance arrays: dim = grid_size)."""
+    D = model_cfg.grid_size
+    return pipeline.PipelineConfig(
+        fusion=fusion.FusionParams(dim=D, max_objects=cfg.max_objects),
+        icc=icc.ICCParams(dim=D, n_iters=cfg.icc.n_iters),
+        methods=tuple(cfg.refine), icc_points=cfg.icc.n_points, icc_max_inside=cfg.icc.max_inside,
+        icc_max_surface=cfg.icc.max_surface, icc_pad=1, icc_groups_per_batch=cfg.icc.frames_per_batch,
+        icp_model_points=cfg.icp.n_model_points, icp_scene_points=cfg.icp.n_scene_points, icp_voxel=0.005,
+        icp_iters=cfg.icp.max_iters, icp_max_corr_dist=cfg.icp.max_corr_dist, icp_batch=16)
 
 
-def refine_icc(T_init, arrays, oset, model_cfg, cfg, level: str):
-    """Joint ICC refinement of the objects of each frame (camera frame as the ICC world frame)."""
-    from mf import icc
-
+def refine_inputs(T_init, arrays, level: str, with_grids: bool) -> pipeline.RefineInputs:
+    """Every instance in its camera frame: ICP to its own points, ICC (``with_grids``) jointly over the objects of
+    each frame on the grids of ``level``."""
+    inp = pipeline.RefineInputs(class_index=arrays["class_index"], T_init=np.asarray(T_init),
+                                points=list(arrays["points"]))
+    if not with_grids:
+        return inp
     if f"target_{level}" not in arrays or level == "none":
         raise ValueError(f"ICC needs fused target/no-entry grids; level {level!r} has none")
-    D = model_cfg.grid_size
-    params = icc.ICCParams(dim=D, n_iters=cfg.icc.n_iters)
-    pts = {}
-    for ci, cid in enumerate(model_cfg.class_ids):
-        oc = oset.by_id(cid)
-        pts[ci] = icc.object_points_sdf(oc.solid_points, oc.surface_points, cfg.icc.n_points, seed=ci)
-    out = np.array(T_init, np.float32)
-    frame_key = arrays["scene"].astype(np.int64) * 100000 + arrays["frame"]
-    keys, counts = np.unique(frame_key, return_counts=True)
-    # one compiled size for all frames: the most objects in a frame (ICC cost grows with N^2; max_objects is only
-    # the fusion slot count), fixed point-set sizes, and frames refined S at a time (vmap over frames)
-    Nmax = int(min(cfg.max_objects, counts.max()))
-    S = int(cfg.icc.frames_per_batch)
-    probs, T0, where = [], [], []
-    for key in keys:
-        idx = np.flatnonzero(frame_key == key)[:Nmax]
-        n = len(idx)
-        pad = np.concatenate([idx, np.full(Nmax - n, idx[0])])
-        ci = arrays["class_index"][pad]
-        probs.append(icc.make_problem(
-            np.stack([pts[int(c)][0] for c in ci]), np.stack([pts[int(c)][1] for c in ci]),
-            np.stack([pts[int(c)][2] for c in ci]), arrays[f"target_{level}"][pad].astype(np.float32),
-            arrays[f"grid_{level}"][pad].astype(np.float32), arrays["origin"][pad], arrays["pitch"][pad],
-            active=np.arange(Nmax) < n, max_inside=cfg.icc.max_inside, max_surface=cfg.icc.max_surface,
-            fixed_size=True,
-        ))
-        T0.append(T_init[pad])
-        where.append(idx)
-    for s in range(0, len(probs), S):
-        chunk = list(range(s, min(s + S, len(probs))))
-        chunk_p = chunk + [chunk[0]] * (S - len(chunk))  # pad the last chunk: one compiled shape
-        batch = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[probs[k] for k in chunk_p])
-        res = icc.refine_batch(params, batch, jnp.asarray(np.stack([T0[k] for k in chunk_p])))
-        T = np.asarray(res.T_world_cad)
-        for r, k in enumerate(chunk):
-            out[where[k]] = T[r, : len(where[k])]
-    return out
+    return dataclasses.replace(
+        inp, target=arrays[f"target_{level}"], no_entry=arrays[f"grid_{level}"], origin=arrays["origin"],
+        pitch=arrays["pitch"], group=arrays["scene"].astype(np.int64) * 100000 + arrays["frame"])
 
 
 # ---------------------------------------------------------------------------------------------- outputs
@@ -317,7 +267,8 @@ def main(argv=None):
         t = time.time()
         lvls = levels if v == "morefusion" else (cfg.main_level,)
         for lv in lvls:
-            T, conf = predict_all(mc, params, arrays, lv, cfg.batch_size)
+            T, conf = pipeline.predict_poses(mc, params, inst.batch_from_arrays(arrays, slice(None), lv),
+                                             cfg.batch_size)
             e = pose_errors(T, arrays, model_points, mc.symmetric)
             s = auc_summary(e, cid, vis, cfg.vis_threshold)
             preds[f"{v}/{lv}"] = T
@@ -331,18 +282,19 @@ def main(argv=None):
     rv = cfg.refine_variant
     if cfg.refine and rv in nets:
         mc, _ = nets[rv]
+        pcfg = pipeline_config(cfg, mc)
+        tables = pipeline.object_tables([oset.by_id(c) for c in mc.class_ids], pcfg, seed=cfg.seed)
         T0 = preds[f"{rv}/{cfg.main_level}"]
+        inp = refine_inputs(T0, arrays, cfg.main_level, any(r in ("icc", "icc+icp") for r in cfg.refine))
         done = {"none": T0}
-        for r in cfg.refine:
+        for k, r in enumerate(cfg.refine):
             t = time.time()
-            if r == "icp":
-                done[r] = refine_icp(T0, arrays, oset, mc, cfg)
-            elif r == "icc":
-                done[r] = refine_icc(T0, arrays, oset, mc, cfg, cfg.main_level)
-            elif r == "icc+icp":
-                T_icc = done["icc"] if "icc" in done and "icc" in cfg.refine else refine_icc(
-                    T0, arrays, oset, mc, cfg, cfg.main_level)
-                done[r] = refine_icp(T_icc, arrays, oset, mc, cfg)
+            key = jax.random.fold_in(jax.random.key(cfg.seed), k)
+            if r == "icc+icp" and "icc" in done:  # ICP from the ICC poses of this run
+                done[r] = pipeline.refine_icp(pcfg, tables, inp.class_index, done["icc"], inp.points, key)
+                done[r] = done[r].astype(np.float32)
+            else:
+                done[r] = pipeline.refine(pcfg, tables, inp, key, methods=(r,)).poses[r].astype(np.float32)
             e = pose_errors(done[r], arrays, model_points, mc.symmetric)
             results["refinement"][r] = auc_summary(e, cid, vis, cfg.vis_threshold)
             results["timing_s"][f"refine_{r}"] = round(time.time() - t, 2)

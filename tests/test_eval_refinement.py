@@ -44,6 +44,7 @@ def test_eval_refinement_tiny(tiny_dataset, tmp_path):
     assert rows["all"]["n"] == len(recs)
     assert sum(r["n"] for g, r in rows.items() if g != "all") == len(recs)  # bins partition the objects
     assert 0 <= rows["all"]["add_s/icc+icp"] <= 1
+    assert res["frames_fused"] == {"00000000": 3}
     table = (out / "table.md").read_text()
     assert "ADD-S AUC icc+icp" in table
     png = cv2.imread(str(out / "png" / "scene_00000000.png"))
@@ -58,5 +59,11 @@ def test_bad_config(tiny_dataset, tmp_path):
         er.main([f"dataset={tiny_dataset}", f"out={tmp_path}", "methods=[foo]"])
     with pytest.raises(ConfigError, match="unknown config key"):
         er.main([f"dataset={tiny_dataset}", "nonsense=1"])
+    # more views asked than the scenes have: a clear error, not a silent fusion of fewer views
+    with pytest.raises(ValueError, match=r"frames=15 views per scene were asked, but 1 scene\(s\) .* have fewer "
+                                         r"\(0: 3\); pass frames=3"):
+        er.main([f"dataset={tiny_dataset}", f"out={tmp_path / 'f15'}", "frames=15"])
+    with pytest.raises(ValueError, match="frames must be >= 1"):
+        er.main([f"dataset={tiny_dataset}", f"out={tmp_path / 'f0'}", "frames=0"])
     with pytest.raises(ValueError, match="not a dataset folder"):
         er.main([f"dataset={tmp_path}", f"out={tmp_path / 'o'}"])
