@@ -26,7 +26,7 @@ data:
   n_points: 128                  # points per instance (thesis/DenseFusion: 1000)
   min_visible_pixels: 50
   n_model_points: 200            # model points of the ADD(-S) loss (DenseFusion: 500)
-  occupancy: single_bg           # training occupancy input (see mf.train.OCCUPANCY_LEVELS)
+  occupancy: single_bg           # training occupancy input (see mf.instances.OCCUPANCY_LEVELS)
   max_frames: 0                  # 0 = all train frames
   threads: 4                     # loader threads
   cache_threads: 8               # threads building the instance cache (scenes in parallel; same rows for any value)

@@ -31,7 +31,7 @@ import numpy as np
 
 from experiments.config import load_config
 from mf import instances as inst
-from mf import learning
+from mf import learning, pipeline
 from mf import posenet as pn
 from mf import train as tr
 from sim import io as sio
@@ -98,6 +98,8 @@ def bench_e2e(cfg, model_cfg, params, oset, diagonals, out: pathlib.Path) -> dic
     occ = inst.OccupancyBuilder(D, max_objects=16)
     ecfg = load_config("eval_posenet", [f"icp.max_iters={cfg.e2e.icp_iters}", f"icc.n_iters={cfg.e2e.icc_iters}",
                                         "max_objects=16"])
+    pcfg = eval_posenet.pipeline_config(ecfg, model_cfg)
+    tables = pipeline.object_tables([oset.by_id(c) for c in model_cfg.class_ids], pcfg, seed=cfg.seed)
     B = cfg.infer_objects
     stages = {k: [] for k in ("samples", "fusion", "network", "icp", "icc", "total")}
     n_obj = []
@@ -130,10 +132,10 @@ def bench_e2e(cfg, model_cfg, params, oset, diagonals, out: pathlib.Path) -> dic
         T_pred, conf = jax.block_until_ready(tr.predict(model_cfg, params, batch))
         T_pred = np.asarray(T_pred)
         t3 = time.perf_counter()
-        T_icp = eval_posenet.refine_icp(T_pred, arrays, oset, model_cfg, ecfg, B=B)
+        inp = eval_posenet.refine_inputs(T_pred[:n], {k: v[:n] for k, v in arrays.items()}, "single_bg", True)
+        pipeline.refine_icp(pcfg, tables, inp.class_index, inp.T_init, inp.points, jax.random.key(r))
         t4 = time.perf_counter()
-        sub = {k: v[:n] for k, v in arrays.items()}
-        eval_posenet.refine_icc(T_pred[:n], sub, oset, model_cfg, ecfg, "single_bg")
+        pipeline.refine_icc(pcfg, tables, inp)
         t5 = time.perf_counter()
         if r == 0:
             continue  # warm-up: compiles
