@@ -274,7 +274,7 @@ def refine_icc(cfg: PipelineConfig, tables: ObjectTables, inp: RefineInputs) -> 
             r = jax.block_until_ready(icc.refine(cfg.icc, p, t))
             record(k, r.T_world_cad, r.loss_init, r.loss_final, r.n_iters)
         return out, info
-    S = cfg.icc_groups_per_batch
+    S = min(cfg.icc_groups_per_batch, len(probs))  # fewer groups than a batch: no padded copies
     for s in range(0, len(probs), S):
         chunk = list(range(s, min(s + S, len(probs))))
         chunk_p = chunk + [chunk[0]] * (S - len(chunk))  # pad the last chunk: one compiled shape
