@@ -18,8 +18,8 @@ Modules (imported lazily):
 
 import importlib
 
-_MODULES = ("geometry", "metrics", "voxel", "fusion", "icc", "icp", "cad_alignment", "data", "posenet", "instances", "learning",
-            "train", "pipeline")
+_MODULES = ("geometry", "metrics", "voxel", "fusion", "icc", "icp", "cad_alignment", "data", "posenet", "instances",
+            "learning", "train", "pipeline")
 __all__ = list(_MODULES)
 
 

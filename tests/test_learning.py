@@ -105,8 +105,8 @@ def test_param_files_npz_and_bf16_parts(tmp_path):
     with pytest.raises(ValueError, match="actions: found 4, requested 5"):
         learning.load_params_npz(tmp_path / "q.npz", template, {**META, "actions": 5})
     with pytest.raises(ValueError, match="has shape \\(16, 4\\), expected \\(16, 5\\)"):
-        learning.load_params_npz(tmp_path / "q.npz", {**template, "l2": {"w": jax.ShapeDtypeStruct((16, 5), jnp.float32),
-                                                                     "b": template["l2"]["b"]}})
+        wide = {**template, "l2": {"w": jax.ShapeDtypeStruct((16, 5), jnp.float32), "b": template["l2"]["b"]}}
+        learning.load_params_npz(tmp_path / "q.npz", wide)
     with pytest.raises(ValueError, match="no parameter file"):
         learning.load_params_npz(tmp_path / "none.npz", template)
     paths = learning.export_params_bf16(p, tmp_path, META, prefix="q", max_part_mib=0.0001)  # 264 bytes in parts of 104

@@ -127,7 +127,8 @@ def test_batched_icc_groups_equal_groups_alone(result, tables):
     base = pipeline.RefineInputs(
         class_index=tables.index(result.class_ids), T_init=result.poses["none"],
         points=[result.fused.points[int(g)] for g in result.instance_ids],
-        target=np.stack([np.asarray(g.target) for g in grids]), no_entry=np.stack([np.asarray(g.no_entry) for g in grids]),
+        target=np.stack([np.asarray(g.target) for g in grids]),
+        no_entry=np.stack([np.asarray(g.no_entry) for g in grids]),
         origin=np.stack([np.asarray(g.origin) for g in grids]), pitch=np.asarray([float(g.pitch) for g in grids]))
     # three copies of the scene as three groups, the second with shifted start poses
     shift = np.eye(4)
