@@ -27,7 +27,6 @@ from experiments import harness
 from sim import io as sio
 from sim import objects as sobj
 from sim import piles
-from skills import grasping
 from skills import pick_place as pp
 
 

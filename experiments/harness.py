@@ -66,7 +66,7 @@ def setup_jax(cfg: Any) -> None:
         os.environ["XLA_FLAGS"] = flags
     cache = getattr(cfg, "compile_cache", None)
     if cache:
-        from mf.train import enable_compile_cache
+        from mf.learning import enable_compile_cache
 
         enable_compile_cache(cache)
 
