@@ -1,13 +1,21 @@
-"""MuJoCo Warp through MJX (``impl="warp"``): what the pile (sim/piles.py) and drop (sim/drops.py) simulators share.
+"""MuJoCo Warp through MJX (``impl="warp"``): the Warp backend and the helpers its callers share.
 
 Warp keeps per-world Data fields (state, kinematics) and batch-global ones (the ``naconmax`` contact rows shared by
 all worlds, counters, index tables). MJX's DataWarp vmaps itself: its ``DATA_NON_VMAP`` fields stay unbatched, so
-only the per-world fields get the batch axis, and only those may be selected per world (``jnp.where``).
+only the per-world fields get the batch axis (:func:`batch_data`), and only those may be selected per world.
+Its buffers are fixed (:class:`sim.backends.options.WarpOptions`): a world that overflows them raises
+(:func:`check_buffer_overflows`) instead of running on without contacts. Warp is fast only in large batches.
 """
 
 from __future__ import annotations
 
 import contextlib
+
+import mujoco
+
+from sim.backends import warp_available
+from sim.backends.mjx_jax import MjxSim
+from sim.backends.options import WarpOptions
 
 
 def require_warp(what: str) -> None:
@@ -26,15 +34,6 @@ def batch_data(d0, batch: int):
         lambda path, x: getattr(path[-1], "name", None) not in wtypes.DATA_NON_VMAP, d0)
     d = jax.tree.map(lambda x, w: jnp.broadcast_to(x, (batch,) + x.shape) if w else x, d0, per_world)
     return d, per_world
-
-
-def warp_available() -> bool:
-    """True when warp-lang imports (MJX's ``impl="warp"`` can run)."""
-    try:
-        import warp  # noqa: F401
-    except ImportError:
-        return False
-    return True
 
 
 def leave_gpu_memory_for_warp() -> None:
@@ -107,3 +106,73 @@ def warp_memory_errors(what: str):
         if err is e:
             raise
         raise err from e
+
+
+def put_warp_model(model: mujoco.MjModel, graph_mode: str = "default"):
+    """MJX model of ``model`` with impl="warp" (``graph_mode``: one of ``WARP_GRAPH_MODES``), solver-limit prints off
+    (:func:`quiet_solver_limits`)."""
+    from mujoco import mjx
+
+    gm = None
+    if graph_mode != "default":
+        from mujoco.mjx.warp import types as wtypes
+
+        gm = getattr(wtypes.GraphMode, graph_mode.upper())
+    return quiet_solver_limits(mjx.put_model(model, impl="warp", graph_mode=gm))
+
+
+def make_warp_data(model: mujoco.MjModel, batch: int, contacts: int, rows_per_contact: int):
+    """(batched Warp Data of ``batch`` worlds, tree of bools: per-world leaf): ``contacts`` contacts per world in the
+    shared buffer (naconmax = batch x contacts) and ``rows_per_contact`` x contacts constraint rows per world."""
+    from mujoco import mjx
+
+    d0 = mjx.make_data(model, impl="warp", naconmax=batch * contacts, njmax=rows_per_contact * contacts)
+    return batch_data(d0, batch)
+
+
+def n_free_bodies(model: mujoco.MjModel) -> int:
+    """Free joints of ``model`` (the objects that the default contact buffer is sized by)."""
+    return int((model.jnt_type == mujoco.mjtJoint.mjJNT_FREE).sum())
+
+
+class WarpSim(MjxSim):
+    """:class:`sim.backends.Sim` on MuJoCo Warp through MJX: the chunk program of :class:`MjxSim` on Warp's model and
+    Data. ``contacts``: contacts per world of its buffer (``WarpOptions.contacts_per_world``)."""
+
+    impl = "warp"
+
+    def __init__(self, model: mujoco.MjModel, batch: int, options: WarpOptions = WarpOptions()):
+        require_warp("the warp backend (mjx_collision=warp / impl=warp)")
+        self.contacts = options.contacts_per_world(n_free_bodies(model))
+        super().__init__(model, batch, options)
+
+    def _variant(self) -> tuple:
+        o = self.options
+        return ("warp", self.batch * self.contacts, o.rows_per_contact, o.graph_mode, self.donate)
+
+    def _put_model(self, model):
+        return put_warp_model(model, self.options.graph_mode), None
+
+    def _make_data(self, model):
+        return make_warp_data(model, self.batch, self.contacts, self.options.rows_per_contact)
+
+    def _tracing(self):
+        return contextlib.nullcontext()
+
+    def _warm_up(self, compiled) -> None:
+        """Warp builds (or loads from its disk cache) its kernels on the first run: part of compiling, not of the
+        first timed chunk."""
+        jax, jnp = self.jax, self.jnp
+        with warp_memory_errors(f"{self.batch} worlds"):
+            d_copy = jax.tree.map(jnp.copy, self.d) if self.donate else self.d  # a donated state is consumed
+            jax.block_until_ready(compiled(self.mx, d_copy, jnp.zeros(self.batch, bool)).qpos)
+
+    def _errors(self):
+        return warp_memory_errors(f"{self.batch} worlds")
+
+    def _sync(self) -> None:
+        self.jax.block_until_ready(self.d.qpos)  # Warp's allocation failures surface here, with the fix
+
+    def _check(self) -> None:
+        check_buffer_overflows(self.d._impl.overflow, "worlds", f"the Warp contact buffer (now {self.contacts} "
+                               "contacts per world; config key warp_contacts of gen_piles / bench_piles)")
