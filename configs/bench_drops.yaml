@@ -29,7 +29,7 @@ drop:                      # base sim.drops.DropConfig (the defaults of the drop
   settle_test: displacement  # displacement (net pose change / chunk time) | speed (max |v|,|w| over a chunk)
   solver: newton
   iterations: 4
-  ls_iterations: 2                # H100 quality check passed at 2 (session 3); was 4
+  ls_iterations: 2                # the H100 quality check passed at 2 (was 4)
   cone: pyramidal
   integrator: euler
   jacobian: dense

@@ -37,11 +37,11 @@ from experiments.config import combine_levers, lever_file
 
 # prediction for each lever, written before measuring (the outcome and why go in experiments/README.md)
 LEVERS: dict[str, tuple[dict, str]] = {
-    "base": ({}, "reference point: defaults of DropConfig (iterations 4 / ls 2 since session 3; ls 4 before)"),
+    "base": ({}, "reference point: defaults of DropConfig (iterations 4 / ls 2; ls 4 before)"),
     "iters2_ls4": ({"iterations": 2, "ls_iterations": 4}, "~1.4x faster than base; fails quality (jitter, sinks mm, not settled)"),
     "iters3_ls3": ({"iterations": 3, "ls_iterations": 3}, "~1.2x faster; borderline quality"),
     "iters4_ls2": ({"iterations": 4, "ls_iterations": 2}, "~1.2x faster; passes (line search barely matters at nv=6)"),
-    "ls4": ({"ls_iterations": 4}, "the default before session 3 (line search 4): same quality as ls 2, slower"),
+    "ls4": ({"ls_iterations": 4}, "the former default (line search 4): same quality as ls 2, slower"),
     "iters8_ls8": ({"iterations": 8, "ls_iterations": 8}, "~1.6x slower; same quality as base"),
     "cg": ({"solver": "cg"}, "similar or slower: CG needs more iterations than Newton at nv=6"),
     "elliptic": ({"cone": "elliptic"}, "fewer rows (3 vs 4 per contact) but cone projection: ~same speed"),
@@ -227,7 +227,7 @@ def layout_rate(classes, dcfg, n_drops: int, n_steps: int, layout: str) -> dict:
 
 def multibody_mjcf(classes, dcfg) -> str:
     """One env with one free body per class, each on its own patch; objects collide only with the plane."""
-    from sim.drops import _fmt, collision_hulls
+    from sim.drops.model import _fmt, collision_hulls
     from sim.scene import hull_mass_properties
 
     fr = _fmt(dcfg.friction)
@@ -373,14 +373,15 @@ def main(argv=None) -> dict:
     from tqdm import tqdm
 
     from sim import drops, objects
-    from sim._warp import leave_gpu_memory_for_warp
-    from sim.piles import enable_jax_compilation_cache
+    from sim.backends.warp import leave_gpu_memory_for_warp
 
     levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)
     if any("warp" in lv for lv in levers) or cfg.drop.impl == "warp":
         leave_gpu_memory_for_warp()  # before JAX's first device use (the compile cache below starts JAX)
     if cfg.compile_cache:  # persistent XLA cache: a rerun of the same scene size skips compilation
-        enable_jax_compilation_cache(cfg.compile_cache)
+        from mf.train import enable_compile_cache
+
+        enable_compile_cache(cfg.compile_cache)
     from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json
 
     for lv in levers:

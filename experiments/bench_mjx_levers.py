@@ -108,8 +108,20 @@ def make_params(cfg, over: dict):
         settle_steps=cfg.settle_steps, max_retries=cfg.max_retries, collision=cfg.collision,
         bin=scene.BinSpec(half_size=tuple(float(v) for v in cfg.bin_half_size)),
     )
-    base.update(over.get("params", {}))
+    base.update({k: v for k, v in over.get("params", {}).items() if k not in _BACKEND_KEYS})
     return piles.PileParams(options=scene.SceneOptions(**opts), **base)
+
+
+# lever keys that set how MJX-JAX computes (sim.backends.MjxOptions), not the piles
+_BACKEND_KEYS = {"mjx_collision": "collision", "mjx_pad": "pad"}
+
+
+def make_options(over: dict):
+    """The lever's backend options: its ``mjx_collision`` / ``mjx_pad`` overrides as :class:`sim.backends.Options`."""
+    from sim import backends
+
+    mjx = {f: over.get("params", {})[k] for k, f in _BACKEND_KEYS.items() if k in over.get("params", {})}
+    return backends.Options(mjx=backends.MjxOptions(**mjx))
 
 
 def run_lever(name, cfg, oset, ref, specs) -> dict:
@@ -120,22 +132,22 @@ def run_lever(name, cfg, oset, ref, specs) -> dict:
     copts = over.get("compiler") or None
     row = {"lever": name, "prediction": prediction, "overrides": over, "batch": cfg.batch}
     t = time.perf_counter()
-    gen = piles.PileGenerator(oset, params)
+    gen = piles.PileGenerator(oset, params, make_options(over))
     row["build_s"] = time.perf_counter() - t
     spec1, spec2 = specs
     if cfg.second_run:  # compile on spec1, time spec2 (same shape: must not compile again)
         t = time.perf_counter()
-        gen.run(spec1, backend="mjx", render=False, compiler_options=copts)
+        gen.run(spec1, backend="jax", render=False, compiler_options=copts)
         row["first_s"] = time.perf_counter() - t
         row["compile_s"] = gen.stats.get("compile_s", float("nan"))
         row["trace_s"] = gen.stats.get("trace_s", float("nan"))
         row["collision_plan"] = gen.stats.get("collision_plan")
         row["xla_mflop_per_env"] = gen.stats.get("xla_mflop_per_env")
-        res = gen.run(spec2, backend="mjx", render=False, compiler_options=copts)
+        res = gen.run(spec2, backend="jax", render=False, compiler_options=copts)
         row["recompile_s"] = gen.stats.get("compile_s", 0.0)
         row["sim_s"] = gen.stats["sim_s"]
     else:  # one run; its compile time (measured by the simulator) is subtracted
-        res = gen.run(spec2, backend="mjx", render=False, compiler_options=copts)
+        res = gen.run(spec2, backend="jax", render=False, compiler_options=copts)
         row["compile_s"] = gen.stats.get("compile_s", float("nan"))
         row["trace_s"] = gen.stats.get("trace_s", float("nan"))
         row["collision_plan"] = gen.stats.get("collision_plan")
@@ -189,10 +201,11 @@ def main(argv=None) -> dict:
     from tqdm import tqdm
 
     from sim import objects, piles
-    from sim.piles import enable_jax_compilation_cache
 
     if cfg.compile_cache:  # persistent XLA cache: a rerun of the same scene size skips compilation
-        enable_jax_compilation_cache(cfg.compile_cache)
+        from mf.train import enable_compile_cache
+
+        enable_compile_cache(cfg.compile_cache)
     from sim.io import ShardedOutput, atomic_write_bytes, atomic_write_json
 
     levers = list(LEVERS) if list(cfg.levers) == ["all"] else list(cfg.levers)

@@ -59,8 +59,8 @@ import numpy as np
 from experiments import gen_piles
 from experiments.config import load_config
 from sim import io as sio
-from sim import piles
-from sim._warp import leave_gpu_memory_for_warp
+from sim import backends, piles
+from sim.backends.warp import leave_gpu_memory_for_warp
 
 FAST_XLA = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
@@ -75,23 +75,25 @@ def _device() -> str:
         return f"no jax ({type(e).__name__})"
 
 
-def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -> dict:
+def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg, mjx_impl=None) -> dict:
+    """One timed run of ``spec`` on ``backend`` ("mujoco" or "mjx", the latter on implementation ``mjx_impl``)."""
     B = len(spec)
+    impl = backends.Impl.NATIVE if backend == "mujoco" else mjx_impl
     row = {"backend": backend, "batch": B}
     compile_s = put_s = 0.0
     slots = min(cfg.mjx_slots, B) if backend == "mjx" and cfg.mjx_slots > 0 else None  # stream through fewer worlds
     if backend == "mjx":
         t = time.perf_counter()
-        sim = gen.make_sim("mjx", slots or B, compiler_options=FAST_XLA if cfg.xla_fast_compile else None)
+        sim = gen.make_sim(impl, slots or B, compiler_options=FAST_XLA if cfg.xla_fast_compile else None)
         put_s = time.perf_counter() - t
-        sim._program(gen.params.chunk_steps)  # compile once, outside the timed run
+        sim.compile(gen.params.chunk_steps)  # compile once, outside the timed run
         compile_s = sim.compile_s
         row.update(trace_s=sim.trace_s, collision_plan=sim.plan.summary() if sim.plan is not None else None, **sim.cost)
     else:
-        sim = gen.make_sim("mujoco", B, nthread=cfg.nthread or None, contacts_every=cfg.count_contacts)
+        sim = gen.make_sim(impl, B, nthread=cfg.nthread or None, contacts_every=cfg.count_contacts)
     try:
         t = time.perf_counter()
-        spec_f, qpos, diag = gen.simulate(spec, backend=backend, sim=sim, slots=slots)  # timed: physics incl. retries
+        spec_f, qpos, diag = gen.simulate(spec, backend=impl, sim=sim, slots=slots)  # timed: physics incl. retries
         wall = time.perf_counter() - t
         raw = sim.raw_steps
     finally:
@@ -122,7 +124,7 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         # steady_piles_per_s: the rate without the stream's start and end (a long gen_piles job streams as one)
         row.update(host_s=gen.stats["host_s"], host_fraction=gen.stats["host_s"] / wall,
                    steady_piles_per_s=piles.steady_piles_per_s(gen.stats["timeline"], slots))
-    if backend == "mujoco" and cfg.count_contacts:  # sizes Warp's buffers (PileParams.warp_contacts); timing is off
+    if backend == "mujoco" and cfg.count_contacts:  # sizes Warp's buffers (warp_contacts); timing is off
         row.update(peak_contacts_max=int(sim.peak_contacts.max()), peak_contacts_p99=float(np.percentile(sim.peak_contacts, 99)),
                    peak_rows_max=int(sim.peak_rows.max()), timing_valid=False)
     return row, res
@@ -142,14 +144,12 @@ def heights_w1(h_a, c_a, h_b, c_b) -> float:
 
 
 def physics_params(cfg):
-    """gen_piles' PileParams plus this benchmark's solver / MJX settings (the same for both backends;
-    ``mjx_*`` only change how MJX computes, not the physics)."""
+    """gen_piles' PileParams plus this benchmark's solver settings (the same for both backends; the backend-only keys
+    ``mjx_*`` / ``warp_*`` go to ``gen_piles.backend_options``)."""
     p = gen_piles.pile_params(cfg)
     opts = dataclasses.replace(p.options, iterations=cfg.iterations, ls_iterations=cfg.ls_iterations,
                                max_contact_points=cfg.max_contact_points, max_geom_pairs=cfg.max_geom_pairs)
-    return dataclasses.replace(p, options=opts, stop_fraction=cfg.stop_fraction, mjx_collision=cfg.mjx_collision,
-                               mjx_pad=cfg.mjx_pad, warp_contacts=cfg.warp_contacts,
-                               warp_graph_mode=cfg.warp_graph_mode, mjx_donate=cfg.mjx_donate)
+    return dataclasses.replace(p, options=opts, stop_fraction=cfg.stop_fraction)
 
 
 def main(argv=None) -> dict:
@@ -159,22 +159,25 @@ def main(argv=None) -> dict:
             raise ValueError(f"backends: unknown backend {b!r}; valid: mujoco, mjx")
     if not cfg.batches or min(cfg.batches) < 1:
         raise ValueError(f"batches must be a non-empty list of sizes >= 1, got {cfg.batches}")
-    # MJX compile times as they happen (sim.piles logs each program): a run cut off still shows where it was
+    # MJX compile times as they happen (sim.backends.mjx_jax logs each program): a cut-off run still shows where it was
     logging.basicConfig(format="[%(name)s %(asctime)s] %(message)s", datefmt="%H:%M:%S")
-    logging.getLogger("sim.piles").setLevel(logging.INFO)
+    logging.getLogger("sim.backends.mjx_jax").setLevel(logging.INFO)
+    mjx_impl = None
     if "mjx" in cfg.backends:
-        if cfg.mjx_collision == "warp":
+        if cfg.mjx_collision in ("auto", "warp"):
             leave_gpu_memory_for_warp()  # before JAX's first device use (4096 piles ran out of memory without it)
-        piles._require_mjx()
+        mjx_impl = backends.resolve("mjx", gen_piles.mjx_impl(cfg.mjx_collision)).impl
         if cfg.jax_cache_dir:
-            piles.enable_jax_compilation_cache(cfg.jax_cache_dir)
+            from mf.train import enable_compile_cache
+
+            enable_compile_cache(cfg.jax_cache_dir)
     if cfg.composition not in ("per_pile", "per_batch"):
         raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
     oset = gen_piles.load_objects(cfg)
     params = physics_params(cfg)
     if cfg.composition == "per_batch":  # one class combination: model holds only the pile's objects
         oset = piles.batch_composition(oset, cfg.objects_per_pile, cfg.seed, 0)
-    gen = piles.PileGenerator(oset, params)
+    gen = piles.PileGenerator(oset, params, gen_piles.backend_options(cfg))
     t_start = time.perf_counter()
     rows, ratios, last = [], [], {}
     for B in cfg.batches:
@@ -192,7 +195,7 @@ def main(argv=None) -> dict:
                     print(f"skip {backend} B={B}: estimated {est:.0f} s, {elapsed:.0f} s of {cfg.time_budget_s} s used", flush=True)
                     continue
             print(f"run {backend} B={B} ...", flush=True)
-            row, res = run_one(gen, spec if n_run == B else spec.take(np.arange(n_run)), backend, cfg)
+            row, res = run_one(gen, spec if n_run == B else spec.take(np.arange(n_run)), backend, cfg, mjx_impl)
             row.update(batch=B, piles=n_run)
             results[backend] = res
             last[backend] = (n_run, row["wall_s"], row["compile_s"] + row["put_model_s"])

@@ -111,7 +111,7 @@ def _pose_matrices(quat: np.ndarray, pos: np.ndarray) -> np.ndarray:
 
 def make_piles(cfg: dict, object_set, progress: bool = True) -> dict[str, np.ndarray]:
     """Settle all piles of the job with ``sim.piles`` (grouped by object count). Returns the piles.npz arrays."""
-    from sim import piles
+    from sim import backends, piles
 
     S = int(cfg["scenes"])
     lo, hi = (int(v) for v in cfg["objects_per_pile"])
@@ -125,11 +125,10 @@ def make_piles(cfg: dict, object_set, progress: bool = True) -> dict[str, np.nda
         "inside": np.zeros((S, hi), bool),
     }
     nthread = int(cfg["pile_threads"]) or None
-    backend, collision, _ = piles.resolve_backend(cfg["pile_backend"])
+    impl = backends.resolve(cfg["pile_backend"], gpu_faster=piles.GPU_FASTER).impl
     for N in sorted(set(n_obj.tolist())):
         rows = np.nonzero(n_obj == N)[0]
-        params = dataclasses.replace(piles.PileParams(), objects_per_pile=int(N), collision=cfg["pile_collision"],
-                                     mjx_collision=collision)
+        params = dataclasses.replace(piles.PileParams(), objects_per_pile=int(N), collision=cfg["pile_collision"])
         specs = [piles.sample_pile_specs(object_set, 1, int(cfg["seed"]), params, start=int(r)) for r in rows]
         spec = piles.PileSpec(
             int(cfg["seed"]),
@@ -140,7 +139,7 @@ def make_piles(cfg: dict, object_set, progress: bool = True) -> dict[str, np.nda
             np.concatenate([s.layer_z for s in specs]),
         )
         t0 = time.perf_counter()
-        res = piles.PileGenerator(object_set, params).run(spec, backend=backend, render=False, nthread=nthread)
+        res = piles.PileGenerator(object_set, params).run(spec, backend=impl, render=False, nthread=nthread)
         if progress:
             print(f"piles: {len(rows)} piles of {N} objects settled in {time.perf_counter() - t0:.1f} s", flush=True)
         out["class_ids"][rows, :N] = res.class_ids

@@ -1,10 +1,9 @@
 """Generate settled piles: ``python -m experiments.gen_piles out=DIR n=INT objects=primitives|ycb
 objects_dir=PATH backend=auto|mjx|mujoco seed=INT objects_per_pile=INT batch=INT ...`` (configs/gen_piles.yaml).
 
-``backend=auto`` (default) runs the measured faster backend of this machine (:func:`sim.piles.resolve_backend`): MJX
-on MuJoCo Warp where JAX has a GPU and warp-lang is installed (streamed, bench_piles: 7.1x native MuJoCo on all 16
-cores of an H100 host for eight-primitive piles, 7.5x for YCB; 2.8x / 2.9x on an H200 host with a faster CPU), else native
-MuJoCo on all CPU cores. The backend each shard ran on is
+``backend=auto`` (default) runs the measured faster backend of this machine (:func:`sim.backends.resolve` with
+``sim.piles.GPU_FASTER``; rates in experiments/README.md): MJX on MuJoCo Warp where JAX has a GPU and warp-lang is
+installed, else native MuJoCo on all CPU cores. The backend each shard ran on is
 in its manifest record. ``batch=0`` (default) picks the shard size by backend (:func:`sim.piles.default_batch`: on Warp
 6144 piles per shard for per-pile composition, whose whole job is one stream, and 49152 for per-batch composition,
 where each shard is its own stream; 32 on native) or, when resuming, the job's own; ``slots=0`` streams Warp's piles through 6144
@@ -29,7 +28,6 @@ Output folder ``out``:
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -46,8 +44,8 @@ from tqdm import tqdm
 from experiments.config import Config, load_config
 from sim import io as sio
 from sim import objects as sobj
-from sim import piles, scene
-from sim._warp import leave_gpu_memory_for_warp
+from sim import backends, piles, scene
+from sim.backends.warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
 _NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "jax_cache_dir", "slots", "workers")  # do not change piles
@@ -101,8 +99,37 @@ def pile_params(cfg) -> piles.PileParams:
         collision=cfg.collision,
         options=scene.SceneOptions(timestep=cfg.timestep, cone=cfg.cone),
         render_size=cfg.render_size,
-        warp_contacts=cfg.warp_contacts,
     )
+
+
+def mjx_impl(mjx_collision: str) -> str:
+    """The MJX implementation named by the CLI key ``mjx_collision``: auto | grouped / mjx (MJX-JAX) | warp."""
+    if mjx_collision not in ("auto", "warp") + backends.MJX_COLLISIONS:
+        raise ValueError(f"mjx_collision={mjx_collision!r} unknown; valid: auto, {', '.join(backends.MJX_COLLISIONS)}, warp")
+    return mjx_collision if mjx_collision in ("auto", "warp") else "jax"
+
+
+def backend_options(cfg) -> backends.Options:
+    """The backend-only CLI keys (nthread, mjx_collision, mjx_pad, mjx_donate, warp_contacts, warp_graph_mode; a key
+    the script does not have keeps its default) as :class:`sim.backends.Options`."""
+    mjx, warp = backends.MjxOptions(), backends.WarpOptions()
+    coll = cfg.get("mjx_collision", "auto")
+    return backends.Options(
+        native=backends.NativeOptions(nthread=int(cfg.get("nthread", 0) or 0)),
+        mjx=backends.MjxOptions(collision=coll if coll in backends.MJX_COLLISIONS else mjx.collision,
+                                pad=cfg.get("mjx_pad", mjx.pad), donate=bool(cfg.get("mjx_donate", mjx.donate))),
+        warp=backends.WarpOptions(contacts=int(cfg.get("warp_contacts", warp.contacts)),
+                                  graph_mode=cfg.get("warp_graph_mode", warp.graph_mode),
+                                  donate=bool(cfg.get("mjx_donate", warp.donate))),
+    )
+
+
+def backend_record(impl, options: backends.Options) -> str:
+    """The manifest's name of a shard's backend: mujoco | mjx/warp | mjx/<MJX-JAX collision>."""
+    impl = backends.Impl(impl)
+    if impl is backends.Impl.NATIVE:
+        return "mujoco"
+    return "mjx/warp" if impl is backends.Impl.WARP else f"mjx/{options.mjx.collision}"
 
 
 def contact_sheet(imgs: np.ndarray, res: piles.PileResult, tile: int, cols: int = 4) -> np.ndarray:
@@ -135,37 +162,34 @@ def main(argv=None) -> dict:
                          f"slots={cfg.slots}, workers={cfg.workers}")
     if cfg.backend in ("auto", "mjx") and cfg.mjx_collision in ("auto", "warp"):
         leave_gpu_memory_for_warp()  # before JAX's first device use
-    backend, collision, why = piles.resolve_backend(cfg.backend, cfg.mjx_collision)
-    print(f"backend: {backend}" + (f" ({collision} collision)" if backend == "mjx" else "") + f" [{why}]", flush=True)
-    if backend == "mjx":
-        piles._require_mjx()
-        if cfg.jax_cache_dir:
-            piles.enable_jax_compilation_cache(cfg.jax_cache_dir)
+    impl, why, platform = backends.resolve(cfg.backend, mjx_impl(cfg.mjx_collision), gpu_faster=piles.GPU_FASTER)
+    options = backend_options(cfg)
+    record = backend_record(impl, options)
+    print(f"backend: {record} [{why}]", flush=True)
+    if impl is not backends.Impl.NATIVE and cfg.jax_cache_dir:
+        from mf.train import enable_compile_cache
+
+        enable_compile_cache(cfg.jax_cache_dir)
     if cfg.composition not in ("per_pile", "per_batch"):
         raise ValueError(f"composition={cfg.composition!r} unknown; valid: per_pile, per_batch")
     oset = load_objects(cfg)
-    params = dataclasses.replace(pile_params(cfg), mjx_collision=collision)
+    params = pile_params(cfg)
     gens: dict[tuple, piles.PileGenerator] = {}
 
     def generator(k: int) -> piles.PileGenerator:
         """Generator for shard k: the whole set (per_pile) or the shard's composition (per_batch)."""
         sub = oset if cfg.composition == "per_pile" else piles.batch_composition(oset, cfg.objects_per_pile, cfg.seed, k)
         if sub.ids not in gens:
-            gens[sub.ids] = piles.PileGenerator(sub, params)
+            gens[sub.ids] = piles.PileGenerator(sub, params, options)
         return gens[sub.ids]
 
     generator(0)  # validates the set / params before any output is written
     out = pathlib.Path(cfg.out)
-    platform = "cpu"
-    if backend == "mjx":  # a working JAX was checked above
-        import jax
-
-        platform = jax.default_backend()
-    batch = cfg.batch or resume_batch(out) or piles.default_batch(backend, collision, platform, cfg.composition)
+    batch = cfg.batch or resume_batch(out) or piles.default_batch(impl, platform, cfg.composition)
     if not cfg.batch:
-        print(f"batch: {batch} piles per shard (batch=0: the job's own, or the measured best for {backend})", flush=True)
+        print(f"batch: {batch} piles per shard (batch=0: the job's own, or the measured best for {record})", flush=True)
     cfg = Config({**cfg.to_dict(), "batch": batch})  # the manifest records the resolved batch
-    slots = piles.default_slots(backend, collision, platform) if cfg.slots == 0 else (None if cfg.slots < 0 else cfg.slots)
+    slots = piles.default_slots(impl, platform) if cfg.slots == 0 else (None if cfg.slots < 0 else cfg.slots)
     if slots:
         print(f"slots: each shard streams through {slots} worlds" + (" (slots=0: by backend)" if not cfg.slots else ""), flush=True)
     meta = {k: v for k, v in cfg.to_dict().items() if k not in _NOT_IN_META}
@@ -211,7 +235,7 @@ def main(argv=None) -> dict:
                 "seconds": round(p["sim_s"] + wait_s, 3),  # simulation (+ measuring in-process) + waiting for workers
                 "sim_seconds": round(p["sim_s"], 3),  # streamed job: since the previous shard's piles were done
                 "measure_wait_seconds": round(wait_s, 3),  # waiting for the workers' measurements and renders
-                "backend": backend if backend == "mujoco" else f"mjx/{collision}",
+                "backend": record,
             },
         )
         if not streamed:  # a streamed job's bar counts settled piles as they finish (on_chunk)
@@ -259,7 +283,7 @@ def main(argv=None) -> dict:
                         last[0] = now
                     finish_ready(block=False)
 
-                gen.simulate(spec, backend=backend, nthread=nthread, slots=slots, on_chunk=on_chunk)
+                gen.simulate(spec, backend=impl, nthread=nthread, slots=slots, on_chunk=on_chunk)
                 if waiting:
                     raise RuntimeError(f"gen_piles: the stream ended with shards {[group[i] for i in waiting]} unfinished")
         else:  # shard by shard (per-batch compositions have one model per shard); renders overlap the next shard
@@ -267,7 +291,7 @@ def main(argv=None) -> dict:
                 ts = time.perf_counter()
                 gen = generator(k)
                 spec = sample(gen, k)
-                spec_f, qpos, diag = gen.simulate(spec, backend=backend, nthread=nthread, slots=slots)
+                spec_f, qpos, diag = gen.simulate(spec, backend=impl, nthread=nthread, slots=slots)
                 finish_ready(block=True)  # the previous shard, whose renders ran during this simulation
                 measured(k, gen, spec_f, qpos, diag, time.perf_counter() - ts)
                 finish_ready(block=False)  # rendered in-process (no pool): written now

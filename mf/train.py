@@ -232,11 +232,13 @@ predict.__doc__ = "(model_cfg, params, batch) -> (T_cam_obj (B, 4, 4), confidenc
 
 
 def enable_compile_cache(path: str | os.PathLike | None) -> None:
-    """Turn on JAX's persistent compilation cache in ``path`` (None: leave it off)."""
+    """Turn on JAX's persistent compilation cache in ``path`` (None or "": leave it off): programs that took at least
+    1 s to compile are kept, whatever their size, so a later process with the same shapes skips compiling them."""
     if path:
         pathlib.Path(path).mkdir(parents=True, exist_ok=True)
         jax.config.update("jax_compilation_cache_dir", str(path))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -33,12 +33,12 @@ from sim.backends.options import PAD_MODES, WARP_CONTACTS_PER_OBJECT, WARP_GRAPH
 from sim.piles.generator import PARK_ORIGIN, PileGenerator, generate_piles, implementation
 from sim.piles.measure import PileResult
 from sim.piles.phases import settle_phase, simulate_batch, simulate_stream
-from sim.piles.rates import WARP_STREAM_FACTOR, WARP_STREAM_WORLDS, default_batch, default_slots, steady_piles_per_s
-from sim.piles.sampling import (PileParams, PileSpec, _quat_to_mat, batch_composition, check_object_set, resample,
-                                sample_pile_specs)
+from sim.piles.rates import GPU_FASTER, WARP_STREAM_FACTOR, WARP_STREAM_WORLDS, default_batch, default_slots, steady_piles_per_s
+from sim.piles.sampling import _quat_to_mat  # noqa: F401 - wxyz -> rotation matrix, used by tests and scripts
+from sim.piles.sampling import PileParams, PileSpec, batch_composition, check_object_set, resample, sample_pile_specs
 from sim.piles.workers import PileWorkers, WorkerJob
 
-__all__ = ["PARK_ORIGIN", "PAD_MODES", "WARP_CONTACTS_PER_OBJECT", "WARP_GRAPH_MODES", "WARP_STREAM_FACTOR",
+__all__ = ["GPU_FASTER", "PARK_ORIGIN", "PAD_MODES", "WARP_CONTACTS_PER_OBJECT", "WARP_GRAPH_MODES", "WARP_STREAM_FACTOR",
            "WARP_STREAM_WORLDS", "PileGenerator", "PileParams", "PileResult", "PileSpec", "PileWorkers", "WorkerJob",
            "batch_composition", "check_object_set", "default_batch", "default_slots", "generate_piles",
            "implementation", "resample", "sample_pile_specs", "settle_phase", "simulate_batch", "simulate_stream",

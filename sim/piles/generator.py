@@ -251,7 +251,9 @@ def generate_piles(object_set, n: int, seed: int, params: PileParams = PileParam
 
     backend: "mujoco" | "mjx" (MJX ``impl``: "auto" | "jax" | "warp") | "auto" (the measured faster one here,
     :func:`sim.backends.resolve`: on a GPU with warp-lang, MJX on MuJoCo Warp; else native)."""
-    r = backends.resolve(backend, impl, gpu_faster=(backends.Impl.WARP,))
+    from sim.piles.rates import GPU_FASTER
+
+    r = backends.resolve(backend, impl, gpu_faster=GPU_FASTER)
     gen = PileGenerator(object_set, params, options)
     return gen.run(sample_pile_specs(object_set, n, seed, params, start=start), backend=r.impl, render=render,
                    nthread=nthread)

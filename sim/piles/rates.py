@@ -14,6 +14,8 @@ import numpy as np
 
 from sim.backends import Impl
 
+GPU_FASTER = (Impl.WARP,)  # MJX implementations measured faster than native for piles on a GPU (MJX-JAX was slower
+# than native on every device measured; experiments/README.md)
 WARP_STREAM_WORLDS = 6144  # worlds that MJX on Warp streams its piles through on a GPU (default_slots)
 WARP_STREAM_FACTOR = 8  # piles per world in one Warp call (default_batch = this x WARP_STREAM_WORLDS)
 
