@@ -193,9 +193,11 @@ def test_stream_matches_batched(scene, batch, res_mjx):
     (per-drop settle test and freezing), and never simulates more than the batched call would."""
     r = drops.drop(scene, *batch, backend="mjx", slots=2)
     full = drops.drop_mjx_stream(scene, *batch, slots=2, carry="full")  # whole Data carried: same results
-    for f in ("pos", "quat", "settle_time", "lin_speed", "ang_speed", "penetration"):
-        np.testing.assert_allclose(getattr(r, f), getattr(res_mjx, f), atol=1e-6, err_msg=f)
-        np.testing.assert_allclose(getattr(full, f), getattr(res_mjx, f), atol=1e-6, err_msg=f)
+    # float32 MJX in another batch layout: the same drop up to rounding (0.1 mm; rates over a 0.1 s chunk: 2 mm/s)
+    tol = {"pos": 1e-4, "quat": 1e-4, "penetration": 1e-4, "settle_time": 1e-6, "lin_speed": 2e-3, "ang_speed": 2e-2}
+    for f, atol in tol.items():
+        np.testing.assert_allclose(getattr(r, f), getattr(res_mjx, f), atol=atol, err_msg=f)
+        np.testing.assert_allclose(getattr(full, f), getattr(res_mjx, f), atol=atol, err_msg=f)
     np.testing.assert_array_equal(r.settled, res_mjx.settled)
     assert float(r.sim_time) <= 3 * float(res_mjx.sim_time) + 1e-6  # 3 waves of 2 slots at most
     with pytest.raises(ValueError, match="slots"):
@@ -308,7 +310,9 @@ def test_warp_matches_native(oset):
     tiny = drops.make_drop_scene([oset.by_id(2)], dataclasses.replace(cfg, warp_contacts=1, max_time=0.1))
     with pytest.raises(RuntimeError, match=r"overflowed its contacts \(naconmax\).* in 1 of 1 drops.*warp_contacts \(now 1"):
         drops.drop(tiny, cid[:1], q[:1], pos[:1], backend="mjx")
-    assert [drops._warp_bucket(n) for n in (1, 3, 5, 16, 17, 100, 4369)] == [1, 4, 8, 16, 18, 104, 4608]
+    from sim.drops.warp_loops import _warp_bucket
+
+    assert [_warp_bucket(n) for n in (1, 3, 5, 16, 17, 100, 4369)] == [1, 4, 8, 16, 18, 104, 4608]
 
 
 def test_auto_backend(scene, batch, res_native):
@@ -317,10 +321,12 @@ def test_auto_backend(scene, batch, res_native):
 
     if jax.default_backend() != "cpu":
         pytest.skip("checks the CPU choice")
-    assert drops.resolve_backend(scene) == "mujoco"
-    assert drops.resolve_backend(scene, "mjx") == "mjx"
+    from sim import backends
+
+    assert drops.backend_for(scene).impl is backends.Impl.NATIVE
+    assert drops.backend_for(scene, "mjx").impl is backends.Impl.JAX
     r = drops.drop(scene, *batch, nthread=2, slots=4)  # auto -> native; slots is MJX's and ignored there
     np.testing.assert_array_equal(r.pos, res_native.pos)
     np.testing.assert_array_equal(r.settled, res_native.settled)
-    with pytest.raises(ValueError, match="backend must be 'auto', 'mjx' or 'mujoco', got 'gpu'"):
-        drops.resolve_backend(scene, "gpu")
+    with pytest.raises(ValueError, match="backend='gpu' is not a simulation backend"):
+        drops.backend_for(scene, "gpu")

@@ -21,7 +21,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import pytest
 
-from sim import objects, piles, scene
+from sim import backends, objects, piles, scene
+from sim.backends.grouped_collision import GroupedCollision, patched_collision
 
 
 @pytest.fixture(scope="module")
@@ -137,8 +138,10 @@ def test_errors(prims, small_params, tmp_path):
         piles.PileGenerator(prims, piles.PileParams(objects_per_pile=len(prims) + 1))
     with pytest.raises(ValueError, match="does not fit"):
         piles.PileGenerator(prims, piles.PileParams(objects_per_pile=10, bin=scene.BinSpec(half_size=(0.12, 0.12), height=0.1)))
-    with pytest.raises(ValueError, match="unknown backend"):
+    with pytest.raises(ValueError, match="backend='bullet' is not a simulation backend"):
         piles.generate_piles(prims, 1, 0, small_params, backend="bullet")
+    with pytest.raises(ValueError, match="backend='mjx' is not an implementation"):
+        piles.PileGenerator(prims, small_params).make_sim("mjx", 1)
     with pytest.raises(ValueError, match="objects_per_pile"):
         piles.PileParams(objects_per_pile=0)
     gen = piles.PileGenerator(prims, small_params)
@@ -179,7 +182,7 @@ def mjx_case(prims):
     spec = piles.PileSpec(rnd.seed, rnd.index, cid, quat, pos, lz)
     gen = piles.PileGenerator(two, p)
     t = time.perf_counter()
-    r_mjx = gen.run(spec, backend="mjx", render=False, compiler_options=FAST_XLA)
+    r_mjx = gen.run(spec, backend="jax", render=False, compiler_options=FAST_XLA)
     print(f"mjx: {time.perf_counter() - t:.1f} s wall, stats {gen.stats}, steps {r_mjx.steps}")
     r_mj = gen.run(spec, backend="mujoco", render=False, nthread=2)
     return two, p, gen, spec, r_mjx, r_mj
@@ -205,57 +208,58 @@ def test_mjx_quality_and_agreement(mjx_case):
 
 
 def test_warp_backend_reproduces_native(mjx_case):
-    """MJX's MuJoCo Warp implementation (mjx_collision="warp") runs MuJoCo's own collision and solver: on the
+    """MJX's MuJoCo Warp implementation (backend "warp") runs MuJoCo's own collision and solver: on the
     flat pile and one random pile it settles in the same number of steps as native MuJoCo, at the same poses."""
     pytest.importorskip("warp", reason="warp-lang is part of the test extras")
     two, p, _, spec, _, r_mj = mjx_case
     sub = piles.PileSpec(spec.seed, spec.index[:2], spec.class_ids[:2], spec.quat[:2], spec.pos[:2], spec.layer_z[:2])
-    pw = dataclasses.replace(p, mjx_collision="warp", warp_contacts=64)
-    r = piles.PileGenerator(two, pw).run(sub, backend="mjx", render=False)
-    _check_quality(r, pw)
+    ow = backends.WarpOptions(contacts=64)
+    r = piles.PileGenerator(two, p, backends.Options(warp=ow)).run(sub, backend="warp", render=False)
+    _check_quality(r, p)
     np.testing.assert_array_equal(r.steps, r_mj.steps[:2])
     np.testing.assert_allclose(r.pos, r_mj.pos[:2], atol=1e-3)
     dots = np.abs(np.sum(r.quat * r_mj.quat[:2], axis=-1))
     assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(1.0))
     # streamed through one world (MJX batch of 1, piles one after the other): the same piles
-    rs = piles.PileGenerator(two, pw).run(sub, backend="mjx", render=False, slots=1)
+    rs = piles.PileGenerator(two, p, backends.Options(warp=ow)).run(sub, backend="warp", render=False, slots=1)
     np.testing.assert_array_equal(rs.steps, r.steps)
     np.testing.assert_allclose(rs.pos, r.pos, atol=1e-5)
     # graph capture mode is how Warp is launched, not what it computes: no graph (kernels one by one) == default
-    rn = piles.PileGenerator(two, dataclasses.replace(pw, warp_graph_mode="none")).run(sub, backend="mjx", render=False)
+    rn = piles.PileGenerator(two, p, backends.Options(warp=dataclasses.replace(ow, graph_mode="none"))).run(
+        sub, backend="warp", render=False)
     np.testing.assert_array_equal(rn.steps, r.steps)
     np.testing.assert_allclose(rn.pos, r.pos, atol=1e-6)
     # donating the batch state to each chunk (the default) reuses its buffers, with the same piles as not donating
-    assert pw.mjx_donate
-    rd = piles.PileGenerator(two, dataclasses.replace(pw, mjx_donate=False)).run(sub, backend="mjx", render=False)
+    assert ow.donate
+    rd = piles.PileGenerator(two, p, backends.Options(warp=dataclasses.replace(ow, donate=False))).run(
+        sub, backend="warp", render=False)
     np.testing.assert_array_equal(rd.steps, r.steps)
     np.testing.assert_allclose(rd.pos, r.pos, atol=1e-6)
     with pytest.raises(ValueError, match="warp_graph_mode must be one of"):
-        dataclasses.replace(p, warp_graph_mode="cuda")
+        backends.WarpOptions(graph_mode="cuda")
     with pytest.raises(ValueError, match="warp_contacts must be >= 1"):
-        dataclasses.replace(p, mjx_collision="warp", warp_contacts=-1)
-    assert p.warp_contacts_per_world(2) == piles.WARP_CONTACTS_PER_OBJECT * 2 and pw.warp_contacts_per_world(2) == 64
-    assert p.warp_contacts_per_world(10) == piles.WARP_CONTACTS_PER_OBJECT * 10  # parked slots count
-    with pytest.raises(ValueError, match="fewer than objects_per_pile"):
-        p.warp_contacts_per_world(1)
+        backends.WarpOptions(contacts=-1)
+    w0 = backends.WarpOptions()
+    assert w0.contacts_per_world(2) == w0.contacts_per_object * 2 and ow.contacts_per_world(2) == 64
+    assert w0.contacts_per_world(10) == w0.contacts_per_object * 10  # parked slots count
     # per-pile composition: a slot for every class of the set, the unused ones parked on the floor with contacts of
     # their own, so the default buffer counts every slot (12 per object of the pile overflowed on a 10-class set)
-    one = piles.PileGenerator(two, dataclasses.replace(pw, objects_per_pile=1, warp_contacts=0))
-    sim = one.make_sim("mjx", 1)
-    assert sim.warp_contacts == 2 * piles.WARP_CONTACTS_PER_OBJECT  # the pile's object + the parked one
+    one = piles.PileGenerator(two, dataclasses.replace(p, objects_per_pile=1))
+    sim = one.make_sim("warp", 1)
+    assert sim.contacts == 2 * w0.contacts_per_object  # the pile's object + the parked one
     sim.close()
     # a buffer too small for the flat pile (two objects resting on faces: >= 3 floor contacts each) raises, naming
     # the key, instead of settling piles without their contacts
-    tiny = dataclasses.replace(pw, warp_contacts=2)
-    with pytest.raises(RuntimeError, match=r"overflowed its contacts \(naconmax\).* in 1 of 1 piles.*warp_contacts \(now 2"):
-        piles.PileGenerator(two, tiny).run(sub.take(np.arange(1)), backend="mjx", render=False)
+    tiny = backends.Options(warp=backends.WarpOptions(contacts=2))
+    with pytest.raises(RuntimeError, match=r"overflowed its contacts \(naconmax\).* in 1 of 1 worlds.*now 2 contacts per world"):
+        piles.PileGenerator(two, p, tiny).run(sub.take(np.arange(1)), backend="warp", render=False)
 
 
 def test_mjx_set_state_rows(mjx_case):
-    """_MjxSim.set_state restarts exactly the given worlds (any order, any count: one compiled update) and leaves
+    """MjxSim.set_state restarts exactly the given worlds (any order, any count: one compiled update) and leaves
     the others as they were."""
     _, _, gen, _, _, _ = mjx_case
-    sim = gen.make_sim("mjx", 3)
+    sim = gen.make_sim("jax", 3)
     m = gen.physics
     q0, v0 = sim.get()
     rng = np.random.default_rng(0)
@@ -278,7 +282,7 @@ def test_mjx_set_state_rows(mjx_case):
 
 def test_mjx_same_seed_same_pile(mjx_case):
     two, p, gen, spec, r_mjx, _ = mjx_case
-    again = gen.run(spec, backend="mjx", render=False, compiler_options=FAST_XLA)  # cached program: no compile
+    again = gen.run(spec, backend="jax", render=False, compiler_options=FAST_XLA)  # cached program: no compile
     np.testing.assert_array_equal(again.pos, r_mjx.pos)
     np.testing.assert_array_equal(again.steps, r_mjx.steps)
     assert gen.stats["compile_s"] == 0.0
@@ -298,7 +302,7 @@ def test_grouped_collision_plan(prims):
         pairs = {tuple(sorted(g[:2])) for g in cd.geom_pairs(m)}
         groups = {}
         for pad in piles.PAD_MODES:
-            plan = piles._GroupedCollision(m, mx, pad)
+            plan = GroupedCollision(m, mx, pad)
             got = {tuple(sorted(p)) for g in plan.groups for p in g["geom"].tolist()}
             assert plan.dropped_static == 4 and len(got) == len(pairs) - 4 and got < pairs  # 4 walls x floor
             assert plan.dims.size == 4 * len(got)
@@ -306,10 +310,10 @@ def test_grouped_collision_plan(prims):
         assert groups["max"] == 3 and groups["max"] <= groups["bucket"] <= groups["exact"] < n_mjx / 4
     opts = scene.SceneOptions(max_contact_points=64, max_geom_pairs=8)
     m, _ = scene.build_scene(sub.classes, bin=scene.BinSpec(half_size=(0.15, 0.15)), options=opts, visual=False, collision="convex")
-    plan = piles._GroupedCollision(m, mjx.put_model(m), "max")
+    plan = GroupedCollision(m, mjx.put_model(m), "max")
     assert plan.dims.size == 64 and all(g["k"] == min(8, len(g["geom"])) for g in plan.groups)
     with pytest.raises(ValueError, match="mjx_pad"):
-        piles.PileParams(mjx_pad="huge")
+        backends.MjxOptions(pad="huge")
     with pytest.raises(ValueError, match="stop_fraction"):
         piles.PileParams(stop_fraction=0.0)
 
@@ -335,8 +339,8 @@ def test_grouped_collision_matches_mjx_driver(prims):
     mx = mjx.put_model(m)
     out = {}
     for mode in ("mjx", "max"):
-        plan = None if mode == "mjx" else piles._GroupedCollision(m, mx, mode)
-        with piles._patched_collision(plan):
+        plan = None if mode == "mjx" else GroupedCollision(m, mx, mode)
+        with patched_collision(plan):
             dx = mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos, jnp.float32))
             fn = jax.jit(lambda dd: cd.collision(mx, smooth.kinematics(mx, dd))._impl.contact)
             c = fn.lower(dx).compile(compiler_options=FAST_XLA)(dx)
@@ -424,7 +428,7 @@ def test_gen_piles_cli_resume(tmp_path):
     # a new job with batch=0: the backend's measured best (native: 32 piles per shard), recorded in the manifest
     s4 = gen_piles.main(_cli_args(tmp_path / "auto", 3, contact_sheet=0, batch=0, backend="mujoco"))
     assert s4["shards"] == 1 and s4["piles"] == 3
-    assert json.loads((tmp_path / "auto" / "manifest.json").read_text())["meta"]["batch"] == piles.default_batch("mujoco", "grouped") == 32
+    assert json.loads((tmp_path / "auto" / "manifest.json").read_text())["meta"]["batch"] == piles.default_batch("native", "cpu", "per_pile")
     # a smaller n reads the first piles only, rewriting nothing
     s3 = gen_piles.main(_cli_args(out, 3, contact_sheet=0))
     assert s3["new_shards"] == 0 and s3["piles"] == 3
@@ -454,7 +458,7 @@ def test_gen_piles_cli_errors(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="composition"):
         gen_piles.main(_cli_args(out, 1, composition="mixed"))
     monkeypatch.setitem(sys.modules, "jax", None)  # JAX not importable
-    with pytest.raises(RuntimeError, match="backend='mjx' needs a working JAX"):
+    with pytest.raises(RuntimeError, match="the MJX backends need a working JAX"):
         gen_piles.main(_cli_args(out, 1, backend="mjx"))
 
 
@@ -503,34 +507,36 @@ def test_gen_piles_per_batch_composition(tmp_path):
 
 
 def test_resolve_backend(monkeypatch):
-    """"auto" picks the measured faster backend: native MuJoCo on a CPU-only JAX; explicit names are kept."""
+    """"auto" picks the measured faster backend for piles: native MuJoCo on a CPU-only JAX; explicit names are kept;
+    batch and stream sizes follow the resolved implementation."""
     import jax
 
-    from sim._warp import out_of_memory, warp_available
+    from sim.backends.warp import out_of_memory
 
-    b, coll, why = piles.resolve_backend("auto")
+    impl, why, _ = backends.resolve("auto", gpu_faster=piles.GPU_FASTER)
     if jax.default_backend() == "cpu":
-        assert b == "mujoco" and "cpu" in why
-    assert piles.resolve_backend("mujoco", "grouped") == ("mujoco", "grouped", "requested")
-    assert piles.resolve_backend("mjx", "mjx")[:2] == ("mjx", "mjx")
-    assert piles.resolve_backend("mjx")[1] == ("warp" if warp_available() else "grouped")
-    with pytest.raises(ValueError, match="backend='bullet' unknown; valid: auto, mujoco, mjx"):
-        piles.resolve_backend("bullet")
-    assert piles.default_batch("mjx", "warp") == 8 * 6144 and piles.default_batch("mjx", "grouped") == 1024
-    # a per-pile job streams as a whole: shards of one world-set each, written while the stream goes on
-    assert piles.default_batch("mjx", "warp", "gpu", "per_pile") == 6144 == piles.default_slots("mjx", "warp")
-    assert piles.default_batch("mujoco", "warp", "cpu", "per_pile") == 32
+        assert impl is backends.Impl.NATIVE and "cpu" in why
+    assert backends.resolve("mujoco", "jax", gpu_faster=piles.GPU_FASTER)[:2] == (backends.Impl.NATIVE, "requested")
+    assert backends.resolve("mjx", "jax").impl is backends.Impl.JAX
+    assert backends.resolve("mjx").impl is (backends.Impl.WARP if backends.warp_available() else backends.Impl.JAX)
+    with pytest.raises(ValueError, match="backend='bullet' is not a simulation backend. Valid: auto"):
+        backends.resolve("bullet")
+    # Warp takes larger calls than MJX-JAX on a GPU; a per-pile job streams as a whole, one world-set per shard
+    assert piles.default_batch("warp") > piles.default_batch("jax") > piles.default_batch("native")
+    assert piles.default_batch("warp", "gpu", "per_pile") == piles.default_slots("warp")
+    assert piles.default_batch("native", "cpu", "per_pile") == piles.default_batch("warp", "cpu")
     with pytest.raises(ValueError, match="composition='mixed' unknown"):
-        piles.default_batch("mjx", "warp", "gpu", "mixed")
-    assert piles.default_slots("mjx", "warp") == 6144 and piles.default_slots("mjx", "warp", "cpu") is None
-    assert piles.default_slots("mjx", "grouped") is None and piles.default_slots("mujoco", "warp") is None
-    with pytest.raises(ValueError, match="resolved backend"):
-        piles.default_slots("auto", "warp")
-    assert piles.default_batch("mjx", "warp", "cpu") == 32
-    with pytest.raises(ValueError, match="resolved backend"):
-        piles.default_batch("auto", "warp")
+        piles.default_batch("warp", "gpu", "mixed")
+    assert piles.default_slots("warp", "cpu") is None and piles.default_slots("jax") is None
+    assert piles.default_slots("native") is None
+    with pytest.raises(ValueError, match="expected a resolved one"):
+        piles.default_slots("auto")
+    with pytest.raises(ValueError, match="expected a resolved one"):
+        piles.default_batch("mjx")
+    from experiments import gen_piles
+
     with pytest.raises(ValueError, match="mjx_collision='gjk' unknown"):
-        piles.resolve_backend("auto", "gjk")
+        gen_piles.mjx_impl("gjk")
     # a Warp allocation failure becomes a MemoryError that names the fix; other errors pass through unchanged
     e = RuntimeError("UNKNOWN: FFI callback error: RuntimeError: Failed to allocate 75497472 bytes on device 'cuda:0'")
     monkeypatch.delenv("XLA_PYTHON_CLIENT_PREALLOCATE", raising=False)

@@ -65,6 +65,7 @@ __all__ = [
     "DropScene",
     "DropResult",
     "GPU_FASTER",
+    "backend_for",
     "make_drop_scene",
     "drop",
     "drop_mjx",
@@ -84,7 +85,7 @@ GPU_FASTER = ("jax", "warp")  # MJX implementations measured faster than native 
 # (experiments/README.md, bench_drops)
 
 
-def _resolve(scene: DropScene, backend: str) -> backends.Resolved:
+def backend_for(scene: DropScene, backend: str = "auto") -> backends.Resolved:
     """:func:`sim.backends.resolve` for ``scene``: its ``DropConfig.impl``, "auto" native without MJX models."""
     has_mjx = scene.mjx_template is not None or bool(scene.warp_models)
     return backends.resolve(backend, scene.config.impl, gpu_faster=GPU_FASTER, mjx_ready=has_mjx)
@@ -95,13 +96,13 @@ def drop(scene: DropScene, class_ids, quat, pos, backend: str = "auto", **kw) ->
 
     class_ids (B,) int: object-set class ids (mixed classes allowed). quat (B,4) wxyz unit, pos (B,3) m:
     release pose of the object frame in the world (must not penetrate the table). backend: "auto" (the
-    measured faster one here, :func:`sim.backends.resolve` with ``GPU_FASTER``) | "mjx" | "mujoco". ``slots=S`` (mjx): stream the
+    measured faster one here, :func:`backend_for`) | "mjx" | "mujoco". ``slots=S`` (mjx): stream the
     drops through S refilled environments (:func:`drop_mjx_stream`; the fastest on the H100); ignored by
     native. ``nthread`` (native): threads. Returns a :class:`DropResult`. Raises ValueError on bad shapes,
     NaN poses, unknown ids.
     """
     slots, nthread = kw.pop("slots", None), kw.pop("nthread", None)  # one backend's options, ignored by the other
-    if _resolve(scene, backend).impl is backends.Impl.NATIVE:
+    if backend_for(scene, backend).impl is backends.Impl.NATIVE:
         for k in ("pad_to", "carry"):  # MJX options
             kw.pop(k, None)
         return drop_native(scene, class_ids, quat, pos, nthread=nthread, **kw)
