@@ -26,7 +26,7 @@ visibility: true                  # per-frame visibility (visible / rendered-alo
 compress_level: 1                 # zlib level of the npz (0 = stored, 1 fast ... 9 small)
 manifest_flush_s: 10.0            # seconds between manifest rewrites (resume granularity)
 # piles (sim.piles)
-pile_backend: mujoco              # mujoco | mjx (on MuJoCo Warp when warp-lang imports, else MJX-JAX) | auto (sim.piles.resolve_backend)
+pile_backend: mujoco              # mujoco | mjx (on MuJoCo Warp when warp-lang imports, else MJX-JAX) | auto (sim.backends.resolve)
 pile_threads: 0                   # threads of the mujoco backend (0 = all cores)
 pile_collision: hulls             # hulls | convex
 progress: true

@@ -1,4 +1,4 @@
-"""Benchmark batched reorientation drops (sim/drops.py): MJX vs native MuJoCo, one lever at a time.
+"""Benchmark batched reorientation drops (sim/drops/): MJX vs native MuJoCo, one lever at a time.
 
     python -m experiments.bench_drops                                   # CPU, tiny (defaults)
     python -m experiments.bench_drops batch=65536 native_drops=8192 quality_drops=2048 levers=all out=out/bench_drops_h100

@@ -1,11 +1,11 @@
-"""MJX lever study for the PILE workload (sim/piles.py): one lever at a time, each with its quality check.
+"""MJX lever study for the PILE workload (sim/piles/): one lever at a time, each with its quality check.
 
     python -m experiments.bench_mjx_levers                                          # CPU, tiny (defaults)
     python -m experiments.bench_mjx_levers classes=[] objects_per_pile=10 batch=1024 native_piles=256 \
         drop_steps=400 settle_steps=400 levers=all out=out/bench_mjx_levers_h100               # H100 host
 
 Every lever is a named set of overrides of ``sim.scene.SceneOptions`` (``options``), ``sim.piles.PileParams``
-(``params``) and XLA compiler options (``compiler``), with a prediction written before measuring
+(``params``; its ``mjx_collision`` / ``mjx_pad`` go to ``sim.backends.MjxOptions``) and XLA compiler options (``compiler``), with a prediction written before measuring
 (``LEVERS``). For each lever: build the pile generator, run MJX on one batch of piles (compile + run),
 then on a second batch of the same shape (run only: the compiled program is reused, ``compile_s`` must
 be 0; ``second_run=false`` runs once and subtracts the measured compile time), and native MuJoCo on ``native_piles`` piles of that second batch on all cores with the same

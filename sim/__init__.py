@@ -3,7 +3,8 @@
 Modules (imported lazily, so ``import sim`` stays cheap):
   objects  -- object sets: ``load_object_set("primitives" | "ycb", objects_dir)`` -> ObjectSet of ObjectClass records
   scene    -- ``build_scene(classes, bin=...)`` -> (MjModel, SceneInfo): floor, removable bin, object slots
-  piles    -- ``generate_piles(...)``: batched pile settling on the ``mujoco`` (all CPU cores) or ``mjx`` backend
+  backends -- one ``Sim`` interface over native MuJoCo, MJX-JAX and MuJoCo Warp: ``resolve``, ``make``
+  piles    -- ``generate_piles(...)``: batched pile settling on any backend
   render   -- RGB / depth (m, NaN) / instance rendering from a pinhole camera (K, T_world_cam)
   cameras  -- intrinsics, look-at, 15-frame multi-view trajectories, top-down camera
   drops    -- batched reorientation drops (object released above a table -> settled pose) on MJX or MuJoCo
@@ -13,7 +14,7 @@ Modules (imported lazily, so ``import sim`` stays cheap):
 
 import importlib
 
-_MODULES = ("objects", "scene", "piles", "render", "cameras", "drops", "robot", "io")
+_MODULES = ("objects", "scene", "backends", "piles", "render", "cameras", "drops", "robot", "io")
 __all__ = list(_MODULES)
 
 

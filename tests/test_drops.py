@@ -1,4 +1,4 @@
-"""Batched reorientation drops (sim/drops.py): analytic resting heights, MJX vs native, mixed-class batches."""
+"""Batched reorientation drops (sim/drops/): analytic resting heights, MJX vs native, mixed-class batches."""
 
 import dataclasses
 

@@ -39,8 +39,8 @@ def batch_data(d0, batch: int):
 def leave_gpu_memory_for_warp() -> None:
     """Make JAX allocate GPU memory on demand instead of taking 75 % of it at start.
 
-    MuJoCo Warp allocates its own GPU buffers beside JAX's; with JAX's default preallocation 4096 eight-object piles
-    failed with "Failed to allocate ... on device 'cuda:0'" on an 80 GB H100 (2048 ran). Only takes effect if it runs
+    MuJoCo Warp allocates its own GPU buffers beside JAX's; with JAX's default preallocation large batches fail with
+    "Failed to allocate ... on device 'cuda:0'" (experiments/README.md). Only takes effect if it runs
     before JAX's first device use; an explicit ``XLA_PYTHON_CLIENT_PREALLOCATE`` / ``_MEM_FRACTION`` is kept."""
     import os
 

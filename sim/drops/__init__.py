@@ -97,7 +97,7 @@ def drop(scene: DropScene, class_ids, quat, pos, backend: str = "auto", **kw) ->
     class_ids (B,) int: object-set class ids (mixed classes allowed). quat (B,4) wxyz unit, pos (B,3) m:
     release pose of the object frame in the world (must not penetrate the table). backend: "auto" (the
     measured faster one here, :func:`backend_for`) | "mjx" | "mujoco". ``slots=S`` (mjx): stream the
-    drops through S refilled environments (:func:`drop_mjx_stream`; the fastest on the H100); ignored by
+    drops through S refilled environments (:func:`drop_mjx_stream`; the fastest measured, experiments/README.md); ignored by
     native. ``nthread`` (native): threads. Returns a :class:`DropResult`. Raises ValueError on bad shapes,
     NaN poses, unknown ids.
     """

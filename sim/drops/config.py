@@ -40,7 +40,7 @@ class DropConfig:
     divided by the chunk time, with settle_test="speed" the max instantaneous speeds. A settled drop is
     frozen (no longer changes), so its result does not depend on its batch mates. Contact chatter
     (instantaneous speed, no net motion: light bricks, rounded YCB boxes) counts as settled with
-    "displacement" (native YCB, 512 drops: 98.8 % settled vs 94.5 % with "speed").
+    "displacement" (more YCB drops settle than with "speed": experiments/README.md).
     stop_fraction: the batch stops once this fraction of its drops is settled or non-finite (< 1 lets
     a few cans that roll for seconds on their side come back unsettled).
     max_contact_points: MJX cap on contacts per model (-1: none).
@@ -58,7 +58,7 @@ class DropConfig:
     settle_test: str = "displacement"  # net pose change / chunk time | speed: max |v|, |w| over the chunk
     solver: str = "newton"  # newton | cg
     iterations: int = 4  # 2 under-converges in float32 MJX: drops jitter and sink 3.5 mm (bench lever)
-    ls_iterations: int = 2  # 2 vs 4: same quality on 2048 H100 drops (pen p99 0.27 vs 0.26 mm), fewer line-search steps
+    ls_iterations: int = 2  # 2 vs 4: the same quality in bench_drops' check, fewer line-search steps
     cone: str = "pyramidal"  # pyramidal | elliptic
     integrator: str = "euler"  # euler | implicitfast
     jacobian: str = "dense"  # dense | sparse | auto
