@@ -7,6 +7,7 @@ import numpy as np
 from sim.drops.config import DropResult
 from sim.drops.model import DropScene
 
+
 def _check_inputs(scene: DropScene, class_ids, quat, pos):
     cidx = scene.class_index(class_ids)
     b = len(cidx)

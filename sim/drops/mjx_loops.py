@@ -17,6 +17,7 @@ from sim.drops.common import _check_inputs, _result
 from sim.drops.config import DropConfig, DropResult, chunk_motion
 from sim.drops.model import DropScene, mjx_batched_model
 
+
 def _mjx_setup(scene: DropScene):
     """What both MJX drop loops need: (config, Data template, model gather, chunks per drop, steps per chunk,
     chunk time s, step vmapped over environments with a batched model)."""

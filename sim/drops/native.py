@@ -10,6 +10,7 @@ from sim.drops.common import _check_inputs, _result
 from sim.drops.config import DropResult, chunk_motion
 from sim.drops.model import DropScene
 
+
 def drop_native(scene: DropScene, class_ids, quat, pos, nthread: int | None = None) -> DropResult:
     """Settle B drops with native MuJoCo on ``nthread`` threads (default: all cores) via mujoco.rollout.
 

@@ -16,6 +16,7 @@ from sim.drops.config import DropResult
 from sim.drops.model import DropScene
 from sim.drops.mjx_loops import settle_loop
 
+
 def warp_model(model: mujoco.MjModel):
     """MJX model of one class with impl="warp". Solver-limit overflow prints are off (iterations /
     ls_iterations are meant to be small and hit their limit every step); buffer overflows still print."""
