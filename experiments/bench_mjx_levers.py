@@ -1,11 +1,11 @@
-"""MJX lever study for the PILE workload (sim/piles.py): one lever at a time, each with its quality check.
+"""MJX lever study for the PILE workload (sim/piles/): one lever at a time, each with its quality check.
 
     python -m experiments.bench_mjx_levers                                          # CPU, tiny (defaults)
     python -m experiments.bench_mjx_levers classes=[] objects_per_pile=10 batch=1024 native_piles=256 \
         drop_steps=400 settle_steps=400 levers=all out=out/bench_mjx_levers_h100               # H100 host
 
 Every lever is a named set of overrides of ``sim.scene.SceneOptions`` (``options``), ``sim.piles.PileParams``
-(``params``) and XLA compiler options (``compiler``), with a prediction written before measuring
+(``params``; its ``mjx_collision`` / ``mjx_pad`` go to ``sim.backends.MjxOptions``) and XLA compiler options (``compiler``), with a prediction written before measuring
 (``LEVERS``). For each lever: build the pile generator, run MJX on one batch of piles (compile + run),
 then on a second batch of the same shape (run only: the compiled program is reused, ``compile_s`` must
 be 0; ``second_run=false`` runs once and subtracts the measured compile time), and native MuJoCo on ``native_piles`` piles of that second batch on all cores with the same
@@ -104,8 +104,20 @@ def make_params(cfg, over: dict):
         settle_steps=cfg.settle_steps, max_retries=cfg.max_retries, collision=cfg.collision,
         bin=scene.BinSpec(half_size=tuple(float(v) for v in cfg.bin_half_size)),
     )
-    base.update(over.get("params", {}))
+    base.update({k: v for k, v in over.get("params", {}).items() if k not in _BACKEND_KEYS})
     return piles.PileParams(options=scene.SceneOptions(**opts), **base)
+
+
+# lever keys that set how MJX-JAX computes (sim.backends.MjxOptions), not the piles
+_BACKEND_KEYS = {"mjx_collision": "collision", "mjx_pad": "pad"}
+
+
+def make_options(over: dict):
+    """The lever's backend options: its ``mjx_collision`` / ``mjx_pad`` overrides as :class:`sim.backends.Options`."""
+    from sim import backends
+
+    mjx = {f: over.get("params", {})[k] for k, f in _BACKEND_KEYS.items() if k in over.get("params", {})}
+    return backends.Options(mjx=backends.MjxOptions(**mjx))
 
 
 def run_lever(name, cfg, oset, ref, specs) -> dict:
@@ -116,22 +128,22 @@ def run_lever(name, cfg, oset, ref, specs) -> dict:
     copts = over.get("compiler") or None
     row = {"lever": name, "prediction": prediction, "overrides": over, "batch": cfg.batch}
     t = time.perf_counter()
-    gen = piles.PileGenerator(oset, params)
+    gen = piles.PileGenerator(oset, params, make_options(over))
     row["build_s"] = time.perf_counter() - t
     spec1, spec2 = specs
     if cfg.second_run:  # compile on spec1, time spec2 (same shape: must not compile again)
         t = time.perf_counter()
-        gen.run(spec1, backend="mjx", render=False, compiler_options=copts)
+        gen.run(spec1, backend="jax", render=False, compiler_options=copts)
         row["first_s"] = time.perf_counter() - t
         row["compile_s"] = gen.stats.get("compile_s", float("nan"))
         row["trace_s"] = gen.stats.get("trace_s", float("nan"))
         row["collision_plan"] = gen.stats.get("collision_plan")
         row["xla_mflop_per_env"] = gen.stats.get("xla_mflop_per_env")
-        res = gen.run(spec2, backend="mjx", render=False, compiler_options=copts)
+        res = gen.run(spec2, backend="jax", render=False, compiler_options=copts)
         row["recompile_s"] = gen.stats.get("compile_s", 0.0)
         row["sim_s"] = gen.stats["sim_s"]
     else:  # one run; its compile time (measured by the simulator) is subtracted
-        res = gen.run(spec2, backend="mjx", render=False, compiler_options=copts)
+        res = gen.run(spec2, backend="jax", render=False, compiler_options=copts)
         row["compile_s"] = gen.stats.get("compile_s", float("nan"))
         row["trace_s"] = gen.stats.get("trace_s", float("nan"))
         row["collision_plan"] = gen.stats.get("collision_plan")

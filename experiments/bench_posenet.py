@@ -20,7 +20,6 @@ Parameters are random (speed does not depend on their values) unless ``params_di
 
 from __future__ import annotations
 
-import dataclasses
 import pathlib
 import time
 

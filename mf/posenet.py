@@ -29,7 +29,6 @@ frame points to the camera frame. Voxel grids follow ``mf.voxel``: voxel ``i`` o
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import Any, Sequence
 
