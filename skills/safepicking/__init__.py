@@ -1,0 +1,20 @@
+"""SafePicking (Wada, James, Davison, ICRA 2022; thesis ch. 4): learning to extract a target from a pile safely.
+
+Pure-JAX learning parts (the MuJoCo environment lives elsewhere):
+  actions      -- the 486 world-frame tip motions x terminate flag (Q layout (..., 486, 2)) and their application
+  observation  -- observation pytree, object encoding, pose-noise and misdetection model, ee history
+  qnet         -- FusionNet ("Pose+Raw"), PoseNet ("Pose-only") and ConvNet ("Raw-only") Q networks (flax linen)
+  replay       -- prioritized replay buffer as a functional pytree
+  dqn          -- 1-step DQN: Huber TD loss with PER weights, Adam, Polyak target, epsilon-greedy over valid motions
+"""
+
+import importlib
+
+_MODULES = ("actions", "observation", "qnet", "replay", "dqn")
+__all__ = list(_MODULES)
+
+
+def __getattr__(name):
+    if name in _MODULES:
+        return importlib.import_module(f"{__name__}.{name}")
+    raise AttributeError(f"module 'skills.safepicking' has no attribute {name!r}")
