@@ -204,7 +204,7 @@ def update(state: DQNState, batch: Transition, weights: jax.Array, key: jax.Arra
     new = DQNState(step=state.step + 1, params=params, target_params=soft_update(state.target_params, params, cfg.tau),
                    opt_state=opt_state)
     metrics = {"loss": loss, "huber_mean": jnp.mean(aux["huber"]), "q_mean": jnp.mean(aux["q"]),
-               "target_mean": jnp.mean(aux["target"]), "grad_norm": optax.global_norm(grads)}
+               "target_mean": jnp.mean(aux["target"]), "grad_norm": optax.tree.norm(grads)}
     return new, aux["huber"], metrics
 
 

@@ -256,10 +256,10 @@ def init_params(model: nn.Module, key: jax.Array, obs: O.Observation | None = No
 
 def make_q_fn(model: nn.Module) -> Callable[..., jax.Array]:
     """``q_fn(params, obs, key, train) -> Q (B, 486, 2)``, the form ``skills.safepicking.dqn`` takes
-    (``key`` feeds dropout when ``train``; it may be None when not training)."""
+    (``key`` feeds dropout when ``train``; it may be None when not training, or for a model without dropout)."""
 
     def q_fn(params, obs: O.Observation, key: jax.Array | None = None, train: bool = False) -> jax.Array:
-        rngs = {"dropout": key} if train else {}
+        rngs = {"dropout": key} if train and key is not None else {}
         return model.apply(params, obs, train=train, rngs=rngs)
 
     return q_fn
