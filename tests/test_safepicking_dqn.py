@@ -143,61 +143,58 @@ def conv_setup():
     return Q.make_q_fn(net), params, batch
 
 
-def test_learner_step_lowers_td_error_writes_priorities_moves_target(conv_setup):
+def test_update_on_observations_lowers_td_error_and_moves_target(conv_setup):
     q_fn, params, batch = conv_setup
-    cfg = D.DQNConfig(batch_size=4, replay_capacity=8)
-    buf = R.add_batch(R.init(jax.tree_util.tree_map(lambda x: x[0], batch), cfg.replay_capacity), batch)
-    buf = R.update_priorities(buf, jnp.arange(4), jnp.asarray([1.0, 0.5, 2.0, 1.5]))
+    cfg = D.DQNConfig(batch_size=4)
     state = D.init_state(params, cfg)
-    key = jax.random.PRNGKey(4)
-    idx, items, prio = R.sample(buf, jax.random.split(key)[0], 4)  # the draw learner_step makes
-    w = R.importance_weights(prio)
-    loss = jax.jit(functools.partial(D.td_loss, q_fn=q_fn, cfg=cfg))
-    l0, aux0 = loss(state.params, state.target_params, items, w, None)
-    np.testing.assert_allclose(l0, np.mean(np.asarray(w) * np.asarray(aux0["huber"])), rtol=1e-6)
-
-    new_state, new_buf, metrics = jax.jit(functools.partial(D.learner_step, q_fn=q_fn, cfg=cfg))(state, buf, key)
-    np.testing.assert_allclose(metrics["loss"], l0, rtol=1e-5)
-    assert int(new_state.step) == 1
-    # one update lowers the TD loss on this fixed batch
-    l1, _ = loss(new_state.params, new_state.target_params, items, w, None)
-    assert float(l1) < float(l0) - 1e-4, (float(l0), float(l1))
+    w = R.importance_weights(jnp.asarray([1.0, 0.5, 2.0, 1.5]))
+    upd = jax.jit(functools.partial(D.update, q_fn=q_fn, cfg=cfg))
+    new, huber0, m0 = upd(state, batch, w, None)
+    np.testing.assert_allclose(m0["loss"], np.mean(np.asarray(w) * np.asarray(huber0)), rtol=1e-5)
+    assert int(new.step) == 1
+    # the loss of the next update is the TD loss at the updated online and target networks, on the same batch
+    _, _, m1 = upd(new, batch, w, None)
+    assert float(m1["loss"]) < float(m0["loss"]) - 1e-4, (float(m0["loss"]), float(m1["loss"]))
     # Polyak: target = 0.995 target + 0.005 new online
-    want = jax.tree_util.tree_map(lambda t, p: 0.995 * t + 0.005 * p, state.target_params, new_state.params)
-    for a, b in zip(jax.tree_util.tree_leaves(new_state.target_params), jax.tree_util.tree_leaves(want)):
+    want = jax.tree_util.tree_map(lambda t, p: 0.995 * t + 0.005 * p, state.target_params, new.params)
+    for a, b in zip(jax.tree_util.tree_leaves(new.target_params), jax.tree_util.tree_leaves(want)):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8)
-    # priorities of the drawn slots = sqrt(huber + 1e-12); the others keep theirs
-    np.testing.assert_allclose(new_buf.priority[idx], np.sqrt(np.asarray(aux0["huber"]) + 1e-12), rtol=1e-4)
-    untouched = np.setdiff1d(np.arange(4), np.asarray(idx))
-    np.testing.assert_allclose(new_buf.priority[untouched], np.asarray([1.0, 0.5, 2.0, 1.5])[untouched])
-    np.testing.assert_array_equal(new_buf.priority[4:], 0.0)
-    assert float(new_buf.max_priority) == pytest.approx(max(2.0, float(new_buf.priority.max())))
-    # independent recomputation of the Huber TD errors
-    fwd = jax.jit(q_fn)
-    q = np.asarray(fwd(params, items.obs))[np.arange(4), np.asarray(items.motion), np.asarray(items.terminate)]
-    qn = np.asarray(fwd(params, items.next_obs)).reshape(4, -1).max(-1)
-    y = np.asarray(items.reward) + 0.9 * (1 - np.asarray(items.done)) * qn
-    d = np.abs(q - y)
-    np.testing.assert_allclose(aux0["huber"], np.where(d <= 1, 0.5 * d ** 2, d - 0.5), rtol=1e-4, atol=1e-6)
 
 
 # ------------------------------------------------------------------------------------------------------------
 # toy problems with a tiny MLP
 
 
-def test_update_jit_matches_eager():
-    cfg = D.DQNConfig(batch_size=8)
+def test_learner_step_jit_matches_eager_and_writes_priorities():
+    cfg = D.DQNConfig(batch_size=8, replay_capacity=16)
     ks = jax.random.split(jax.random.PRNGKey(5), 4)
-    obs = jax.random.normal(ks[0], (48,)).reshape(8, 6)
-    batch = D.Transition(obs=obs, motion=jnp.arange(8, dtype=jnp.int32) % M,
-                         terminate=jnp.arange(8, dtype=jnp.int32) % 2, reward=jax.random.normal(ks[1], (8,)),
-                         done=jnp.arange(8) % 3 == 0, next_obs=obs[::-1], next_valid=jnp.ones((8, M), bool))
+    obs = jax.random.normal(ks[0], (60,)).reshape(10, 6)
+    data = D.Transition(obs=obs, motion=jnp.arange(10, dtype=jnp.int32) % M,
+                        terminate=jnp.arange(10, dtype=jnp.int32) % 2, reward=jax.random.normal(ks[1], (10,)),
+                        done=jnp.arange(10) % 3 == 0, next_obs=obs[::-1], next_valid=jnp.ones((10, M), bool))
+    buf = R.add_batch(R.init(jax.tree_util.tree_map(lambda x: x[0], data), cfg.replay_capacity), data)
+    buf = R.update_priorities(buf, jnp.arange(10), jnp.linspace(0.2, 2.0, 10))
     state = D.init_state(tiny_params(6), cfg)
-    w = jnp.linspace(0.5, 1.0, 8)
-    a = D.update(state, batch, w, ks[2], tiny_q_fn, cfg)
-    b = jax.jit(functools.partial(D.update, q_fn=tiny_q_fn, cfg=cfg))(state, batch, w, ks[2])
+    a = D.learner_step(state, buf, ks[2], tiny_q_fn, cfg)
+    b = jax.jit(functools.partial(D.learner_step, q_fn=tiny_q_fn, cfg=cfg))(state, buf, ks[2])
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    _, new_buf, metrics = b
+    # independent recomputation on the same draw: Huber TD errors, IS-weighted loss, new priorities
+    idx, items, prio = R.sample(buf, jax.random.split(ks[2])[0], 8)
+    idx, prio = np.asarray(idx), np.asarray(prio)
+    q = np.asarray(tiny_q_fn(state.params, items.obs))[np.arange(8), np.asarray(items.motion),
+                                                        np.asarray(items.terminate)]
+    qn = np.asarray(tiny_q_fn(state.params, items.next_obs)).reshape(8, -1).max(-1)
+    y = np.asarray(items.reward) + 0.9 * (1 - np.asarray(items.done)) * qn
+    d = np.abs(q - y)
+    huber = np.where(d <= 1, 0.5 * d ** 2, d - 0.5)
+    w = prio ** -0.5 / (prio ** -0.5).max()
+    np.testing.assert_allclose(metrics["loss"], np.mean(w * huber), rtol=1e-4)
+    np.testing.assert_allclose(new_buf.priority[idx], np.sqrt(huber + 1e-12), rtol=1e-4, atol=1e-6)
+    untouched = np.setdiff1d(np.arange(16), idx)
+    np.testing.assert_allclose(new_buf.priority[untouched], np.asarray(buf.priority)[untouched])
+    assert float(new_buf.max_priority) == pytest.approx(max(2.0, float(np.sqrt(huber + 1e-12).max())))
 
 
 # 2-step chain MDP. States: 0 (start), 1 (good), 2 (bad); motion 3 is never valid. Step 0 from state 0:
@@ -237,13 +234,13 @@ def _episodes(key, params, n, eps):
 def test_chain_mdp_greedy_beats_random():
     cfg = D.DQNConfig(batch_size=64, replay_capacity=4096)
     params = tiny_params(6, seed=1)
-    t0, t1, ret_random = _episodes(jax.random.PRNGKey(6), params, 1500, 1.0)
+    t0, t1, ret_random = _episodes(jax.random.PRNGKey(6), params, 1000, 1.0)
     keep = ~np.asarray(t0.done)  # step-1 transitions exist only for episodes that did not terminate at step 0
     t1 = jax.tree_util.tree_map(lambda x: x[keep], t1)
     assert np.all(np.asarray(t1.terminate) == 1)
     buf = R.init(jax.tree_util.tree_map(lambda x: x[0], t0), cfg.replay_capacity)
     buf = R.add_batch(R.add_batch(buf, t0), t1)
-    assert int(buf.size) == 1500 + int(keep.sum())
+    assert int(buf.size) == 1000 + int(keep.sum())
 
     @jax.jit
     def train(state, buf, key):
@@ -256,11 +253,12 @@ def test_chain_mdp_greedy_beats_random():
     (state, buf), losses = train(D.init_state(params, cfg), buf, jax.random.PRNGKey(7))
     assert float(losses[-100:].mean()) < 0.2 * float(losses[:100].mean())
     assert float(buf.priority[: int(buf.size)].min()) > 0  # sampled slots got fresh priorities (never 0)
-    _, _, ret_greedy = _episodes(jax.random.PRNGKey(8), state.params, 500, 0.0)
-    _, _, ret_random = _episodes(jax.random.PRNGKey(9), params, 500, 1.0)
+    _, _, ret_greedy = _episodes(jax.random.PRNGKey(8), state.params, 1000, 0.0)
+    _, _, ret_random = _episodes(jax.random.PRNGKey(9), params, 1000, 1.0)
     g, r = float(ret_greedy.mean()), float(ret_random.mean())
     assert g > 1.95 and g > r + 0.5, (g, r)
     # the learned Q values approach the Bellman solution at the start state
     q0 = np.asarray(tiny_q_fn(state.params, _obs(jnp.zeros(64, jnp.int32), jax.random.PRNGKey(10)))).mean(0)
-    np.testing.assert_allclose(q0[1, 0], 0.9 * 2.0, atol=0.3)
-    np.testing.assert_allclose(q0[0, 0], -0.2 + 0.9 * 1.0, atol=0.3)
+    np.testing.assert_allclose(q0[1, 0], 0.9 * 2.0, atol=0.1)
+    np.testing.assert_allclose(q0[0, 0], -0.2 + 0.9 * 1.0, atol=0.1)
+    np.testing.assert_allclose(q0[1, 1], -0.5, atol=0.1)  # terminating at step 0
