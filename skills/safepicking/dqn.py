@@ -236,8 +236,12 @@ def greedy_action(q: jax.Array, valid: jax.Array, last_step: jax.Array) -> tuple
 
 def select_action(key: jax.Array, q: jax.Array, valid: jax.Array, last_step: jax.Array, eps: jax.Array | float,
                   cfg: DQNConfig) -> tuple[jax.Array, jax.Array]:
-    """Epsilon-greedy over the valid motions -> ``(motion (B,), terminate (B,))`` (int32). Exploration: a uniform
-    valid motion, flag ~ Bernoulli(``explore_terminate_prob``); the flag is 1 at the last step either way."""
+    """Epsilon-greedy over the valid motions -> ``(motion (B,), terminate (B,))`` (int32).
+
+    q (B, M, 2) from the acting network (dropout off); valid (B, M) bool IK-valid motions; last_step (B,) bool,
+    True on the episode's final step (step ``max_episode_steps``); eps () or (B,) from :func:`epsilon`.
+    Exploration: a uniform valid motion, flag ~ Bernoulli(``explore_terminate_prob``); the flag is 1 at the last
+    step either way."""
     B, M, _ = q.shape
     greedy_m, greedy_f = greedy_action(q, valid, last_step)
     k1, k2, k3 = jax.random.split(key, 3)
