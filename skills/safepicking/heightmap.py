@@ -69,6 +69,7 @@ CELL = 0.004  # cell size (m)
 Z_WINDOW = (-0.05, 0.5)  # heights kept: z_window[0] <= z < z_window[1] (m, world)
 OFFSET = 0.05  # added to the top z of a non-empty cell (m): the floor reads 0.05, empty cells 0
 _VERTICAL_EPS = 1e-6  # |n_z| at or below this: the plane is treated as vertical (no bound on z)
+_VERTICAL_SCALE = 1e30  # stands in for 1 / n_z of a vertical plane (finite in float32: 0 * scale = 0, not NaN)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -353,24 +354,26 @@ def hull_top_surface(planes_world, xs, ys) -> jax.Array:
     """(len(ys), len(xs), Q) top z (m) of each of Q world-frame hulls ``planes_world`` (Q, P, 4) on the vertical
     lines through ``(xs[j], ys[i])``; -inf where the line misses the hull.
 
-    Each plane's bound is written ``z (<= or >=) a - b_x x - b_y y`` with ``(a, b_x, b_y) = (d, n_x, n_y) / n_z``.
-    A (near) vertical plane (``|n_z| <= eps``) gets ``n_z = +eps``: its bound is then about +-|r| / eps, far
-    outside any height when the line is inside it (``r >= 0``) and far below when outside (the segment empties),
-    which is the vertical-plane rule up to a lateral error of ``eps`` times the height scale.
-    Upper-bound planes are stored with ``(+inf, 0, 0)`` in the lower-bound set and vice versa, so each set
-    is one fused multiply-add and one min (max) per plane and ray.
+    Per plane and line: ``r = d - n_x x - n_y y`` and the bound ``r / n_z``. A (near) vertical plane
+    (``|n_z| <= eps``) is an upper bound with ``1 / n_z`` replaced by a huge factor: ``r > 0`` (inside) then
+    bounds nothing, ``r < 0`` (outside) empties the segment, and a line exactly on the face (``r == 0``) gets
+    the bound 0, i.e. no object hit above the floor. ``r`` is formed before scaling so that its sign is exact
+    up to float rounding of the pose (a separable ``a - b_x x - b_y y`` form would lose it near faces).
     """
     n, d = planes_world[..., :3], planes_world[..., 3]  # (Q, P, 3), (Q, P)
     nz = n[..., 2]
-    nz = jnp.where(jnp.abs(nz) <= _VERTICAL_EPS, _VERTICAL_EPS, nz)
-    up = nz > 0
-    coef = jnp.stack([d, n[..., 0], n[..., 1]], -1) / nz[..., None]  # (Q, P, 3)
-    big = jnp.asarray([jnp.inf, 0.0, 0.0], coef.dtype)
-    c_up = jnp.where(up[..., None], coef, big)
-    c_dn = jnp.where(up[..., None], -big, coef)
+    vertical = jnp.abs(nz) <= _VERTICAL_EPS
+    up = (vertical | (nz > 0))[..., None]
+    inv = jnp.where(vertical, _VERTICAL_SCALE, 1.0 / jnp.where(vertical, 1.0, nz))
+    coef = jnp.stack([d, n[..., 0], n[..., 1], inv], -1)  # (Q, P, 4)
+    # the other set's planes become (+-inf, 0, 0, 1): constant +-inf bounds; two separate expressions so that
+    # each fuses into its reduction (one shared (Y, X, Q, P) array would be materialised)
+    pos_inf = jnp.asarray([jnp.inf, 0.0, 0.0, 1.0], coef.dtype)
+    neg_inf = jnp.asarray([-jnp.inf, 0.0, 0.0, 1.0], coef.dtype)
+    c_up, c_dn = jnp.where(up, coef, pos_inf), jnp.where(up, neg_inf, coef)
 
     def bound(c):  # (Y, X, Q, P)
-        return c[..., 0] - c[..., 1] * xs[None, :, None, None] - c[..., 2] * ys[:, None, None, None]
+        return (c[..., 0] - c[..., 1] * xs[None, :, None, None] - c[..., 2] * ys[:, None, None, None]) * c[..., 3]
 
     ub = bound(c_up).min(-1)
     lb = bound(c_dn).max(-1)
