@@ -330,22 +330,28 @@ def test_ray_matches_rendered_heightmap(prims):
     labels = render.label_from_geoms(out.geom_id, np.where(info.geom_slot >= 0, info.geom_slot + 1, 0))
     assert set(np.unique(labels)) == {0, 1, 2, 3, 4}
     planes = hm.hull_table(classes).planes_for(ids)
-    h_ray = np.asarray(hm.heightmap_from_hulls(planes, poses, 0, CENTER)[0])
-    h_pts = np.asarray(hm.heightmap_from_depth(out.depth, K, T, labels, 1, CENTER)[0])
-    assert np.all(h_pts > 0)  # every cell got a pixel
+    ray = jax.jit(lambda target: hm.heightmap_from_hulls(planes, poses, target, CENTER))
+    pts = jax.jit(lambda target: hm.heightmap_from_depth(out.depth, K, T, labels, target, CENTER))
+    h_ray = np.asarray(ray(0)[0])
+    h_pts = np.asarray(pts(1)[0])
+    empty = h_pts == 0  # floor hidden behind object edges (perspective occlusion): no pixel falls there
+    assert empty.mean() < 0.1 and np.mean(h_ray[empty] == np.float32(0.05)) > 0.99
     both_obj = np.zeros((C, C), bool)
+    any_ray = np.zeros((C, C), bool)
     ious = []
     for s in range(len(ids)):
-        m_ray = np.asarray(hm.heightmap_from_hulls(planes, poses, s, CENTER)[1])
-        m_pts = np.asarray(hm.heightmap_from_depth(out.depth, K, T, labels, s + 1, CENTER)[1])
+        m_ray = np.asarray(ray(s)[1])
+        m_pts = np.asarray(pts(s + 1)[1])
         ious.append((m_ray & m_pts).sum() / (m_ray | m_pts).sum())
         both_obj |= m_ray & m_pts
+        any_ray |= m_ray
     err = np.abs(h_ray - h_pts)
-    floor = (h_ray == np.float32(0.05)) & (np.abs(h_pts - 0.05) < 0.01)
+    floor_pts = np.asarray(pts(0)[1])  # the cell's top point is floor
+    floor = floor_pts & ~any_ray & (h_ray == np.float32(0.05))
     frac = (err[both_obj] <= 0.005).mean()
     print(f"IoU per object {np.round(ious, 3)}; object cells {both_obj.sum()}, within 5 mm {frac:.3f}, "
           f"median error {np.median(err[both_obj]) * 1e3:.2f} mm; floor cells {floor.sum()} max error "
-          f"{err[floor].max() * 1e3:.2f} mm")
+          f"{err[floor].max() * 1e3:.2f} mm; empty cells {empty.sum()}")
     assert both_obj.sum() > 1500
     assert frac >= 0.9
     assert err[floor].max() <= 0.001 and floor.sum() > 8000
