@@ -35,8 +35,11 @@ def grid_xy():
     return X, Y
 
 
+_ray_jit = jax.jit(hm.heightmap_from_hulls, static_argnames=("cells", "floor"))  # eager path: test_ray_jit_and_vmap
+
+
 def ray_hm(planes, poses, target, **kw):
-    return hm.heightmap_from_hulls(jnp.asarray(planes), jnp.asarray(poses, jnp.float32), target, CENTER, **kw)
+    return _ray_jit(jnp.asarray(planes), jnp.asarray(poses, jnp.float32), target, CENTER, **kw)
 
 
 @pytest.fixture(scope="module")

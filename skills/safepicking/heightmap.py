@@ -252,25 +252,24 @@ def collision_hull_vertices(classes: Sequence, collision: str = "hulls") -> list
 
     if collision not in ("hulls", "convex"):
         raise ValueError(f"collision must be 'hulls' or 'convex' (as in sim.scene), got {collision!r}")
+    from sim import scene
+
+    classes = list(classes)
+    ids = [int(c.class_id) for c in classes]
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"collision_hull_vertices: class ids must be unique, got {ids}")
     spec = mujoco.MjSpec()
-    owner = []  # (class k, hull h) of each geom
+    owner = []  # class index k of each geom
     for k, cls in enumerate(classes):
-        hulls = [np.asarray(h, np.float64) for h in cls.hulls]
-        if collision == "convex":
-            hulls = [np.concatenate(hulls, 0)]
-        for h, v in enumerate(hulls):
-            me = spec.add_mesh()
-            me.name = f"c{k}_h{h}"
-            me.uservert = v.reshape(-1).tolist()
-            me.maxhullvert = 32 if collision == "convex" else -1
-            me.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_CONVEX
+        names = scene._class_meshes(spec, cls, collision, visual=False)  # the scene's own mesh settings
+        for mesh_name in names["hulls"]:
             g = spec.worldbody.add_geom()
             g.type = mujoco.mjtGeom.mjGEOM_MESH
-            g.meshname = me.name
-            owner.append((k, h))
+            g.meshname = mesh_name
+            owner.append(k)
     model = spec.compile()
     out: list[list[np.ndarray]] = [[] for _ in classes]
-    for gi, (k, _) in enumerate(owner):
+    for gi, k in enumerate(owner):
         mid = int(model.geom_dataid[gi])
         adr = int(model.mesh_graphadr[mid])
         if adr < 0:
