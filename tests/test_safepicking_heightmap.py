@@ -72,6 +72,14 @@ def test_box_top_face_exact_cells(box_table):
     h2, m2 = ray_hm(planes, p[None], 0, floor=False)
     np.testing.assert_array_equal(np.asarray(h2)[~inside], 0.0)  # no floor: empty cells read 0
     assert not np.asarray(ray_hm(planes, p[None], -1)[1]).any()  # no target
+    assert box_table.planes.shape == (2, 1, 6, 4)  # coplanar hull triangles merged: 6 faces
+    # other grid sizes: 32 cells of 1 cm, same box, same rule
+    h3, m3 = ray_hm(planes, p[None], 0, cells=32, cell=0.01)
+    xs, ys = (np.asarray(a, np.float64) for a in hm.cell_centers(CENTER, 32, 0.01))
+    X3, Y3 = np.meshgrid(xs, ys)
+    inside3 = (np.abs(X3 - p[0]) < 0.05) & (np.abs(Y3 - p[1]) < 0.03)
+    assert h3.shape == (32, 32) and inside3.sum() == 10 * 6
+    np.testing.assert_array_equal(np.asarray(m3), inside3)
 
 
 def brute_top(half, T, X, Y, dz=1e-4):

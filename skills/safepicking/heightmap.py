@@ -404,7 +404,7 @@ def heightmap_from_hulls(
 
     Returns:
       height (cells, cells) float32 m: top z + offset where the top is inside the window, else 0.
-      mask (cells, cells) bool: the cell's top is on the target.
+      mask (cells, cells) bool: the cell's top is on the target (equal tops: the lower object index wins).
     """
     cells = _check_cells(cells)
     planes, poses = _check_planes_poses(planes, poses)
