@@ -213,7 +213,9 @@ class HullTable:
         ids = np.asarray(self.class_ids).tolist()
         bad = [int(c) for c in class_ids if int(c) not in ids]
         if bad:
-            raise ValueError(f"class ids {bad} are not in the hull table (its ids: {ids}); rebuild it with those classes")
+            raise ValueError(
+                f"class ids {bad} are not in the hull table (its ids: {ids}); rebuild it with those classes"
+            )
         return np.asarray([ids.index(int(c)) for c in class_ids], np.int32)
 
     def planes_for(self, class_ids: Sequence[int]) -> jax.Array:
