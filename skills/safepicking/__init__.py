@@ -1,8 +1,9 @@
 """SafePicking (Wada, James, Davison, ICRA 2022; thesis ch. 4): learning to extract a target from a pile safely.
 
-Pure-JAX learning parts (the MuJoCo environment lives elsewhere):
+Modules (imported lazily):
   actions      -- the 486 world-frame tip motions x terminate flag (Q layout (..., 486, 2)) and their application
   observation  -- observation pytree, object encoding, pose-noise and misdetection model, ee history
+  heightmap    -- the top-down max-height grid and target mask, from points (camera) or from convex hulls (rays)
   qnet         -- FusionNet ("Pose+Raw"), PoseNet ("Pose-only") and ConvNet ("Raw-only") Q networks (flax linen)
   replay       -- prioritized replay buffer as a functional pytree
   dqn          -- 1-step DQN: Huber TD loss with PER weights, Adam, Polyak target, epsilon-greedy over valid motions
@@ -10,7 +11,7 @@ Pure-JAX learning parts (the MuJoCo environment lives elsewhere):
 
 import importlib
 
-_MODULES = ("actions", "observation", "qnet", "replay", "dqn")
+_MODULES = ("actions", "observation", "heightmap", "qnet", "replay", "dqn")
 __all__ = list(_MODULES)
 
 
