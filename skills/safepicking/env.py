@@ -1,0 +1,483 @@
+"""SafePicking environment in native MuJoCo (the reference implementation; design sections 0-1).
+
+API (Playground-like, with an explicit state record)::
+
+    env = PickingEnv(object_set)                 # skills.safepicking.piles.object_set("primitives")
+    state, obs = env.reset(pile, key)            # pile: skills.safepicking.piles.Pile; key: jax PRNG key
+    state, obs, reward, done, info = env.step(state, action_index, terminate)
+
+``reset`` raises a :class:`ResetError` subclass that callers count and skip: :class:`NoValidTarget` (no object with
+0.2 < visibility < 0.9), :class:`RobotInCollision` (the pile touches the robot at home), :class:`GraspFailed` (no
+camera pose, no reachable collision-free grasp among 10 tries, or suction did not engage).
+
+Reset: target uniform among objects with 0.2 < visibility < 0.9; the pile is placed at its saved poses + (0.5, 0, 0)
+(no settling); a top camera at (0.5, 0, 0.7) (60 deg) gives the centroid of the target's visible points; IK puts the
+wrist camera (on the tip at (0, -0.05, -0.1) in the tip frame, looking along tip z; 320 x 240, vertical fov 42 deg)
+at (centroid x, y, 0.7) looking down (teleport; out of reach: any rotation about the view axis, then 5 cm lower,
+down to 0.5 m); that one RGB-D-segmentation capture gives the point cloud for the
+heightmap and the grasp candidates. Grasp: up to 10 random target pixels with normals (neighbours 2 px away,
+pointing into the surface); tip at the surface point with tip z = inward normal, yaw free (IK); a candidate whose
+arm hits the floor or a non-target object (``skills.planning.CollisionChecker``, 1 cm before contact) is rejected;
+the first valid one is teleported to 1 cm before the surface and approached along tip z at 0.3 rad/s until the
+suction (``skills.suction.Suction``) engages (weld at the current relative pose). The heightmap (128 x 128, 4 mm,
+centred on the post-grasp tip xy, value = top z + 0.05 m, 0 = empty) and target mask come from the capture.
+
+Step: motion ``MOTIONS[action_index]`` (world frame at the tip, ``skills.safepicking.actions``) solved by IK from the
+current q with ONE seed (``kinematics.ik``, n_restarts=1, joint ranges 96 %); no solution -> reward -1, done. Else a
+movej at 1.2 rad/s (``motion.movej``, 4 s timeout); reward = -(summed per-physics-step path length of the non-target
+objects); terminate (or step 5) -> lift +0.05 m world z up to 10 times until the tip is above 0.5 m, go home
+(6 s each), reward += 1; the lift and homing motion counts in that step's reward. ``info``: ``trajectory``
+(T, N, 3) object positions per physics step of this call, ``path_length`` (N,) m, ``penetrations`` (deepest
+robot / held-object contacts the physics saw, ``ContactMonitor``: no pair is exempted except the held object
+against the tool holding it), ``ik_success``, ``reached``, ``terminated``, ``extracted`` and, when done,
+``metrics`` = {translation (m), max_speed (m/s)} over the whole extraction (steps + lift + homing).
+
+State (:class:`State`): pile id and object classes, target slot, physics snapshot (``mj_getState`` integration
+state + the suction weld's relative pose), step count, done flag, episode accumulators, the observation and the
+PRNG key. ``step`` restores the physics from the state, so a state can be stepped again (same result).
+
+Differences from the authors (PyBullet): renders use the visual meshes (primitives: equal to their hulls; YCB:
+the scans), not convex collision copies; robot pixels are dropped from the point cloud; the helper camera renders
+at the wrist size 320 x 240 (its field of view is 60 deg vertically) instead of 128 x 128; grasp approach is a
+straight joint move stopped by the suction instead of 1 mm steps; timestep 2 ms (``EnvConfig.timestep``) with the
+per-step joint increment scaled to 1.2 rad/s. The heightmap here is a numpy max-height grid over the capture's
+world points (:func:`heightmap_from_points`): a stand-in for ``skills/safepicking/heightmap.py``, swap it there.
+Units: m, rad, s; quaternions (w, x, y, z).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from sim import cameras
+from sim import render as srender
+from sim import robot as rb
+from sim import scene as scn
+from skills import kinematics as kin
+from skills import planning as pl
+from skills.execution import ContactMonitor
+from skills.safepicking import actions as act
+from skills.safepicking import motion as mo
+from skills.safepicking import observation as ob
+from skills.safepicking import piles as sp
+from skills.suction import Suction
+
+Q_HOME = np.array([0.0, -np.pi / 4, 0.0, -np.pi / 2, 0.0, np.pi / 4, np.pi / 4])  # rad (design home)
+
+
+class ResetError(RuntimeError):
+    """A pile / target the episode cannot start from (count and skip)."""
+
+
+class NoValidTarget(ResetError):
+    """No object with visibility in the target range."""
+
+
+class RobotInCollision(ResetError):
+    """The pile touches the robot at home."""
+
+
+class GraspFailed(ResetError):
+    """No camera pose, no valid grasp candidate, or the suction did not engage."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Environment settings (SI units, design section 1)."""
+
+    timestep: float = 0.002  # s, physics step
+    joint_speed: float = 1.2  # rad/s (joint-space norm) of every movej
+    step_timeout: float = 4.0  # s per motion step
+    lift_timeout: float = 6.0  # s per lift waypoint and for homing
+    max_steps: int = 5
+    visibility_range: tuple[float, float] = (0.2, 0.9)
+    grasp_tries: int = 10
+    approach_speed: float = 0.3  # rad/s
+    approach_back: float = 0.01  # m before the surface where the approach starts
+    approach_depth: float = 0.02  # m past the surface the approach aims at
+    lift_dz: float = 0.05  # m per lift waypoint
+    lift_max: int = 10
+    lift_until: float = 0.5  # m, tip z that ends the lift
+    camera_height: float = 0.7  # m, wrist camera z at capture
+    wrist_offset: tuple[float, float, float] = (0.0, -0.05, -0.1)  # m, camera in the tip frame
+    wrist_size: tuple[int, int] = (320, 240)  # px (W, H)
+    wrist_fovy: float = 42.0  # deg
+    helper_eye: tuple[float, float, float] = (0.5, 0.0, 0.7)  # m
+    helper_fovy: float = 60.0  # deg
+    range_fraction: float = 0.96  # joint ranges used by IK
+    noise_scale: float = 0.0  # pose noise of the *_init arrays (observation.detect)
+    miss_threshold: float = 0.0
+
+    def __post_init__(self):
+        lo, hi = self.visibility_range
+        if not 0 <= lo < hi <= 1:
+            raise ValueError(f"visibility_range must satisfy 0 <= lo < hi <= 1, got {self.visibility_range}")
+        if self.max_steps < 1 or self.grasp_tries < 1 or not self.timestep > 0:
+            raise ValueError("max_steps and grasp_tries must be >= 1 and timestep > 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class State:
+    """Episode state (host numpy + the JAX observation). N = objects in the pile (<= 8).
+
+    pile_index; class_ids (N,) object-class ids; target: slot of the grasped object; physics: ``mj_getState``
+    integration vector; weld: (11,) eq_data of the target's suction weld; step: motions done; done;
+    path: (N,) m and peak_speed: (N,) m/s accumulated over the episode (all objects, target included); obs; key."""
+
+    pile_index: int
+    class_ids: np.ndarray
+    target: int
+    physics: np.ndarray
+    weld: np.ndarray
+    step: int
+    done: bool
+    path: np.ndarray
+    peak_speed: np.ndarray
+    obs: ob.Observation
+    key: jax.Array
+
+
+def heightmap_from_points(points: np.ndarray, labels: np.ndarray, target: int, center_xy, size: int = 128,
+                          resolution: float = 0.004, z_range=(-0.05, 0.5)) -> tuple[np.ndarray, np.ndarray]:
+    """Stand-in heightmap (see module doc): points (P, 3) world m, labels (P,) slot per point (-1 floor);
+    returns (heightmap (size, size) float32 = top z - z_range[0] per cell, 0 empty; rows +y, cols +x, centred on
+    ``center_xy``), mask (size, size) bool = the cell's top point is ``target``)."""
+    p = np.asarray(points, np.float64)
+    half = size * resolution / 2
+    col = np.floor((p[:, 0] - (center_xy[0] - half)) / resolution).astype(np.int64)
+    row = np.floor((p[:, 1] - (center_xy[1] - half)) / resolution).astype(np.int64)
+    ok = (col >= 0) & (col < size) & (row >= 0) & (row < size) & (p[:, 2] >= z_range[0]) & (p[:, 2] <= z_range[1])
+    cell, z, lab = row[ok] * size + col[ok], p[ok, 2], np.asarray(labels)[ok]
+    hm = np.zeros(size * size, np.float32)
+    mask = np.zeros(size * size, bool)
+    if len(cell):
+        order = np.lexsort((z, cell))
+        cell, z, lab = cell[order], z[order], lab[order]
+        last = np.r_[cell[1:] != cell[:-1], True]
+        hm[cell[last]] = (z[last] - z_range[0]).astype(np.float32)
+        mask[cell[last]] = lab[last] == target
+    return hm.reshape(size, size), mask.reshape(size, size)
+
+
+def surface_normals(P: np.ndarray, eye: np.ndarray, k: int = 2) -> np.ndarray:
+    """(H, W, 3) unit normals of an organised point cloud P (H, W, 3) (NaN = missing) from neighbours k px away,
+    oriented into the surface (away from the camera at ``eye``); NaN where undefined."""
+    n = np.full_like(P, np.nan)
+    dx = P[k:-k, 2 * k:] - P[k:-k, : -2 * k]
+    dy = P[2 * k:, k:-k] - P[: -2 * k, k:-k]
+    c = np.cross(dx, dy)
+    c /= np.linalg.norm(c, axis=-1, keepdims=True) + 1e-12
+    view = P[k:-k, k:-k] - eye
+    c *= np.where(np.sum(c * view, -1, keepdims=True) < 0, -1.0, 1.0)
+    n[k:-k, k:-k] = c
+    return n
+
+
+def _frame_with_z(z: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation whose third column is the unit vector z."""
+    z = z / np.linalg.norm(z)
+    a = np.array([1.0, 0, 0]) if abs(z[0]) < 0.9 else np.array([0, 1.0, 0])
+    x = np.cross(a, z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], 1)
+
+
+def _quat(R: np.ndarray) -> np.ndarray:
+    q = np.empty(4)
+    mujoco.mju_mat2Quat(q, np.asarray(R, np.float64).reshape(-1))
+    return q
+
+
+def _rng(key: jax.Array) -> np.random.Generator:
+    return np.random.default_rng(np.asarray(jax.random.key_data(key)).astype(np.uint32).tolist())
+
+
+class PickingEnv:
+    """Native-MuJoCo SafePicking environment (module doc). ``object_set``: the 7-class set of the piles
+    (``piles.object_set``); ``set_name``: its kind ("primitives" | "ycb") for the thesis-class mapping."""
+
+    def __init__(self, object_set, set_name: str = "primitives", cfg: EnvConfig = EnvConfig()):
+        self.object_set, self.set_name, self.cfg = object_set, set_name, cfg
+        self.kin = kin.make_params("i", range_fraction=cfg.range_fraction)
+        self._models: dict[tuple, tuple] = {}
+        self._cur = None
+        W, H = cfg.wrist_size
+        self.K_wrist = cameras.intrinsics_from_fovy(cfg.wrist_fovy, W, H)
+        self.K_helper = cameras.intrinsics_from_fovy(cfg.helper_fovy, W, H)
+        self.T_tip_cam = np.eye(4)
+        self.T_tip_cam[:3, 3] = cfg.wrist_offset
+
+    # -- models ------------------------------------------------------------------------------------------
+    def _load(self, class_ids: tuple) -> None:
+        """Make the model of a pile with these classes (slot order) current (cached per class tuple)."""
+        if class_ids not in self._models:
+            classes = [self.object_set.by_id(int(c)) for c in class_ids]
+            spec, slot_ids = scn.scene_spec(classes, options=scn.SceneOptions(timestep=self.cfg.timestep, offscreen=(640, 480)))
+            rb.add_robot(spec, tool="i")
+            rb.add_suction_welds(spec, [f"obj_{s}" for s in range(len(classes))])
+            model, info = scn.compile_scene(spec, slot_ids)
+            data = mujoco.MjData(model)
+            robot = rb.RobotIndex.from_model(model)
+            suction = Suction(model, robot)
+            monitor = ContactMonitor(model, suction)
+            renderer = srender.Renderer(model, *self.cfg.wrist_size, shadows=False)
+            self._models[class_ids] = (model, info, data, robot, suction, monitor, renderer)
+        (self.model, self.info, self.data, self.robot, self.suction, self.monitor, self.renderer) = self._models[class_ids]
+        self._cur = class_ids
+
+    def close(self) -> None:
+        for m in self._models.values():
+            m[-1].close()
+        self._models = {}
+
+    @property
+    def dt(self) -> float:
+        return float(self.model.opt.timestep)
+
+    # -- state <-> physics -------------------------------------------------------------------------------
+    _SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+    def _snapshot(self) -> np.ndarray:
+        s = np.empty(mujoco.mj_stateSize(self.model, self._SPEC))
+        mujoco.mj_getState(self.model, self.data, s, self._SPEC)
+        return s
+
+    def restore(self, state: State) -> None:
+        """Load the state's pile model and physics (weld relative pose included) into the live MjData."""
+        self._load(tuple(int(c) for c in state.class_ids))
+        mujoco.mj_setState(self.model, self.data, state.physics, self._SPEC)
+        body = int(self.info.body_ids[state.target])
+        self.model.eq_data[self.robot.welds[body]] = state.weld
+        self.suction.armed = False
+        self.suction.attached = body if self.data.eq_active[self.robot.welds[body]] else -1
+        mujoco.mj_forward(self.model, self.data)
+
+    def _poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """(8, 3) positions and (8, 4) quats of the slots (zero padded)."""
+        N = self.info.n_slots
+        pos, quat = np.zeros((ob.N_OBJECTS, 3)), np.tile([1.0, 0, 0, 0], (ob.N_OBJECTS, 1))
+        for s in range(N):
+            a = self.info.qpos_adr[s]
+            pos[s], quat[s] = self.data.qpos[a : a + 3], self.data.qpos[a + 3 : a + 7]
+        return pos, quat
+
+    def _tip(self) -> tuple[np.ndarray, np.ndarray]:
+        T = self.robot.T_world_tip(self.data)
+        return T[:3, 3].copy(), _quat(T[:3, :3])
+
+    def _set_q(self, q: np.ndarray) -> None:
+        self.data.qpos[self.robot.qpos_adr] = q
+        self.data.qvel[self.robot.dof_adr] = 0.0
+        self.data.ctrl[self.robot.actuator_ids] = q
+        mujoco.mj_forward(self.model, self.data)
+
+    def _ik(self, T: np.ndarray, key, q_seed, n_restarts: int = 1, free_axis: bool = False) -> kin.IKResult:
+        r = kin.ik(self.kin, jnp.asarray(T, jnp.float32), key, jnp.asarray(q_seed, jnp.float32),
+                   n_restarts=n_restarts, free_axis=free_axis)
+        return jax.tree_util.tree_map(np.asarray, r)
+
+    def movej(self, q_goal, timeout: float, speed: float | None = None, stop=None) -> mo.MoveResult:
+        """movej in the live physics with the suction switch and the contact monitor as callbacks."""
+        return mo.movej(self.model, self.data, self.robot, np.asarray(q_goal, np.float64), self.info.body_ids,
+                        speed=speed or self.cfg.joint_speed, timeout=timeout, callbacks=(self.suction, self.monitor),
+                        stop=stop)
+
+    # -- reset -------------------------------------------------------------------------------------------
+    def _capture(self, T_world_cam: np.ndarray, K) -> tuple[np.ndarray, np.ndarray]:
+        """World points (H, W, 3) (NaN missing) and slot labels (H, W) (-1 floor, -2 robot / nothing)."""
+        out = self.renderer.render(self.data, K, T_world_cam, rgb=False, depth=True, segmentation=True)
+        Pc = srender.depth_to_points(out.depth, K)
+        P = Pc @ T_world_cam[:3, :3].T + T_world_cam[:3, 3]
+        g = out.geom_id
+        lab = np.where(g >= 0, self.info.geom_slot[np.clip(g, 0, None)], -2)
+        lab = np.where(g == self.info.floor_geom_id, -1, lab)
+        P[lab == -2] = np.nan
+        return P, lab
+
+    def reset(self, pile: sp.Pile, key: jax.Array) -> tuple[State, ob.Observation]:
+        """Start an episode on ``pile`` (module doc); raises a ResetError subclass for unusable piles."""
+        cfg = self.cfg
+        N = len(pile.class_ids)
+        if not 1 <= N <= ob.N_OBJECTS:
+            raise ValueError(f"pile {pile.index} has {N} objects; the observation holds 1..{ob.N_OBJECTS}")
+        k_target, k_cam, k_grasp, k_obs, k_next = jax.random.split(key, 5)
+        vis = np.asarray(pile.visibility, np.float64)
+        lo, hi = cfg.visibility_range
+        cand = np.flatnonzero((vis > lo) & (vis < hi))
+        if len(cand) == 0:
+            raise NoValidTarget(f"pile {pile.index}: no object with {lo} < visibility < {hi} (visibility {np.round(vis, 3).tolist()})")
+        rng = _rng(k_target)
+        target = int(cand[rng.integers(len(cand))])
+        self._load(tuple(int(c) for c in pile.class_ids))
+        m, d, info, robot = self.model, self.data, self.info, self.robot
+        mujoco.mj_resetData(m, d)
+        for e in robot.welds.values():
+            d.eq_active[e] = 0
+        self.suction.release(d)
+        scn.set_object_poses(m, d, info, np.asarray(pile.quat), np.asarray(pile.pos) + sp.PILE_OFFSET)
+        self._set_q(Q_HOME)
+        mujoco.mj_collision(m, d)
+        for c in d.contact[: d.ncon]:
+            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+            if (np.isin(b1, robot.body_ids) or np.isin(b2, robot.body_ids)) and c.dist < 0:
+                raise RobotInCollision(f"pile {pile.index}: the robot at home touches the pile")
+        # helper camera: centroid of the target's visible points
+        eye = np.asarray(cfg.helper_eye)
+        T_help = cameras.look_at(eye, eye - [0, 0, 1.0], up=(1.0, 0, 0))
+        P, lab = self._capture(T_help, self.K_helper)
+        pts = P[lab == target]
+        if len(pts) == 0:
+            raise GraspFailed(f"pile {pile.index}: the target is not seen by the helper camera")
+        centroid = np.nanmean(pts, 0)
+        # wrist camera above the centroid, looking down (orientation of the home tip)
+        R_down = robot.T_world_tip(d)[:3, :3]
+        T_cam = np.eye(4)
+        T_cam[:3, :3], T_cam[:3, 3] = R_down, [centroid[0], centroid[1], cfg.camera_height]
+        r = None
+        for z in np.arange(cfg.camera_height, cfg.camera_height - 0.2 - 1e-9, -0.05):  # lower if out of reach
+            T_cam[2, 3] = z
+            for free in (False, True):  # then any rotation about the viewing axis
+                r = self._ik(T_cam @ np.linalg.inv(self.T_tip_cam), k_cam, Q_HOME, n_restarts=16, free_axis=free)
+                if r.success:
+                    break
+            if r.success:
+                break
+        if not r.success:
+            raise GraspFailed(f"pile {pile.index}: no IK solution for the wrist camera above {centroid.round(3)}")
+        self._set_q(r.q)
+        T_cam = robot.T_world_tip(d) @ self.T_tip_cam
+        P, lab = self._capture(T_cam, self.K_wrist)
+        normals = surface_normals(P, T_cam[:3, 3])
+        # grasp candidates: random target pixels with a normal
+        ok = (lab == target) & np.all(np.isfinite(normals), -1) & np.all(np.isfinite(P), -1)
+        pix = np.argwhere(ok)
+        if len(pix) == 0:
+            raise GraspFailed(f"pile {pile.index}: no target pixel with a surface normal in the wrist capture")
+        rng = _rng(k_grasp)
+        pick = pix[rng.choice(len(pix), size=min(cfg.grasp_tries, len(pix)), replace=False)]
+        checker = pl.CollisionChecker(m, d, clearance=0.0)
+        target_body = int(info.body_ids[target])
+        robot_bodies = [int(b) for b in robot.body_ids]
+        keys = jax.random.split(k_grasp, len(pick))
+        q_cam = r.q
+        chosen = None
+        for (v, u), kk in zip(pick, keys):
+            p, n = P[v, u], normals[v, u]
+            T = np.eye(4)
+            T[:3, :3], T[:3, 3] = _frame_with_z(n), p - cfg.approach_back * n
+            g = self._ik(T, kk, q_cam, n_restarts=16, free_axis=True)
+            if not g.success:
+                continue
+            allowed = [(b, target_body) for b in robot_bodies]
+            if checker.is_valid(g.q, None, allowed):
+                chosen = (g.q, p, n)
+                break
+        if chosen is None:
+            raise GraspFailed(f"pile {pile.index}: none of {len(pick)} grasp candidates is reachable and collision free")
+        q_pre, p, n = chosen
+        self._set_q(q_pre)
+        Tg = robot.T_world_tip(d)
+        Tg[:3, 3] = p + cfg.approach_depth * n
+        g = self._ik(Tg, keys[0], q_pre, n_restarts=1)
+        self.suction.arm()
+        self.monitor.reset()
+        self.movej(g.q, timeout=3.0, speed=cfg.approach_speed, stop=lambda: self.suction.attached >= 0)
+        if self.suction.attached != target_body:
+            raise GraspFailed(f"pile {pile.index}: suction did not engage on the target (attached body "
+                              f"{self.suction.attached})")
+        self.suction.armed = False
+        self.data.ctrl[robot.actuator_ids] = robot.arm_q(d)  # hold here
+        tip_pos, tip_quat = self._tip()
+        hm, mask = heightmap_from_points(P[np.isfinite(P[..., 0])], lab[np.isfinite(P[..., 0])], target, tip_pos[:2],
+                                         ob.HEIGHTMAP_SIZE, ob.HEIGHTMAP_RESOLUTION)
+        pos, quat = self._poses()
+        present = np.arange(ob.N_OBJECTS) < N
+        cls8 = np.full(ob.N_OBJECTS, ob.CLASS_IDS[0], np.int32)
+        cls8[:N] = sp.thesis_ids(pile.class_ids, self.set_name)
+        vis8 = np.zeros(ob.N_OBJECTS, np.float32)
+        vis8[:N] = vis
+        obs = ob.make_observation(k_obs, cls8, pos, quat, target, vis8, tip_pos, tip_quat, hm, mask,
+                                  cfg.noise_scale, cfg.miss_threshold, present=present)
+        state = State(int(pile.index), np.asarray(pile.class_ids, np.int32), target, self._snapshot(),
+                      m.eq_data[robot.welds[target_body]].copy(), 0, False, np.zeros(N), np.zeros(N), obs, k_next)
+        return state, obs
+
+    # -- step --------------------------------------------------------------------------------------------
+    def lift_and_home(self) -> tuple[list[mo.MoveResult], bool]:
+        """Lift +lift_dz world z (orientation held, IK failures skipped) up to lift_max times until the tip is
+        above lift_until, then go home. Returns (motions, home reached)."""
+        cfg, moves = self.cfg, []
+        key = jax.random.PRNGKey(0)
+        for _ in range(cfg.lift_max):
+            T = self.robot.T_world_tip(self.data)
+            if T[2, 3] > cfg.lift_until:
+                break
+            T[2, 3] += cfg.lift_dz
+            key, k = jax.random.split(key)
+            r = self._ik(T, k, self.robot.arm_q(self.data))
+            if r.success:
+                moves.append(self.movej(r.q, cfg.lift_timeout))
+        home = self.movej(Q_HOME, cfg.lift_timeout)
+        moves.append(home)
+        return moves, home.reached
+
+    def step(self, state: State, action_index: int, terminate: bool | int = False):
+        """One motion (module doc). Returns (state, obs, reward, done, info)."""
+        if state.done:
+            raise ValueError("step: the episode is done; call reset")
+        a = int(action_index)
+        if not 0 <= a < act.N_MOTIONS:
+            raise ValueError(f"action_index must be in [0, {act.N_MOTIONS}), got {action_index}")
+        cfg = self.cfg
+        self.restore(state)
+        self.monitor.reset()
+        k_ik, k_next = jax.random.split(state.key)
+        terminate = bool(terminate) or state.step + 1 >= cfg.max_steps
+        T = self.robot.T_world_tip(self.data)
+        T_goal = np.asarray(act.apply_motion_index(jnp.asarray(T, jnp.float32), a), np.float64)
+        r = self._ik(T_goal, k_ik, self.robot.arm_q(self.data))
+        info = {"ik_success": bool(r.success), "action": a, "terminated": False, "extracted": False,
+                "reached": False, "commanded_tip": T_goal}
+        if not r.success:
+            traj = mo.object_positions(self.data, self.info.body_ids)[None]
+            reward, done = -1.0, True
+        else:
+            mv = self.movej(r.q, cfg.step_timeout)
+            moves = [mv]
+            info["reached"] = mv.reached
+            info["tip_after_motion"] = self.robot.T_world_tip(self.data)
+            done = terminate
+            if terminate:
+                lift, home = self.lift_and_home()
+                moves += lift
+                info.update(terminated=True, home_reached=home,
+                            extracted=bool(self.data.xpos[self.info.body_ids[state.target]][2] > 0.2))
+            traj = mo.join([x.trajectory for x in moves])
+            keep = np.arange(len(state.class_ids)) != state.target
+            reward = -float(mo.path_lengths(traj)[keep].sum()) + (1.0 if terminate else 0.0)
+        path = state.path + mo.path_lengths(traj)
+        peak = np.maximum(state.peak_speed, mo.peak_speeds(traj, self.dt))
+        info.update(trajectory=traj, path_length=mo.path_lengths(traj), penetrations=self.monitor.summary(),
+                    dt=self.dt)
+        if done:
+            keep = np.arange(len(path)) != state.target
+            info["metrics"] = {"translation": float(path[keep].sum()), "max_speed": float(peak[keep].sum())}
+        pos, quat = self._poses()
+        tip_pos, tip_quat = self._tip()
+        obs = ob.update_observation(state.obs, pos, quat, tip_pos, tip_quat)
+        new = dataclasses.replace(state, physics=self._snapshot(), step=state.step + 1, done=done, path=path,
+                                  peak_speed=peak, obs=obs, key=k_next)
+        return new, obs, float(reward), bool(done), info
+
+    def valid_motions(self, state: State) -> np.ndarray:
+        """(486,) bool: motions whose IK (one seed, the current q) succeeds (the agent's action filter)."""
+        self.restore(state)
+        T = self.robot.T_world_tip(self.data)
+        Ts = np.asarray(act.apply_motion_index(jnp.asarray(T, jnp.float32)[None], jnp.arange(act.N_MOTIONS)))
+        r = self._ik(Ts, state.key, np.broadcast_to(self.robot.arm_q(self.data), (act.N_MOTIONS, 7)))
+        return np.asarray(r.success, bool)
