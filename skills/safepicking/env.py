@@ -13,8 +13,8 @@ camera pose, no reachable collision-free grasp among 10 tries, or suction did no
 Reset: target uniform among objects with 0.2 < visibility < 0.9; the pile is placed at its saved poses + (0.5, 0, 0)
 (no settling); a top camera at (0.5, 0, 0.7) (60 deg) gives the centroid of the target's visible points; IK puts the
 wrist camera (on the tip at (0, -0.05, -0.1) in the tip frame, looking along tip z; 320 x 240, vertical fov 42 deg)
-at (centroid x, y, 0.7) looking down (teleport; out of reach: any rotation about the view axis, then 5 cm lower,
-down to 0.5 m); that one RGB-D-segmentation capture gives the point cloud for the
+at (centroid x, y, 0.7) looking down, any rotation about the view axis (teleport; out of reach: 5 cm lower, down
+to 0.5 m); that one RGB-D-segmentation capture gives the point cloud for the
 heightmap and the grasp candidates. Grasp: up to 10 random target pixels with normals (neighbours 2 px away,
 pointing into the surface); tip at the surface point with tip z = inward normal, yaw free (IK); a candidate whose
 arm hits the floor or a non-target object (``skills.planning.CollisionChecker``, 1 cm before contact) is rejected;
@@ -283,7 +283,7 @@ class PickingEnv:
 
     def movej(self, q_goal, timeout: float, speed: float | None = None, stop=None) -> mo.MoveResult:
         """movej in the live physics with the suction switch and the contact monitor as callbacks."""
-        return mo.movej(self.model, self.data, self.robot, np.asarray(q_goal, np.float64), self.info.body_ids,
+        return mo.movej(self.model, self.data, self.robot, np.asarray(q_goal, np.float64), self.info.qpos_adr,
                         speed=speed or self.cfg.joint_speed, timeout=timeout, callbacks=(self.suction, self.monitor),
                         stop=stop)
 
@@ -340,11 +340,8 @@ class PickingEnv:
         T_cam[:3, :3], T_cam[:3, 3] = R_down, [centroid[0], centroid[1], cfg.camera_height]
         r = None
         for z in np.arange(cfg.camera_height, cfg.camera_height - 0.2 - 1e-9, -0.05):  # lower if out of reach
-            T_cam[2, 3] = z
-            for free in (False, True):  # then any rotation about the viewing axis
-                r = self._ik(T_cam @ np.linalg.inv(self.T_tip_cam), k_cam, Q_HOME, n_restarts=16, free_axis=free)
-                if r.success:
-                    break
+            T_cam[2, 3] = z  # the tip is 0.1 m below the camera on its axis: yaw-free IK on the tip is yaw-free here
+            r = self._ik(T_cam @ np.linalg.inv(self.T_tip_cam), k_cam, Q_HOME, n_restarts=16, free_axis=True)
             if r.success:
                 break
         if not r.success:
@@ -392,6 +389,7 @@ class PickingEnv:
                               f"{self.suction.attached})")
         self.suction.armed = False
         self.data.ctrl[robot.actuator_ids] = robot.arm_q(d)  # hold here
+        mujoco.mj_forward(m, d)
         tip_pos, tip_quat = self._tip()
         hm, mask = heightmap_from_points(P[np.isfinite(P[..., 0])], lab[np.isfinite(P[..., 0])], target, tip_pos[:2],
                                          ob.HEIGHTMAP_SIZE, ob.HEIGHTMAP_RESOLUTION)
@@ -433,18 +431,30 @@ class PickingEnv:
         a = int(action_index)
         if not 0 <= a < act.N_MOTIONS:
             raise ValueError(f"action_index must be in [0, {act.N_MOTIONS}), got {action_index}")
+        state, obs, reward, done, info = self.step_motion(state, act.MOTIONS[a], terminate)
+        info["action"] = a
+        return state, obs, reward, done, info
+
+    def step_motion(self, state: State, motion, terminate: bool | int = False):
+        """:meth:`step` with any motion (6,) = (dx, dy, dz m, roll, pitch, yaw rad), world frame at the tip (the
+        table rows are the agent's actions; other motions serve tests and scripted policies)."""
+        if state.done:
+            raise ValueError("step: the episode is done; call reset")
+        motion = np.asarray(motion, np.float32)
+        if motion.shape != (6,) or not np.all(np.isfinite(motion)):
+            raise ValueError(f"motion must be a finite (6,) vector (dx, dy, dz, roll, pitch, yaw), got {motion}")
         cfg = self.cfg
         self.restore(state)
         self.monitor.reset()
         k_ik, k_next = jax.random.split(state.key)
         terminate = bool(terminate) or state.step + 1 >= cfg.max_steps
         T = self.robot.T_world_tip(self.data)
-        T_goal = np.asarray(act.apply_motion_index(jnp.asarray(T, jnp.float32), a), np.float64)
+        T_goal = np.asarray(act.apply_action(jnp.asarray(T, jnp.float32), jnp.asarray(motion)), np.float64)
         r = self._ik(T_goal, k_ik, self.robot.arm_q(self.data))
-        info = {"ik_success": bool(r.success), "action": a, "terminated": False, "extracted": False,
+        info = {"ik_success": bool(r.success), "terminated": False, "extracted": False, "tip_before": T,
                 "reached": False, "commanded_tip": T_goal}
         if not r.success:
-            traj = mo.object_positions(self.data, self.info.body_ids)[None]
+            traj = mo.object_positions(self.data, self.info.qpos_adr)[None]
             reward, done = -1.0, True
         else:
             mv = self.movej(r.q, cfg.step_timeout)

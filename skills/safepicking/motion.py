@@ -9,8 +9,9 @@ authors (PyBullet sets the target to ``q_measured + 0.005 unit(...)``): we advan
 measured joints, so the commanded joint speed is exactly ``speed`` whatever the servo lag.
 
 Every physics step calls ``callbacks`` (suction switch, ``skills.execution.ContactMonitor``) and appends the world
-positions of the object bodies (body-frame origins, ``data.xpos``) to the trajectory, so path lengths and speeds can
-be recomputed from what is returned. Units: rad, rad/s, s, m.
+positions of the object bodies (body-frame origins, from qpos) to the trajectory, so path lengths and speeds can
+be recomputed from what is returned. ``qpos_adr``: the objects' free-joint qpos addresses
+(``SceneInfo.qpos_adr``); ``data`` is mj_forward-ed at the end, so its poses match the final state. Units: rad, rad/s, s, m.
 """
 
 from __future__ import annotations
@@ -35,12 +36,13 @@ class MoveResult:
     error: float
 
 
-def object_positions(data: mujoco.MjData, body_ids: np.ndarray) -> np.ndarray:
-    """(S, 3) world positions of the body-frame origins of ``body_ids``."""
-    return data.xpos[body_ids].copy()
+def object_positions(data: mujoco.MjData, qpos_adr: np.ndarray) -> np.ndarray:
+    """(S, 3) world positions of the free bodies whose free joints start at ``qpos_adr`` (their body-frame
+    origins; read from qpos, so they are the state after the last step, not its kinematics before it)."""
+    return data.qpos[np.asarray(qpos_adr)[:, None] + np.arange(3)].copy()
 
 
-def movej(model: mujoco.MjModel, data: mujoco.MjData, robot, q_goal, body_ids: np.ndarray, *, speed: float = 1.2,
+def movej(model: mujoco.MjModel, data: mujoco.MjData, robot, q_goal, qpos_adr: np.ndarray, *, speed: float = 1.2,
           timeout: float = 4.0, tol: float = 0.01, callbacks: Sequence[Callable] = (),
           stop: Callable[[], bool] | None = None) -> MoveResult:
     """Joint motion of ``robot`` (``sim.robot.RobotIndex``) to ``q_goal`` (7,) rad at ``speed`` rad/s (module doc).
@@ -53,7 +55,7 @@ def movej(model: mujoco.MjModel, data: mujoco.MjData, robot, q_goal, body_ids: n
     dt = model.opt.timestep
     inc = speed * dt
     ref = robot.arm_q(data)
-    traj = [object_positions(data, body_ids)]
+    traj = [object_positions(data, qpos_adr)]
     n_max = int(np.ceil(timeout / dt))
     reached = False
     n = 0
@@ -65,12 +67,13 @@ def movej(model: mujoco.MjModel, data: mujoco.MjData, robot, q_goal, body_ids: n
         mujoco.mj_step(model, data)
         for cb in callbacks:
             cb(model, data)
-        traj.append(object_positions(data, body_ids))
+        traj.append(object_positions(data, qpos_adr))
         if dist <= inc and np.max(np.abs(robot.arm_q(data) - q_goal)) < tol:
             reached = True
             break
         if stop is not None and stop():
             break
+    mujoco.mj_forward(model, data)  # poses (xpos, site_xpos) of the final qpos
     err = float(np.max(np.abs(robot.arm_q(data) - q_goal)))
     return MoveResult(reached, n, n * dt, np.stack(traj), err)
 

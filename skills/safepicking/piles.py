@@ -170,7 +170,7 @@ def load_piles(folder, ids: Iterable[int] | None = None) -> dict[int, Pile]:
             for r in rows:
                 out[int(idx[r])] = Pile(int(idx[r]), z["class_ids"][r].astype(np.int32), z["quat"][r].astype(np.float64),
                                         z["pos"][r].astype(np.float64), z["visibility"][r].astype(np.float32),
-                                        bool(z["stable"][r]))
+                                        bool(z["stable"][r]))  # same fields as from_result
     if want is not None:
         missing = sorted(want - set(out))
         if missing:
@@ -180,6 +180,14 @@ def load_piles(folder, ids: Iterable[int] | None = None) -> dict[int, Pile]:
                 f"requested: {have if len(str(have)) < 200 else str(have)[:200]}); generate them with "
                 f"generate_to_folder(out, n) using n > {max(missing)}, or ask for ids that exist.")
     return out
+
+
+def from_result(res: piles.PileResult) -> dict[int, Pile]:
+    """{pile id: Pile} of a PileResult (e.g. from :func:`generate`)."""
+    return {int(res.index[b]): Pile(int(res.index[b]), np.asarray(res.class_ids[b], np.int32),
+                                    np.asarray(res.quat[b], np.float64), np.asarray(res.pos[b], np.float64),
+                                    np.asarray(res.visibility[b], np.float32), bool(res.stable[b]))
+            for b in range(len(res.index))}
 
 
 def manifest(folder) -> dict:

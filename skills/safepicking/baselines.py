@@ -1,0 +1,104 @@
+"""SafePicking planned baselines (design section 3) on the same episodes as the learned policy: start from the
+``State`` that ``PickingEnv.reset`` returned (same pile, target and grasp) and extract the target.
+
+* :func:`naive`: one movej straight to the home joints (5 s timeout).
+* :func:`heuristic`: 5 IK waypoints of +0.05 m world z (orientation held, IK seeded from the current q, failures
+  skipped), each a movej, then home.
+* :func:`rrt_connect`: OMPL RRT-Connect (``skills.planning.plan``) in joint space from the current q to home, 96 %
+  joint ranges, 1 s solve + simplification; obstacles = the floor and the non-target objects at their poses in the
+  state (ground truth: the noise-free setting), the grasped target attached at its pose in the tip frame and
+  allowed to penetrate robot / obstacles by up to d, tried as d = 0, 0.01 .. 0.05 m (the grasped object starts in
+  contact; :class:`TolerantChecker`); the first d that plans wins, all fail -> straight home. The waypoints run as
+  movej in the real physics.
+
+Each returns a dict: ``metrics`` {translation (m), max_speed (m/s)} of the non-target objects over the whole
+motion (``motion.extraction_metrics``), ``trajectory`` (T, N, 3), ``reached`` (home reached), ``extracted``
+(target above 0.2 m at the end), ``penetrations`` (``ContactMonitor``), ``dt`` and method-specific keys.
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from skills import planning as pl
+from skills.safepicking import motion as mo
+from skills.safepicking.env import Q_HOME, PickingEnv, State
+
+NAIVE_TIMEOUT = 5.0  # s
+RRT_TOLERANCES = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05)  # m of penetration allowed to the attached object
+
+
+def _finish(env: PickingEnv, state: State, moves: list, **extra) -> dict:
+    traj = mo.join([m.trajectory for m in moves])
+    z = float(env.data.xpos[env.info.body_ids[state.target]][2])
+    return {"metrics": mo.extraction_metrics(traj, env.dt, state.target), "trajectory": traj,
+            "reached": bool(moves[-1].reached), "extracted": z > 0.2, "penetrations": env.monitor.summary(),
+            "dt": env.dt, **extra}
+
+
+def naive(env: PickingEnv, state: State) -> dict:
+    """Straight joint motion to home."""
+    env.restore(state)
+    env.monitor.reset()
+    return _finish(env, state, [env.movej(Q_HOME, NAIVE_TIMEOUT)])
+
+
+def heuristic(env: PickingEnv, state: State, n_up: int = 5, dz: float = 0.05) -> dict:
+    """Straight-up waypoints (+dz world z, orientation held) then home."""
+    env.restore(state)
+    env.monitor.reset()
+    moves, key, skipped = [], jax.random.PRNGKey(0), 0
+    T = env.robot.T_world_tip(env.data)
+    for _ in range(n_up):
+        T = T.copy()
+        T[2, 3] += dz
+        key, k = jax.random.split(key)
+        r = env._ik(T, k, env.robot.arm_q(env.data))
+        if r.success:
+            moves.append(env.movej(r.q, env.cfg.step_timeout))
+        else:
+            skipped += 1
+    moves.append(env.movej(Q_HOME, env.cfg.lift_timeout))
+    return _finish(env, state, moves, ik_skipped=skipped)
+
+
+class TolerantChecker(pl.CollisionChecker):
+    """``CollisionChecker`` (zero clearance) whose attached-object contacts count only when they penetrate deeper
+    than ``tolerance`` m (the authors' negative distance margin); robot contacts count as usual."""
+
+    def __init__(self, model, data, tolerance: float):
+        super().__init__(model, data, clearance=0.0)
+        if tolerance < 0:
+            raise ValueError(f"tolerance must be >= 0 m, got {tolerance}")
+        self.tolerance = float(tolerance)
+
+    def _collisions(self, q, attached, allowed, first_only):
+        cols = super()._collisions(q, attached, allowed, False)
+        if attached is not None:
+            cols = [c for c in cols if not (attached.body in (c.body1, c.body2) and c.dist > -self.tolerance)]
+        return cols[:1] if first_only else cols
+
+
+def rrt_connect(env: PickingEnv, state: State, timeout: float = 1.0, seed: int = 1) -> dict:
+    """RRT-Connect to home with growing penetration tolerance for the held object; straight home if all fail."""
+    env.restore(state)
+    env.monitor.reset()
+    att = env.suction.attachment(env.data)
+    q0 = env.robot.arm_q(env.data)
+    res, tol_used = None, None
+    for tol in RRT_TOLERANCES:
+        chk = TolerantChecker(env.model, env.data, tol)
+        res = pl.plan(chk, q0, Q_HOME, attached=att, timeout=timeout, seed=seed)
+        if res.success:
+            tol_used = tol
+            break
+    if res is None or not res.success:
+        moves = [env.movej(Q_HOME, NAIVE_TIMEOUT)]
+        return _finish(env, state, moves, planned=False, tolerance=None, message=res.message if res else "")
+    moves = [env.movej(q, env.cfg.lift_timeout) for q in res.path[1:]]
+    return _finish(env, state, moves, planned=True, tolerance=tol_used, waypoints=int(len(res.path)),
+                   planning_time=res.planning_time)
+
+
+METHODS = {"naive": naive, "heuristic": heuristic, "rrt_connect": rrt_connect}

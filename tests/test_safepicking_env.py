@@ -1,0 +1,197 @@
+"""SafePicking native-MuJoCo environment, pile set and baselines (tiny piles of 4 primitives, real physics and
+rendering)."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from mf import geometry as geo
+from skills.safepicking import actions as act
+from skills.safepicking import baselines as bl
+from skills.safepicking import env as E
+from skills.safepicking import piles as sp
+
+N_OBJ = 4
+N_PILES = 6
+
+
+@pytest.fixture(scope="module")
+def oset():
+    return sp.object_set("primitives")
+
+
+@pytest.fixture(scope="module")
+def pile_set(oset):
+    params = dataclasses.replace(sp.DEFAULT_PARAMS, objects_per_pile=N_OBJ)
+    return sp.from_result(sp.generate(oset, range(N_PILES), seed=0, params=params, nthread=1))
+
+
+@pytest.fixture(scope="module")
+def env(oset):
+    e = E.PickingEnv(oset)
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def episode(env, pile_set):
+    """(pile, key, state, obs) of the first pile that resets."""
+    for i, pile in pile_set.items():
+        try:
+            key = jax.random.PRNGKey(i)
+            state, obs = env.reset(pile, key)
+            return pile, key, state, obs
+        except E.ResetError:
+            continue
+    pytest.fail("no pile of the tiny set could be reset")
+
+
+def _path(traj):  # independent recomputation: loop over physics steps
+    total = np.zeros(traj.shape[1])
+    for t in range(1, len(traj)):
+        total += np.sqrt(((traj[t] - traj[t - 1]) ** 2).sum(-1))
+    return total
+
+
+def test_piles_with_replacement(oset):
+    params = dataclasses.replace(sp.DEFAULT_PARAMS, objects_per_pile=8)
+    ids = [sp.draw_classes(oset, 8, 0, i) for i in range(50)]
+    assert all(set(c.tolist()) <= set(oset.ids) for c in ids)
+    assert all(len(set(c.tolist())) < 8 for c in ids)  # 8 draws from 7 classes: repeats (impossible without)
+    np.testing.assert_array_equal(ids[3], sp.draw_classes(oset, 8, 0, 3))  # pile i from (seed, i) only
+    spec = sp.sample_specs(oset, sp.copies_set(oset, 8), [3], 0, params)
+    assert sorted((spec.class_ids[0] % sp.COPY_STRIDE).tolist()) == sorted(ids[3].tolist())
+    assert len(set(spec.class_ids[0].tolist())) == 8  # distinct copy slots
+    assert sorted(sp.thesis_ids(oset.ids).tolist()) == sorted(sp.THESIS_IDS)
+
+
+def test_pile_folder_roundtrip_and_errors(oset, tmp_path):
+    params = dataclasses.replace(sp.DEFAULT_PARAMS, objects_per_pile=2)
+    out = sp.generate_to_folder(tmp_path / "p", 3, batch=2, params=params)
+    loaded = sp.load_piles(out)
+    assert sorted(loaded) == [0, 1, 2]
+    direct = sp.from_result(sp.generate(oset, [2], 0, params, nthread=1))[2]
+    np.testing.assert_allclose(loaded[2].pos, direct.pos, atol=1e-6)
+    np.testing.assert_array_equal(loaded[2].class_ids, direct.class_ids)
+    with pytest.raises(FileNotFoundError, match="generate_to_folder"):
+        sp.load_piles(tmp_path / "nope")
+    with pytest.raises(KeyError, match=r"\[7\]"):
+        sp.load_piles(out, ids=[1, 7])
+
+
+def test_no_valid_target_is_counted(env, pile_set):
+    lo, hi = env.cfg.visibility_range
+    expected = sum(not np.any((p.visibility > lo) & (p.visibility < hi)) for p in pile_set.values())
+    counted = 0
+    for p in pile_set.values():
+        if not np.any((p.visibility > lo) & (p.visibility < hi)):
+            with pytest.raises(E.NoValidTarget):
+                env.reset(p, jax.random.PRNGKey(0))
+            counted += 1
+    lone = dataclasses.replace(next(iter(pile_set.values())), visibility=np.ones(N_OBJ, np.float32))
+    with pytest.raises(E.NoValidTarget, match="visibility"):
+        env.reset(lone, jax.random.PRNGKey(0))
+    assert counted == expected
+
+
+def test_reset_grasps_target(env, episode):
+    pile, _, state, obs = episode
+    lo, hi = env.cfg.visibility_range
+    assert lo < pile.visibility[state.target] < hi
+    env.restore(state)
+    assert env.suction.attached == int(env.info.body_ids[state.target])
+    assert obs.heightmap.shape == (128, 128) and float(obs.maskmap.sum()) > 0
+    tip = env.robot.T_world_tip(env.data)[:3, 3]
+    np.testing.assert_allclose(np.asarray(obs.origin_xy), tip[:2], atol=1e-5)
+    # the heightmap's target cells lie around the grasp point (it is centred on the tip xy)
+    r, c = np.nonzero(np.asarray(obs.maskmap))
+    assert np.min(np.hypot(r - 63.5, c - 63.5)) * 0.004 < 0.03
+    assert np.asarray(obs.grasp_flags)[state.target] == 1 and np.asarray(obs.object_valid).sum() == N_OBJ
+
+
+def test_action_moves_tip_by_commanded_motion(env, episode):
+    _, _, state, _ = episode
+    motion = np.array([0.0, 0.05, 0.05, 0.0, 0.0, act.ANGLES[2]])
+    a = int(act.motion_index(motion))
+    s1, _, _, done, info = env.step(state, a, False)
+    assert info["ik_success"] and info["reached"] and not done
+    T0, T1 = info["tip_before"], info["tip_after_motion"]
+    # commanded world-frame motion: translation within 15 mm, rotation within 3 deg (servo tracking, held load)
+    np.testing.assert_allclose(T1[:3, 3] - T0[:3, 3], motion[:3], atol=0.015)
+    R_cmd = np.asarray(act.delta_rotation(motion.astype(np.float32))) @ T0[:3, :3]
+    ang = float(geo.rotation_angle(R_cmd.T @ T1[:3, :3]))
+    assert np.rad2deg(ang) < 3.0
+    env.restore(s1)
+    np.testing.assert_allclose(env.robot.T_world_tip(env.data), T1, atol=1e-9)
+
+
+def test_reward_equals_recomputed_path_lengths(env, episode):
+    _, _, state, _ = episode
+    keep = np.arange(N_OBJ) != state.target
+    trajs = []
+    s = state
+    for k, (a, term) in enumerate([(int(act.motion_index(np.array([0.05, 0, 0.05, 0, 0, 0]))), False),
+                                   (act.ZERO_MOTION, True)]):
+        s, _, reward, done, info = env.step(s, a, term)
+        traj = info["trajectory"]
+        assert traj.shape[1:] == (N_OBJ, 3) and len(traj) > 2
+        trajs.append(traj)
+        np.testing.assert_allclose(reward, -_path(traj)[keep].sum() + (1.0 if term else 0.0), rtol=1e-9, atol=1e-12)
+        assert done == term
+        assert isinstance(info["penetrations"], dict)
+    assert info["terminated"] and info["extracted"] and info["home_reached"]
+    all_path = sum(_path(t) for t in trajs)
+    peak = np.max([np.linalg.norm(np.diff(t, axis=0), axis=-1).max(0) / info["dt"] for t in trajs], 0)
+    np.testing.assert_allclose(info["metrics"]["translation"], all_path[keep].sum(), rtol=1e-9)
+    np.testing.assert_allclose(info["metrics"]["max_speed"], peak[keep].sum(), rtol=1e-9)
+    with pytest.raises(ValueError, match="done"):
+        env.step(s, 0, False)
+
+
+def test_fifth_step_forces_terminate(env, episode):
+    _, _, state, _ = episode
+    s = state
+    for k in range(5):
+        s, _, reward, done, info = env.step(s, act.ZERO_MOTION, False)
+        if k < 4:
+            assert not done and reward <= 0
+    assert done and info["terminated"] and reward > 0
+
+
+def test_invalid_ik_gives_minus_one(env, episode):
+    _, _, state, _ = episode
+    s, _, reward, done, info = env.step_motion(state, np.array([2.0, 0.0, 0.0, 0.0, 0.0, 0.0]), False)
+    assert not info["ik_success"] and reward == -1.0 and done and "metrics" in info
+
+
+def test_same_seed_same_episode(env, episode):
+    pile, key, state, obs = episode
+    s2, obs2 = env.reset(pile, key)
+    assert s2.target == state.target
+    np.testing.assert_allclose(s2.physics, state.physics, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(obs2.heightmap), np.asarray(obs.heightmap))
+    acts = [int(act.motion_index(np.array([-0.05, 0, 0.05, act.ANGLES[0], 0, 0]))), act.ZERO_MOTION]
+    rewards = []
+    for s in (state, s2):
+        r = []
+        for a in acts:
+            s, _, rew, _, _ = env.step(s, a, False)
+            r.append(rew)
+        rewards.append(r)
+    np.testing.assert_allclose(rewards[0], rewards[1], rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("method", ["naive", "heuristic", "rrt_connect"])
+def test_baselines_finite_metrics(env, episode, method):
+    _, _, state, _ = episode
+    out = bl.METHODS[method](env, state)
+    m = out["metrics"]
+    assert np.isfinite(m["translation"]) and np.isfinite(m["max_speed"]) and m["translation"] >= 0
+    keep = np.arange(N_OBJ) != state.target
+    traj = out["trajectory"]
+    np.testing.assert_allclose(m["translation"], _path(traj)[keep].sum(), rtol=1e-9)
+    sp_ = np.array([[np.linalg.norm(traj[t, j] - traj[t - 1, j]) for j in range(N_OBJ)] for t in range(1, len(traj))])
+    np.testing.assert_allclose(m["max_speed"], (sp_.max(0) / out["dt"])[keep].sum(), rtol=1e-9)
+    assert out["reached"] and out["extracted"]
