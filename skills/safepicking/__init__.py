@@ -1,16 +1,22 @@
 """SafePicking (Wada, James, Davison, ICRA 2022; thesis ch. 4): learning to extract a target from a pile safely.
 
-Pure-JAX learning parts (the MuJoCo environment lives elsewhere):
+Pure-JAX learning parts:
   actions      -- the 486 world-frame tip motions x terminate flag (Q layout (..., 486, 2)) and their application
   observation  -- observation pytree, object encoding, pose-noise and misdetection model, ee history
   qnet         -- FusionNet ("Pose+Raw"), PoseNet ("Pose-only") and ConvNet ("Raw-only") Q networks (flax linen)
   replay       -- prioritized replay buffer as a functional pytree
   dqn          -- 1-step DQN: Huber TD loss with PER weights, Adam, Polyak target, epsilon-greedy over valid motions
+
+Native MuJoCo environment:
+  piles        -- the pile set (8 objects, 7 classes drawn with replacement), folder loader, train / test ids
+  motion       -- movej with per-physics-step object trajectories; extraction metrics
+  env          -- PickingEnv: reset (target, wrist capture, heightmap, suction grasp) / step (IK, movej, reward)
+  baselines    -- naive, heuristic and RRT-Connect extraction on the same episodes
 """
 
 import importlib
 
-_MODULES = ("actions", "observation", "qnet", "replay", "dqn")
+_MODULES = ("actions", "observation", "qnet", "replay", "dqn", "piles", "motion", "env", "baselines")
 __all__ = list(_MODULES)
 
 

@@ -13,8 +13,8 @@ camera pose, no reachable collision-free grasp among 10 tries, or suction did no
 Reset: target uniform among objects with 0.2 < visibility < 0.9; the pile is placed at its saved poses + (0.5, 0, 0)
 (no settling); a top camera at (0.5, 0, 0.7) (60 deg) gives the centroid of the target's visible points; IK puts the
 wrist camera (on the tip at (0, -0.05, -0.1) in the tip frame, looking along tip z; 320 x 240, vertical fov 42 deg)
-at (centroid x, y, 0.7) looking down, any rotation about the view axis (teleport; out of reach: 5 cm lower, down
-to 0.5 m); that one RGB-D-segmentation capture gives the point cloud for the
+at (centroid x, y, 0.7) looking down (teleport; out of reach: yaw-free tip IK, which puts the camera within 5 cm
+of that point, then 5 cm lower, down to 0.5 m); that one RGB-D-segmentation capture gives the point cloud for the
 heightmap and the grasp candidates. Grasp: up to 10 random target pixels with normals (neighbours 2 px away,
 pointing into the surface); tip at the surface point with tip z = inward normal, yaw free (IK); a candidate whose
 arm hits the floor or a non-target object (``skills.planning.CollisionChecker``, 1 cm before contact) is rejected;
@@ -340,8 +340,13 @@ class PickingEnv:
         T_cam[:3, :3], T_cam[:3, 3] = R_down, [centroid[0], centroid[1], cfg.camera_height]
         r = None
         for z in np.arange(cfg.camera_height, cfg.camera_height - 0.2 - 1e-9, -0.05):  # lower if out of reach
-            T_cam[2, 3] = z  # the tip is 0.1 m below the camera on its axis: yaw-free IK on the tip is yaw-free here
-            r = self._ik(T_cam @ np.linalg.inv(self.T_tip_cam), k_cam, Q_HOME, n_restarts=16, free_axis=True)
+            T_cam[2, 3] = z
+            # full pose from the home seed; else the tip yaw-free with restarts (the camera then lies on a 5 cm
+            # circle about the tip axis, near the centroid)
+            for n_restarts, free in ((1, False), (16, True)):
+                r = self._ik(T_cam @ np.linalg.inv(self.T_tip_cam), k_cam, Q_HOME, n_restarts=n_restarts, free_axis=free)
+                if r.success:
+                    break
             if r.success:
                 break
         if not r.success:
