@@ -39,7 +39,7 @@ PRNG key. ``step`` restores the physics from the state, so a state can be steppe
 Differences from the authors (PyBullet): renders use the visual meshes (primitives: equal to their hulls; YCB:
 the scans), not convex collision copies; robot pixels are dropped from the point cloud; the helper camera renders
 at the wrist size 320 x 240 (its field of view is 60 deg vertically) instead of 128 x 128; grasp approach is a
-straight joint move stopped by the suction instead of 1 mm steps; timestep 2 ms (``EnvConfig.timestep``) with the
+straight joint move stopped by the suction instead of 1 mm steps; timestep 4 ms (``EnvConfig.timestep``) with the
 per-step joint increment scaled to 1.2 rad/s. The heightmap here is a numpy max-height grid over the capture's
 world points (:func:`heightmap_from_points`): a stand-in for ``skills/safepicking/heightmap.py``, swap it there.
 Units: m, rad, s; quaternions (w, x, y, z).
@@ -90,7 +90,7 @@ class GraspFailed(ResetError):
 class EnvConfig:
     """Environment settings (SI units, design section 1)."""
 
-    timestep: float = 0.002  # s, physics step
+    timestep: float = 0.004  # s, physics step (the scene default, as the piles were settled with)
     joint_speed: float = 1.2  # rad/s (joint-space norm) of every movej
     step_timeout: float = 4.0  # s per motion step
     lift_timeout: float = 6.0  # s per lift waypoint and for homing
