@@ -27,7 +27,7 @@ id ``c + COPY_STRIDE * k``, same geometry and mass), pile i draws its classes i.
 ``piles.sample_pile_specs`` on exactly those copies gives the drop layout; ``piles.PileGenerator.run`` settles and
 measures. Saved class ids are the object-class ids (copies folded back).
 
-Storage: the gen_piles layout (``piles_{k:05d}.npz`` shards of ``PileResult`` arrays + ``manifest.json`` via
+Storage (CLI: ``experiments/gen_safepicking_piles.py``): the gen_piles layout (``piles_{k:05d}.npz`` shards of ``PileResult`` arrays + ``manifest.json`` via
 ``sim.io.ShardedOutput``), written by :func:`generate_to_folder` (resumable: finished shards are skipped) and read
 by :func:`load_piles` (folder -> {pile id: Pile}). Split: ids 0-8999 train, 9000-9999 test (``TRAIN_IDS``,
 ``TEST_IDS``). Poses are world poses of the bin frame (bin centred at the origin); the environment adds
@@ -132,12 +132,15 @@ def generate(oset, ids: Iterable[int], seed: int = 0, params: piles.PileParams =
 
 
 def generate_to_folder(out, n: int, set_name: str = "primitives", objects_dir: str | None = None, seed: int = 0,
-                       batch: int = 32, params: piles.PileParams = DEFAULT_PARAMS) -> pathlib.Path:
-    """Piles 0..n-1 into ``out`` as gen_piles shards (resumable: recorded shards are skipped)."""
+                       batch: int = 32, params: piles.PileParams = DEFAULT_PARAMS,
+                       nthread: int | None = None) -> pathlib.Path:
+    """Piles 0..n-1 into ``out`` as gen_piles shards (resumable: recorded shards are skipped; CLI:
+    ``experiments/gen_safepicking_piles.py``)."""
     out = pathlib.Path(out)
     oset = object_set(set_name, objects_dir)
     meta = {"kind": "safepicking_piles", "set": set_name, "ids": list(oset.ids), "seed": int(seed), "batch": int(batch),
-            "objects_per_pile": params.objects_per_pile, "bin_half_size": list(params.bin.half_size)}
+            "objects_per_pile": params.objects_per_pile, "bin_half_size": list(params.bin.half_size),
+            "bin_height": params.bin.height, "speed_threshold": params.speed_threshold}
     shards = sio.ShardedOutput(out, meta)
     gen = None
     for k in range(-(-n // batch)):
@@ -146,7 +149,7 @@ def generate_to_folder(out, n: int, set_name: str = "primitives", objects_dir: s
         if (shards.items.get(key) or {}).get("count", 0) >= len(ids) and (out / key).exists():
             continue
         gen = gen or piles.PileGenerator(copies_set(oset, params.objects_per_pile), params)
-        res = generate(oset, ids, seed, params, generator=gen)
+        res = generate(oset, ids, seed, params, nthread=nthread, generator=gen)
         sio.atomic_save_npz(out / key, **res.arrays())
         shards.add(key, {"start": ids.start, "count": len(ids), "stable": int(res.stable.sum())})
     return out

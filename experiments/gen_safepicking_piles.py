@@ -1,0 +1,44 @@
+"""Generate the SafePicking pile set: ``python -m experiments.gen_safepicking_piles out=DIR n=INT objects=primitives|ycb
+seed=INT batch=INT ...`` (configs/gen_safepicking_piles.yaml).
+
+Pile i (seed i of the job): ``objects_per_pile`` objects whose classes are drawn with replacement from the 7
+SafePicking classes (``skills.safepicking.piles``: thesis ids and substitutes), dropped into a 0.4 x 0.4 m bin,
+settled on native MuJoCo, the bin removed and settled again, top-down visibility per object. Output: the gen_piles
+layout (``piles_{k:05d}.npz`` shards of ``sim.piles.PileResult`` arrays with the object-class ids, + ``manifest.json``);
+shards are written atomically and a rerun with the same arguments continues with the missing ones. Read them with
+``skills.safepicking.piles.load_piles(out, ids)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from experiments import harness
+from sim import scene
+from skills.safepicking import piles as sp
+
+
+def main(argv=None) -> dict:
+    """``python -m experiments.gen_safepicking_piles key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("gen_safepicking_piles", run, argv, resumable=True)
+
+
+def run(cfg) -> dict:
+    if cfg.n < 1 or cfg.batch < 1 or cfg.objects_per_pile < 1:
+        raise ValueError(f"n, batch and objects_per_pile must be >= 1, got {cfg.n}, {cfg.batch}, {cfg.objects_per_pile}")
+    params = dataclasses.replace(
+        sp.DEFAULT_PARAMS, objects_per_pile=cfg.objects_per_pile, speed_threshold=cfg.speed_threshold,
+        bin=scene.BinSpec(half_size=tuple(float(v) for v in cfg.bin_half_size), height=cfg.bin_height))
+    t0 = time.perf_counter()
+    out = sp.generate_to_folder(cfg.out, cfg.n, cfg.objects, cfg.objects_dir, cfg.seed, cfg.batch, params,
+                                nthread=cfg.nthread or None)
+    m = sp.manifest(out)["items"]
+    summary = {"out": str(out), "piles": sum(v["count"] for v in m.values()),
+               "stable": sum(v["stable"] for v in m.values()), "seconds": time.perf_counter() - t0}
+    print(f"{summary['piles']} piles in {out} ({summary['stable']} stable, {summary['seconds']:.1f} s)")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
