@@ -195,3 +195,19 @@ def test_baselines_finite_metrics(env, episode, method):
     sp_ = np.array([[np.linalg.norm(traj[t, j] - traj[t - 1, j]) for j in range(N_OBJ)] for t in range(1, len(traj))])
     np.testing.assert_allclose(m["max_speed"], (sp_.max(0) / out["dt"])[keep].sum(), rtol=1e-9)
     assert out["reached"] and out["extracted"]
+
+
+def test_heightmap_stand_in_and_normals_analytic():
+    # two points in the centre cell (the higher one, the target, wins), one in the +x neighbour, one out of range
+    pts = np.array([[0.001, 0.001, 0.10], [0.002, 0.003, 0.20], [0.005, 0.001, 0.05], [0.0, 0.0, 0.9]])
+    hm, mask = E.heightmap_from_points(pts, np.array([0, 3, -1, 0]), 3, (0.0, 0.0))
+    assert hm[64, 64] == pytest.approx(0.25) and mask[64, 64]
+    assert hm[64, 65] == pytest.approx(0.10) and not mask[64, 65]
+    assert np.count_nonzero(hm) == 2 and mask.sum() == 1
+    # a tilted plane z = 0.3 x seen from above: normals point into the surface (away from the camera)
+    v, u = np.mgrid[0:20, 0:20] * 0.01
+    P = np.stack([u, v, 0.3 * u], -1)
+    n = E.surface_normals(P, np.array([0.1, 0.1, 1.0]))
+    expect = np.array([0.3, 0.0, -1.0]) / np.linalg.norm([0.3, 0.0, -1.0])
+    np.testing.assert_allclose(n[5, 5], expect, atol=1e-6)
+    assert np.isnan(n[0, 0]).all()
