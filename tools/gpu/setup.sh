@@ -22,6 +22,8 @@ fi
 [ -f .warp/kernels.tgz ] && [ ! -d ~/.cache/warp ] && mkdir -p ~/.cache && tar xzf .warp/kernels.tgz -C ~/.cache
 export PYTHONPATH=/tmp/site:$PWD MUJOCO_GL=egl PYTHONUNBUFFERED=1 CLUTTERBOT_CACHE=/tmp/cb_cache
 mkdir -p /tmp/cb_cache; [ -d .cache/clutterbot ] && cp -rn .cache/clutterbot/. /tmp/cb_cache/
+# or packed (tar czf .cache/hulls.tgz -C ~/.cache clutterbot: a third of the size to carry)
+[ -f .cache/hulls.tgz ] && [ ! -d /tmp/cb_cache/hulls ] && tar xzf .cache/hulls.tgz -C /tmp/cb_cache --strip-components=1
 if ! python3 -c "import mujoco; mujoco.Renderer(mujoco.MjModel.from_xml_string('<mujoco/>'), 8, 8)" 2>/dev/null; then
   export __EGL_VENDOR_LIBRARY_FILENAMES=/usr/local/nvidia/share/glvnd/egl_vendor.d/10_nvidia.json
 fi
