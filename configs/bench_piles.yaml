@@ -16,6 +16,9 @@ native_piles: 0             # > 0: native settles only the first N piles of each
 time_budget_s: 420          # skip (and report) runs whose estimated time would exceed this total
 xla_fast_compile: false     # XLA -O0 (about halves MJX compile time on CPU; slower programs)
 height_tolerance: 0.01      # m, backends "agree" if their mean object heights differ by less
+rest_baseline: false        # also run each backend without the at-rest check (rest_seconds=0) on the same piles: its cost
+verify_piles: 64            # recompute the at-rest promise on the first N stable piles (plain mj_step; 0 = off)
+verify_seconds: 1.0         # s simulated by that recomputation
 # physics / pile settings (same meaning as in gen_piles.yaml)
 collision: convex           # hulls | convex (one hull per object)
 bin_half_size: [0.15, 0.15]
@@ -24,7 +27,10 @@ region_margin: 0.05
 chunk_steps: 50
 drop_steps: 1000
 settle_steps: 1500
-speed_threshold: 0.01
+speed_threshold: 0.01     # m/s: below this a pile's at-rest check starts
+rest_seconds: 1.0         # s: at-rest check, simulated further once below speed_threshold (0: no check, stable = slow once)
+rest_translation: 0.002   # m: a stable pile's objects move less than this over rest_seconds
+rest_rotation_deg: 2.0    # deg: ... and turn less than this
 max_retries: 2
 timestep: 0.004
 cone: pyramidal           # friction cone: pyramidal | elliptic

@@ -30,7 +30,10 @@ region_margin: 0.05       # m beyond the bin footprint still counted as inside
 chunk_steps: 50           # physics steps between settle checks
 drop_steps: 1000          # max steps with the bin
 settle_steps: 1500        # max steps after removing the bin
-speed_threshold: 0.01     # m/s
+speed_threshold: 0.01     # m/s: below this a pile's at-rest check starts
+rest_seconds: 1.0         # s: at-rest check, simulated further once below speed_threshold (0: no check, stable = slow once)
+rest_translation: 0.002   # m: a stable pile's objects move less than this over rest_seconds
+rest_rotation_deg: 2.0    # deg: ... and turn less than this
 max_retries: 5            # re-samplings of objects that end outside the region
 timestep: 0.004           # s
 cone: pyramidal           # friction cone: pyramidal | elliptic

@@ -19,7 +19,15 @@ For every batch size B the SAME B pile specs (seed) are settled with the same cr
   B >= 32) and the per-class Wasserstein-1 distance of those heights (mm, same piles). Objects outside are left
   out because one object launched off the floor (native YCB piles with the pyramidal cone, 5 of 1024 piles on
   the H100 host) moves the mean of thousands of heights by centimetres;
-* MJX rows: ``trace_s`` (part of ``compile_s``), the grouped collision plan and XLA's cost estimate.
+* MJX rows: ``trace_s`` (part of ``compile_s``), the grouped collision plan and XLA's cost estimate;
+* the at-rest check (``rest_seconds``, ``rest_translation``, ``rest_rotation_deg``: a pile is stable only once
+  simulated ``rest_seconds`` further it moved less): ``rest_seconds`` of the row, ``rest_checks_mean`` (checks
+  per pile), and the independent recomputation of what the check promises (``verify_rest`` on): each stable pile
+  loaded at rest into a fresh native ``MjData`` and stepped ``verify_seconds`` with plain ``mj_step`` (the first
+  ``verify_piles`` stable piles; 0: off): ``moved_max_mm`` / ``turned_max_deg`` (largest object motion over them),
+  ``stable_moved`` (how many moved at least ``rest_translation`` or ``rest_rotation_deg``) and ``verified``. ``rest_baseline`` adds, per
+  backend and batch, a row without the check (``rest_seconds=0``: the speed bound seen once, the old criterion) on
+  the same piles, and the ratios ``rest_cost``: steps per pile and piles/s with / without the check.
 
 Solver and MJX settings (``iterations``, ``ls_iterations``, ``stop_fraction``, ``mjx_collision``, ``mjx_pad``,
 ``max_contact_points``, ``max_geom_pairs``) are config keys; both backends get the same physics settings.
@@ -56,10 +64,12 @@ import time
 import numpy as np
 
 
+import mujoco
+
 from experiments import gen_piles
 from experiments.config import load_config
 from sim import io as sio
-from sim import piles
+from sim import piles, scene
 from sim._warp import leave_gpu_memory_for_warp
 
 FAST_XLA = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
@@ -115,6 +125,8 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         mean_height=float(res.height.mean()),
         mean_height_inside=float(res.height[res.inside].mean()) if res.inside.any() else float("nan"),
         replaced_mean=float(res.replaced.mean()),
+        rest_seconds=gen.params.rest_seconds,
+        rest_checks_mean=float(res.rest_checks.mean()),
         nthread=(sim.nthread if backend == "mujoco" else None),
         slots=slots,
     )
@@ -122,10 +134,41 @@ def run_one(gen: piles.PileGenerator, spec: piles.PileSpec, backend: str, cfg) -
         # steady_piles_per_s: the rate without the stream's start and end (a long gen_piles job streams as one)
         row.update(host_s=gen.stats["host_s"], host_fraction=gen.stats["host_s"] / wall,
                    steady_piles_per_s=piles.steady_piles_per_s(gen.stats["timeline"], slots))
+    if cfg.verify_piles > 0:  # independent recomputation of the at-rest promise (not timed)
+        row.update(verify_rest(gen, res, cfg.verify_seconds, cfg.verify_piles))
     if backend == "mujoco" and cfg.count_contacts:  # sizes Warp's buffers (PileParams.warp_contacts); timing is off
         row.update(peak_contacts_max=int(sim.peak_contacts.max()), peak_contacts_p99=float(np.percentile(sim.peak_contacts, 99)),
                    peak_rows_max=int(sim.peak_rows.max()), timing_valid=False)
     return row, res
+
+
+def verify_rest(gen: piles.PileGenerator, res: piles.PileResult, seconds: float, n_max: int) -> dict:
+    """What the at-rest check promises, recomputed without the pile driver: the first ``n_max`` stable piles of
+    ``res``, each loaded at its result poses (bin away, zero velocity) into a fresh native ``MjData`` and stepped
+    ``seconds`` with ``mj_step``. Largest object translation (mm) / rotation (deg, ``mju_subQuat``) and the number
+    of piles that moved at least the params' rest tolerances."""
+    m, info, p = gen.physics, gen.info, gen.params
+    d = mujoco.MjData(m)
+    rows = np.flatnonzero(res.stable)[:n_max]
+    moved, turned = np.zeros(len(rows)), np.zeros(len(rows))
+    for i, b in enumerate(rows):
+        mujoco.mj_resetData(m, d)
+        d.qpos[:] = gen.full_qpos(res.class_ids[b : b + 1], res.quat[b : b + 1].astype(np.float64),
+                                  res.pos[b : b + 1].astype(np.float64))[0]
+        d.mocap_pos[info.bin_mocap_id] = scene.BIN_AWAY
+        q0 = d.qpos.copy()
+        for _ in range(int(round(seconds / m.opt.timestep))):
+            mujoco.mj_step(m, d)
+        dq = np.zeros(3)
+        for s in gen._slots(res.class_ids[b]):
+            a = int(info.qpos_adr[s])
+            mujoco.mju_subQuat(dq, d.qpos[a + 3 : a + 7], q0[a + 3 : a + 7])
+            moved[i] = max(moved[i], float(np.linalg.norm(d.qpos[a : a + 3] - q0[a : a + 3])))
+            turned[i] = max(turned[i], float(np.degrees(np.linalg.norm(dq))))
+    bad = (moved >= p.rest_translation) | (turned >= p.rest_rotation_deg)
+    return {"verified": int(len(rows)), "stable_moved": int(bad.sum()),
+            "moved_max_mm": float(moved.max() * 1e3) if len(rows) else None,
+            "turned_max_deg": float(turned.max()) if len(rows) else None}
 
 
 def heights_w1(h_a, c_a, h_b, c_b) -> float:
@@ -175,8 +218,9 @@ def main(argv=None) -> dict:
     if cfg.composition == "per_batch":  # one class combination: model holds only the pile's objects
         oset = piles.batch_composition(oset, cfg.objects_per_pile, cfg.seed, 0)
     gen = piles.PileGenerator(oset, params)
+    gen0 = piles.PileGenerator(oset, dataclasses.replace(params, rest_seconds=0.0)) if cfg.rest_baseline else None
     t_start = time.perf_counter()
-    rows, ratios, last = [], [], {}
+    rows, ratios, last, rest_cost = [], [], {}, []
     for B in cfg.batches:
         spec = piles.sample_pile_specs(oset, B, cfg.seed, params)
         by_backend, results = {}, {}
@@ -199,6 +243,21 @@ def main(argv=None) -> dict:
             rows.append(row)
             by_backend[backend] = row
             print(format_table({"rows": [row], "ratios": []}).splitlines()[-1], flush=True)
+            if gen0 is not None and params.rest_seconds > 0:  # the same piles without the at-rest check
+                print(f"run {backend} B={B} rest_seconds=0 ...", flush=True)
+                row0, _ = run_one(gen0, spec if n_run == B else spec.take(np.arange(n_run)), backend, cfg)
+                row0.update(batch=B, piles=n_run)
+                rows.append(row0)
+                print(format_table({"rows": [row0], "ratios": []}).splitlines()[-1], flush=True)
+                rest_cost.append({
+                    "backend": backend, "batch": B, "piles": n_run,
+                    "steps_per_pile": [row["steps_mean"], row0["steps_mean"]],  # with / without the check
+                    "extra_steps_per_pile": row["steps_mean"] - row0["steps_mean"],
+                    "steps_ratio": row["steps_mean"] / row0["steps_mean"],
+                    "piles_per_s_ratio": row["piles_per_s"] / row0["piles_per_s"],
+                    "stable_fraction": [row["stable_fraction"], row0["stable_fraction"]],
+                    "stable_moved": [row.get("stable_moved"), row0.get("stable_moved")],
+                })
             sio.atomic_write_json(pathlib.Path(cfg.out), {"config": cfg.to_dict(), "rows": rows, "partial": True})
         if "mujoco" in by_backend and "mjx" in by_backend:
             a, b = by_backend["mjx"], by_backend["mujoco"]
@@ -235,6 +294,7 @@ def main(argv=None) -> dict:
         "physics_model": {"nbody": gen.physics.nbody, "nv": gen.physics.nv, "ngeom": gen.physics.ngeom, "nmesh": gen.physics.nmesh},
         "rows": rows,
         "ratios": ratios,
+        "rest_cost": rest_cost,
         "total_s": time.perf_counter() - t_start,
     }
     out = pathlib.Path(cfg.out)
@@ -248,7 +308,8 @@ def format_table(result: dict) -> str:
     cols = [
         ("backend", "{}"), ("batch", "{}"), ("piles", "{}"), ("piles_per_s", "{:.2f}"), ("good_piles_per_s", "{:.2f}"), ("env_steps_per_s", "{:.0f}"),
         ("raw_env_steps_per_s", "{:.0f}"), ("compile_s", "{:.1f}"), ("trace_s", "{:.1f}"), ("wall_s", "{:.1f}"),
-        ("stable_fraction", "{:.2f}"),
+        ("stable_fraction", "{:.2f}"), ("rest_seconds", "{:g}"), ("rest_checks_mean", "{:.2f}"), ("stable_moved", "{}"),
+        ("verified", "{}"), ("moved_max_mm", "{:.2f}"), ("turned_max_deg", "{:.2f}"),
         ("inside_fraction", "{:.2f}"), ("max_speed", "{:.1e}"), ("max_penetration", "{:.1e}"), ("mean_height", "{:.4f}"),
     ]
     lines = [" | ".join(c for c, _ in cols)]
@@ -270,6 +331,12 @@ def format_table(result: dict) -> str:
                f"all inside {q['inside_same_piles'][0]:.3f} / {q['inside_same_piles'][1]:.3f} (mjx / mujoco)"
                if "stable_same_piles" in q else "")
         )
+    for c in result.get("rest_cost", []):
+        lines.append(
+            f"{c['backend']} B={c['batch']}: at-rest check {c['extra_steps_per_pile']:+.0f} steps per pile "
+            f"({c['steps_ratio']:.2f}x), piles/s {c['piles_per_s_ratio']:.2f}x, stable {c['stable_fraction'][0]:.2f} "
+            f"(without {c['stable_fraction'][1]:.2f}), stable piles that moved {c['stable_moved'][0]} (without "
+            f"{c['stable_moved'][1]})")
     return "\n".join(lines)
 
 

@@ -11,10 +11,15 @@ Pipeline (MoreFusion thesis data generation)
    pile ``i`` does not depend on how piles are batched or sharded.
 2. :func:`generate_piles`: drop phase with the bin (mocap walls) present, then the bin is moved away
    (``scene.BIN_AWAY``) and the pile settles again. Each phase runs in chunks of ``chunk_steps``; after
-   each chunk a pile whose max object speed is below ``speed_threshold`` is *settled* and frozen (no
-   longer stepped), and a phase stops when all piles are settled or ``drop_steps`` / ``settle_steps``
-   are reached. Speed of an object = ``|v_origin| + |omega| * r`` with ``r`` the largest distance of a
-   hull vertex from the body origin: an upper bound of the speed of any point of the object.
+   each chunk of the drop phase a pile whose max object speed is below ``speed_threshold`` has its bin
+   removed. In the settle phase that speed criterion starts an *at-rest check* (:func:`rest_motion`): the
+   state is recorded and the pile simulated ``rest_seconds`` further; if every object moved less than
+   ``rest_translation`` and turned less than ``rest_rotation_deg``, the pile is *settled* at the recorded
+   state and frozen (no longer stepped), else it keeps settling and checks again (a speed bound seen once
+   let slowly tipping or creeping piles through). A phase stops when all piles are settled or ``drop_steps``
+   / ``settle_steps`` (checks included) are reached. Speed of an object = ``|v_origin| + |omega| * r`` with
+   ``r`` the largest distance of a hull vertex from the body origin: an upper bound of the speed of any
+   point of the object.
 3. Region check: an object is *inside* when its centre (hull bounding-box centre) lies within the bin
    footprint + ``region_margin`` in x and y and above the floor. Piles with outside objects get those
    objects re-sampled (``np.random.default_rng([seed, i, retry])``, same layer height, new xy and
@@ -22,8 +27,8 @@ Pipeline (MoreFusion thesis data generation)
    spread pile, where re-inserting the bin walls would cut through objects). At most ``max_retries``
    retries; ``replaced`` counts re-sampled objects.
 4. Outputs (:class:`PileResult`): class ids, world poses, top-down visibility (visible pixels / pixels
-   when rendered alone, ``mujoco.Renderer`` segmentation from camera ``top``), stable flag (settled
-   below the speed threshold at the end of the last settle phase) and diagnostics.
+   when rendered alone, ``mujoco.Renderer`` segmentation from camera ``top``), stable flag (the
+   at-rest check of the last settle phase passed) and diagnostics.
 
 Model design (measured choice, see ``experiments/bench_piles.py``)
 ------------------------------------------------------------------
@@ -92,6 +97,8 @@ from sim._warp import batch_data, check_buffer_overflows, quiet_solver_limits, r
 
 log = logging.getLogger(__name__)  # compile times of the MJX programs (INFO)
 
+# per-pile diagnostics of PileGenerator.simulate (each (B,)): what PileGenerator.measure reads
+DIAG_KEYS = ("steps", "replaced", "retries", "max_speed", "at_rest", "rest_checks", "rest_translation", "rest_rotation")
 PARK_ORIGIN = np.array([3.0, 3.0])  # xy of the first parked slot (m); slot s at +s m in x
 MJX_COLLISION_MODES = ("grouped", "mjx", "warp")
 PAD_MODES = ("exact", "ebucket", "bucket", "max")  # padding of meshes for the grouped MJX collision
@@ -129,7 +136,10 @@ class PileParams:
     chunk_steps: int = 50  # steps between settle checks
     drop_steps: int = 1000  # max steps with the bin
     settle_steps: int = 1500  # max steps after the bin is removed
-    speed_threshold: float = 1e-2  # m/s, settled below this
+    speed_threshold: float = 1e-2  # m/s, below this a pile's at-rest check starts (settled below this if rest_seconds=0)
+    rest_seconds: float = 1.0  # s simulated further by the at-rest check (rounded up to chunks; 0: no check)
+    rest_translation: float = 0.002  # m, an object at rest moves less than this over rest_seconds
+    rest_rotation_deg: float = 2.0  # deg, an object at rest turns less than this over rest_seconds
     stop_fraction: float = 1.0  # a phase ends once this fraction of its piles is settled (rest: unstable / not settled)
     max_retries: int = 5  # re-samplings of objects that end outside the region
     fill_fraction: float = 0.5  # max (sum of object bbox volumes) / (bin volume)
@@ -147,6 +157,12 @@ class PileParams:
     mjx_pad: str = "bucket"  # grouped MJX collision: "exact" shapes | "ebucket" (edge-count buckets 12/24/48/96/..) |
     # "bucket" (vertex-count buckets 8/16/32/..) | "max" (one shape for all meshes)
 
+    @property
+    def rest_steps(self) -> int:
+        """Physics steps of the at-rest check: ``rest_seconds`` rounded up to whole chunks (0: no check)."""
+        n = int(np.ceil(self.rest_seconds / self.options.timestep - 1e-6))
+        return -(-n // self.chunk_steps) * self.chunk_steps
+
     def warp_contacts_per_world(self, n_slots: int) -> int:
         """Contacts per world in MuJoCo Warp's buffer, for a model of ``n_slots`` object slots: ``warp_contacts`` or,
         if 0, WARP_CONTACTS_PER_OBJECT per slot. Parked slots (per-pile composition: a slot for every class) rest on
@@ -162,6 +178,10 @@ class PileParams:
             raise ValueError("chunk_steps, drop_steps and settle_steps must be >= 1")
         if not self.speed_threshold > 0:
             raise ValueError(f"speed_threshold must be > 0 m/s, got {self.speed_threshold}")
+        if not (self.rest_seconds >= 0 and self.rest_translation > 0 and self.rest_rotation_deg > 0):
+            raise ValueError(f"rest_seconds must be >= 0 s (0: no at-rest check), rest_translation > 0 m and "
+                             f"rest_rotation_deg > 0 deg; got {self.rest_seconds}, {self.rest_translation}, "
+                             f"{self.rest_rotation_deg}")
         if self.max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
         if not 0 < self.stop_fraction <= 1:
@@ -220,10 +240,14 @@ class PileResult:
     """Settled piles (host numpy). B piles, N objects each.
 
     class_ids (B, N) int32; quat (B, N, 4) wxyz; pos (B, N, 3) m: world pose ``T_world_obj``.
-    visibility (B, N) float32 in [0, 1] (NaN if not rendered); inside (B, N) bool; stable (B,) bool.
-    replaced (B,) int32 objects re-sampled; retries (B,) int32; steps (B,) int32 physics steps simulated
-    for the pile (all attempts); max_speed (B,) m/s at the end; max_penetration (B,) m (>= 0, deepest
-    contact involving a pile object at the end); height (B, N) m: z of each object's centre.
+    visibility (B, N) float32 in [0, 1] (NaN if not rendered); inside (B, N) bool; stable (B,) bool: settled and
+    at rest (the at-rest check passed: simulated ``rest_seconds`` further, every object moved less than
+    ``rest_translation`` and turned less than ``rest_rotation_deg``; with ``rest_seconds=0``: below the speed
+    threshold). replaced (B,) int32 objects re-sampled; retries (B,) int32; steps (B,) int32 physics steps simulated
+    for the pile (all attempts, at-rest checks included); max_speed (B,) m/s at the end; max_penetration (B,) m
+    (>= 0, deepest contact involving a pile object at the end); height (B, N) m: z of each object's centre.
+    rest_checks (B,) int32 at-rest checks run (all attempts); rest_translation (B,) m and rest_rotation (B,) deg
+    float32: largest object motion in the pile's last check (NaN: none ran).
     """
 
     index: np.ndarray
@@ -239,6 +263,9 @@ class PileResult:
     max_speed: np.ndarray
     max_penetration: np.ndarray
     height: np.ndarray
+    rest_checks: np.ndarray
+    rest_translation: np.ndarray
+    rest_rotation: np.ndarray
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -273,6 +300,28 @@ def _quat_to_mat(q: np.ndarray) -> np.ndarray:
         ],
         -2,
     )
+
+
+def rest_motion(quat0: np.ndarray, pos0: np.ndarray, quat1: np.ndarray, pos1: np.ndarray, max_translation: float,
+                max_rotation_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """How far each object moved between two poses, and whether all of a pile's objects stayed put.
+
+    quat0, quat1 (..., N, 4) wxyz (need not be unit); pos0, pos1 (..., N, 3) m: the object poses before and after.
+    Returns translation (..., N) m of the object origin, rotation (..., N) deg: angle of the relative rotation
+    (q and -q are the same rotation: 0 deg), and at_rest (...) bool: every object moved < ``max_translation`` m and
+    turned < ``max_rotation_deg`` deg. The angle is 2 atan2(|v|, |w|) of q0* q1 = (w, v), exact near 0 where
+    arccos(|q0 . q1|) loses float32 precision (scipy's Rotation takes 1-D batches of unit quaternions only)."""
+    quat0, quat1, pos0, pos1 = (np.asarray(a, np.float64) for a in (quat0, quat1, pos0, pos1))
+    if quat0.shape != quat1.shape or pos0.shape != pos1.shape or quat0.shape[-1:] != (4,) or pos0.shape != quat0.shape[:-1] + (3,):
+        raise ValueError(f"rest_motion expects quat (..., N, 4) and pos (..., N, 3) before and after, got quat "
+                         f"{quat0.shape} / {quat1.shape}, pos {pos0.shape} / {pos1.shape}")
+    w0, v0, w1, v1 = quat0[..., :1], quat0[..., 1:], quat1[..., :1], quat1[..., 1:]
+    w = np.sum(quat0 * quat1, -1)  # real part of q0* q1
+    v = w0 * v1 - w1 * v0 - np.cross(v0, v1)  # its vector part
+    rotation = np.degrees(2 * np.arctan2(np.linalg.norm(v, axis=-1), np.abs(w)))
+    translation = np.linalg.norm(pos1 - pos0, axis=-1)
+    at_rest = np.all((translation < max_translation) & (rotation < max_rotation_deg), axis=-1)
+    return translation, rotation, at_rest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -1155,8 +1204,8 @@ class PileWorkers:
         qpos = np.asarray(qpos, np.float64)
         self._check_qpos(gen, qpos, spec.class_ids)
         B = len(spec)
-        if set(diag) != {"steps", "replaced", "retries", "max_speed"} or any(len(v) != B for v in diag.values()):
-            raise ValueError(f"diag must map steps / replaced / retries / max_speed to ({B},) arrays, got "
+        if set(diag) != set(DIAG_KEYS) or any(len(v) != B for v in diag.values()):
+            raise ValueError(f"diag must map {' / '.join(DIAG_KEYS)} to ({B},) arrays, got "
                              f"{ {k: np.shape(v) for k, v in diag.items()} }")
         return self._submit(_measure_job, gen, B, lambda a, e: (spec.take(np.arange(a, e)), qpos[a:e],
                                                                 {k: np.asarray(v)[a:e] for k, v in diag.items()}, render),
@@ -1187,6 +1236,71 @@ class PileWorkers:
 
 
 # ------------------------------------------------------------------------------------------------ pipeline
+
+
+class _RestCheck:
+    """At-rest check of the settle phase (``PileParams.rest_*``) for ``n_worlds`` simulated worlds holding piles of a
+    spec of ``n_piles``; ``mocap`` (nmocap, 3): the settle phase's mocap positions (bin away).
+
+    Once a world's pile is below ``speed_threshold`` (with steps left in its phase for a whole check), its state is
+    recorded and the world restarted from it AT REST (zero velocity, like a user loading the pile's poses);
+    ``rest_steps`` later the object poses are compared with :func:`rest_motion`. At rest: the pile is settled and its
+    result is the recorded state, so the check is the experiment "load the result, simulate ``rest_seconds``". Else it
+    keeps settling from where it is and checks again the next time the speed criterion holds. ``rest_seconds=0``:
+    settled once below the speed threshold (no check, no restart). Per pile (the diagnostics): ``at_rest`` (B,) bool
+    (its last attempt settled at rest), ``checks`` (B,) int32 (checks run, all attempts), ``translation`` (B,) m and
+    ``rotation`` (B,) deg: largest object motion in the pile's last check (NaN: none ran)."""
+
+    def __init__(self, gen: "PileGenerator", n_worlds: int, n_piles: int, mocap: np.ndarray):
+        p = gen.params
+        self.gen, self.mocap = gen, np.asarray(mocap)
+        self.window = np.full(n_worlds, -1, np.int64)  # steps into the world's check, -1: none running
+        self.qpos, self.qvel = np.zeros((n_worlds, gen.physics.nq)), np.zeros((n_worlds, gen.physics.nv))
+        self.at_rest, self.checks = np.zeros(n_piles, bool), np.zeros(n_piles, np.int32)
+        self.translation, self.rotation = np.full(n_piles, np.nan), np.full(n_piles, np.nan)
+        self.steps, self.max_t, self.max_r, self.thr = p.rest_steps, p.rest_translation, p.rest_rotation_deg, p.speed_threshold
+
+    def reset(self, worlds: np.ndarray, piles_: np.ndarray) -> None:
+        """Worlds (re)start the settle phase of piles ``piles_`` (a new attempt): no check running, not at rest."""
+        self.window[worlds], self.at_rest[piles_] = -1, False
+
+    def update(self, worlds, piles_, qpos, qvel, speed, class_ids, steps_left) -> tuple[np.ndarray, tuple | None]:
+        """After a chunk of the settle phase: worlds (K,) holding piles_ (K,), their qpos (K, nq), qvel (K, nv), max
+        object speed (K,) m/s, class_ids (K, N) and steps left in their phase (K,). Returns settled (K,) bool (at rest
+        now) and the ``set_state`` arguments (worlds, qpos, qvel, mocap) that start checks at rest, or None."""
+        settled = np.zeros(len(worlds), bool)
+        if not self.steps:  # no check: settled below the speed threshold, at this state
+            settled = speed < self.thr
+            w = worlds[settled]
+            self.qpos[w], self.qvel[w] = qpos[settled], qvel[settled]
+            self.at_rest[piles_[settled]] = True
+            return settled, None
+        running = self.window[worlds] >= 0
+        self.window[worlds[running]] += self.gen.params.chunk_steps
+        due = np.flatnonzero(self.window[worlds] >= self.steps)
+        if due.size:
+            w, pl, c = worlds[due], piles_[due], class_ids[due]
+            t, r, ok = rest_motion(*self.gen.object_poses(self.qpos[w], c), *self.gen.object_poses(qpos[due], c),
+                                   self.max_t, self.max_r)
+            self.checks[pl] += 1
+            self.translation[pl], self.rotation[pl] = t.max(-1), r.max(-1)
+            settled[due], self.window[w] = ok, -1
+            self.at_rest[pl[ok]] = True
+        start = ~settled & (self.window[worlds] < 0) & (speed < self.thr) & (steps_left >= self.steps)
+        if not start.any():
+            return settled, None
+        w = worlds[start]
+        self.window[w], self.qpos[w], self.qvel[w] = 0, qpos[start], qvel[start]  # qvel: the speed diagnostic
+        return settled, (w, qpos[start], np.zeros_like(qvel[start]), np.repeat(self.mocap[None], len(w), 0))
+
+    def final(self, worlds, piles_, qpos, qvel) -> tuple[np.ndarray, np.ndarray]:
+        """qpos (K, nq), qvel (K, nv) of piles_ in worlds (K,) whose phase ended: the recorded state where at rest."""
+        rest = self.at_rest[piles_][:, None]
+        return np.where(rest, self.qpos[worlds], qpos), np.where(rest, self.qvel[worlds], qvel)
+
+    def diag(self) -> dict[str, np.ndarray]:
+        return {"at_rest": self.at_rest, "rest_checks": self.checks, "rest_translation": self.translation,
+                "rest_rotation": self.rotation}
 
 
 @dataclasses.dataclass
@@ -1298,9 +1412,13 @@ class PileGenerator:
                            warp_graph_mode=self.params.warp_graph_mode, donate=self.params.mjx_donate)
         raise ValueError(f"unknown backend {backend!r}; valid: 'mujoco', 'mjx'")
 
-    def _phase(self, sim, active: np.ndarray, class_ids, max_steps: int, steps: np.ndarray):
+    def _phase(self, sim, active: np.ndarray, class_ids, max_steps: int, steps: np.ndarray, rest: _RestCheck | None = None):
+        """One phase of the ``active`` piles; a pile is done below the speed threshold or, with ``rest`` (the settle
+        phase), once its at-rest check passes. Returns (B,) max object speed after each pile's last chunk."""
         p = self.params
         active = active.copy()
+        if rest is not None:
+            rest.reset(np.flatnonzero(active), np.flatnonzero(active))
         n0 = int(active.sum())
         done = 0
         speed = np.zeros(len(active))
@@ -1309,10 +1427,17 @@ class PileGenerator:
             sim.advance(n, active)
             steps[active] += n
             done += n
-            _, qvel = sim.get()
+            qpos, qvel = sim.get()
             sp = self.object_speeds(qvel, class_ids).max(1)
             speed = np.where(active, sp, speed)
-            active &= ~(sp < p.speed_threshold)
+            if rest is None:
+                active &= ~(sp < p.speed_threshold)
+            else:
+                w = np.flatnonzero(active)
+                settled, restart = rest.update(w, w, qpos[w], qvel[w], sp[w], class_ids[w], np.full(len(w), max_steps - done))
+                active[w[settled]] = False
+                if restart is not None:
+                    sim.set_state(*restart)
             if n0 - active.sum() >= p.stop_fraction * n0:  # stop_fraction < 1: do not wait for the last piles
                 break
         return speed
@@ -1361,6 +1486,7 @@ class PileGenerator:
         bin_out = np.zeros((B, nm, 3))
         bin_out[:, self.info.bin_mocap_id] = scn.BIN_AWAY
         speed = np.zeros(B)
+        rest = _RestCheck(self, B, B, bin_out[0])
         try:
             for attempt in range(p.max_retries + 1):
                 rows = np.nonzero(need)[0]
@@ -1368,9 +1494,9 @@ class PileGenerator:
                 self._phase(sim, need, spec.class_ids, p.drop_steps, steps)
                 qpos, qvel = sim.get()
                 sim.set_state(rows, qpos[rows], qvel[rows], bin_out[rows])
-                sp = self._phase(sim, need, spec.class_ids, p.settle_steps, steps)
+                sp = self._phase(sim, need, spec.class_ids, p.settle_steps, steps, rest)
                 speed = np.where(need, sp, speed)
-                qpos, _ = sim.get()
+                qpos, _ = rest.final(np.arange(B), np.arange(B), *sim.get())
                 quat, pos = self.object_poses(qpos, spec.class_ids)
                 outside = ~self.inside(self.centers(quat, pos, spec.class_ids))
                 need = outside.any(1)
@@ -1379,13 +1505,13 @@ class PileGenerator:
                 retries += need
                 replaced += outside.sum(1).astype(np.int32)
                 spec = _resample(spec, np.nonzero(need)[0], outside, attempt + 1, self.object_set, p)
-            qpos, qvel = sim.get()
+            qpos, qvel = rest.final(np.arange(B), np.arange(B), *sim.get())
             speed = self.object_speeds(qvel, spec.class_ids).max(1)
             self.stats = _sim_stats(sim, t0)
         finally:
             if own:
                 sim.close()
-        return spec, qpos, {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": speed}
+        return spec, qpos, {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": speed, **rest.diag()}
 
     def simulate_stream(self, spec: PileSpec, slots: int, backend: str = "mujoco", nthread: int | None = None,
                         compiler_options: dict | None = None, sim=None, on_chunk=None):
@@ -1423,7 +1549,8 @@ class PileGenerator:
         steps, replaced, retries = np.zeros(B, np.int64), np.zeros(B, np.int32), np.zeros(B, np.int32)
         final_q, final_speed = np.zeros((B, self.physics.nq)), np.zeros(B)
         finished = np.zeros(B, bool)
-        diag = {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": final_speed}  # filled in place
+        rest = _RestCheck(self, S, B, bin_out)
+        diag = {"steps": steps, "replaced": replaced, "retries": retries, "max_speed": final_speed, **rest.diag()}  # in place
         pile = np.full(S, -1)  # pile of each world (-1: idle)
         phase = np.zeros(S, np.int8)  # 0: drop with the bin, 1: settle without it
         done_steps = np.zeros(S, np.int64)  # steps of the current phase
@@ -1434,6 +1561,7 @@ class PileGenerator:
             updates.append((worlds, self.full_qpos(spec.class_ids[piles_], spec.quat[piles_], spec.pos[piles_]),
                             np.zeros((len(worlds), nv)), np.repeat(bin_in[None], len(worlds), 0)))
             pile[worlds], phase[worlds], done_steps[worlds] = piles_, 0, 0
+            rest.reset(worlds, piles_)
 
         def flush():  # the worlds of one chunk's updates are distinct (each world ends one phase per chunk)
             if updates:
@@ -1460,7 +1588,13 @@ class PileGenerator:
                 qpos, qvel = sim.get()
                 sp = self.object_speeds(qvel[w], spec.class_ids[pile[w]]).max(1)
                 limit = np.where(phase[w] == 0, p.drop_steps, p.settle_steps)
-                ended = w[(sp < p.speed_threshold) | (done_steps[w] >= limit)]
+                calm = sp < p.speed_threshold  # drop phase: bin away; settle phase: at rest (the at-rest check)
+                s1 = np.flatnonzero(phase[w] == 1)
+                calm[s1], restart = rest.update(w[s1], pile[w[s1]], qpos[w[s1]], qvel[w[s1]], sp[s1],
+                                                spec.class_ids[pile[w[s1]]], limit[s1] - done_steps[w[s1]])
+                if restart is not None:  # worlds that go on (steps left for a whole check): distinct from the refills
+                    updates.append(restart)
+                ended = w[calm | (done_steps[w] >= limit)]
                 in_drop = phase[ended] == 0
                 dropped, settled = ended[in_drop], ended[~in_drop]
                 if dropped.size:  # bin away, keep the velocities
@@ -1469,7 +1603,8 @@ class PileGenerator:
                 if not settled.size:
                     continue
                 pl = pile[settled]
-                quat, pos = self.object_poses(qpos[settled], spec.class_ids[pl])
+                qs, vs = rest.final(settled, pl, qpos[settled], qvel[settled])
+                quat, pos = self.object_poses(qs, spec.class_ids[pl])
                 outside = ~self.inside(self.centers(quat, pos, spec.class_ids[pl]))
                 again = outside.any(1) & (retries[pl] < p.max_retries)
                 if again.any():  # resample the outside objects and drop the whole pile again in the same world
@@ -1485,8 +1620,8 @@ class PileGenerator:
                 fin, fw = pl[~again], settled[~again]
                 if not fin.size:
                     continue
-                final_q[fin] = qpos[fw]
-                final_speed[fin] = self.object_speeds(qvel[fw], spec.class_ids[fin]).max(1)
+                final_q[fin] = qs[~again]
+                final_speed[fin] = self.object_speeds(vs[~again], spec.class_ids[fin]).max(1)
                 finished[fin] = True
                 n_fin += fin.size
                 pile[fw] = -1
@@ -1587,13 +1722,16 @@ class PileGenerator:
             pos=pos.astype(np.float32),
             visibility=vis.astype(np.float32),
             inside=self.inside(ctr),
-            stable=diag["max_speed"] < self.params.speed_threshold,
+            stable=np.asarray(diag["at_rest"], bool).copy(),
             replaced=diag["replaced"],
             retries=diag["retries"],
             steps=diag["steps"].astype(np.int32),
             max_speed=diag["max_speed"].astype(np.float32),
             max_penetration=self.penetration(qpos, spec.class_ids).astype(np.float32),
             height=ctr[..., 2].astype(np.float32),
+            rest_checks=np.asarray(diag["rest_checks"], np.int32).copy(),
+            rest_translation=np.asarray(diag["rest_translation"], np.float32),
+            rest_rotation=np.asarray(diag["rest_rotation"], np.float32),
         )
 
     def render_rgb(self, result: PileResult, rows: Sequence[int], size: int = 256) -> np.ndarray:
