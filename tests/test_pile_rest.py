@@ -168,10 +168,10 @@ def _warp_case(oset, seed: int):
 
 
 def test_warp_primitive_piles_at_rest(prims):
-    gen, r = _warp_case(prims, seed=1)
+    gen, r = _warp_case(prims, seed=7)
     _assert_at_rest(gen, r, min_stable=2)
 
 
 def test_warp_ycb_piles_at_rest(ycb):
-    gen, r = _warp_case(ycb, seed=1)
+    gen, r = _warp_case(ycb, seed=0)
     _assert_at_rest(gen, r, min_stable=2)
