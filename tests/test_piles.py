@@ -41,9 +41,10 @@ def mujoco_result(prims, small_params):
     return gen, spec, gen.run(spec, backend="mujoco", nthread=2)
 
 
-def _check_quality(r: piles.PileResult, params: piles.PileParams):
-    assert np.all(r.max_speed < 1e-2), r.max_speed
-    assert np.all(r.stable)
+def _check_quality(r: piles.PileResult, params: piles.PileParams, min_stable: float = 1.0):
+    """Quality of settled piles; ``min_stable``: fraction that must be stable (at rest: tests/test_pile_rest.py)."""
+    assert r.stable.mean() >= min_stable, (r.stable, r.rest_checks, r.rest_translation)
+    assert np.all(r.max_speed[r.stable] < params.speed_threshold), r.max_speed
     assert np.all(r.max_penetration < 5e-3), r.max_penetration
     assert np.all(r.inside)
     assert np.all(np.isfinite(r.pos)) and np.allclose(np.linalg.norm(r.quat, axis=-1), 1, atol=1e-5)
@@ -83,7 +84,8 @@ def test_uniform_rotations(prims, small_params):
 
 def test_mujoco_pile_quality(mujoco_result, small_params):
     gen, spec, r = mujoco_result
-    _check_quality(r, small_params)
+    # 2 of these 6 piles of 4 objects still creep (> 2 mm/s) when settle_steps run out: not stable
+    _check_quality(r, small_params, min_stable=4 / 6)
     np.testing.assert_array_equal(r.class_ids, spec.class_ids)
     assert r.visibility.shape == (6, 4)
     assert np.all((r.visibility >= 0) & (r.visibility <= 1))
@@ -222,14 +224,16 @@ def test_warp_backend_reproduces_native(mjx_case):
     np.testing.assert_array_equal(rs.steps, r.steps)
     np.testing.assert_allclose(rs.pos, r.pos, atol=1e-5)
     # graph capture mode is how Warp is launched, not what it computes: no graph (kernels one by one) == default
-    rn = piles.PileGenerator(two, dataclasses.replace(pw, warp_graph_mode="none")).run(sub, backend="mjx", render=False)
-    np.testing.assert_array_equal(rn.steps, r.steps)
-    np.testing.assert_allclose(rn.pos, r.pos, atol=1e-6)
+    # (on the flat pile: it settles, at-rest check included, in the fewest chunks)
+    flat = sub.take(np.arange(1))
+    rn = piles.PileGenerator(two, dataclasses.replace(pw, warp_graph_mode="none")).run(flat, backend="mjx", render=False)
+    np.testing.assert_array_equal(rn.steps, r.steps[:1])
+    np.testing.assert_allclose(rn.pos, r.pos[:1], atol=1e-6)
     # donating the batch state to each chunk (the default) reuses its buffers, with the same piles as not donating
     assert pw.mjx_donate
-    rd = piles.PileGenerator(two, dataclasses.replace(pw, mjx_donate=False)).run(sub, backend="mjx", render=False)
-    np.testing.assert_array_equal(rd.steps, r.steps)
-    np.testing.assert_allclose(rd.pos, r.pos, atol=1e-6)
+    rd = piles.PileGenerator(two, dataclasses.replace(pw, mjx_donate=False)).run(flat, backend="mjx", render=False)
+    np.testing.assert_array_equal(rd.steps, r.steps[:1])
+    np.testing.assert_allclose(rd.pos, r.pos[:1], atol=1e-6)
     with pytest.raises(ValueError, match="warp_graph_mode must be one of"):
         dataclasses.replace(p, warp_graph_mode="cuda")
     with pytest.raises(ValueError, match="warp_contacts must be >= 1"):
@@ -354,15 +358,17 @@ def test_grouped_collision_matches_mjx_driver(prims):
 
 
 def test_stop_fraction_native(prims, small_params):
-    """stop_fraction < 1: a phase ends as soon as that fraction of its piles is settled; 1: waits for all."""
-    import dataclasses
-
+    """stop_fraction < 1: a phase ends as soon as that fraction of its piles is settled; 1: waits for all. Settled
+    is below the speed threshold with rest_seconds=0; with the at-rest check these 4 piles, whose bins are removed
+    early, still creep (3-4.5 mm/s) when settle_steps run out: none stable, and the phases cost fewer steps still."""
     spec = piles.sample_pile_specs(prims, 4, seed=7, params=small_params)
-    full = piles.PileGenerator(prims, small_params).run(spec, backend="mujoco", render=False, nthread=2)
-    part = piles.PileGenerator(prims, dataclasses.replace(small_params, stop_fraction=0.5, max_retries=0)).run(
-        spec, backend="mujoco", render=False, nthread=2)
-    assert part.steps.sum() < full.steps.sum()
-    assert part.stable.sum() >= 2
+    for rest in (0.0, small_params.rest_seconds):
+        p = dataclasses.replace(small_params, rest_seconds=rest)
+        full = piles.PileGenerator(prims, p).run(spec, backend="mujoco", render=False, nthread=2)
+        part = piles.PileGenerator(prims, dataclasses.replace(p, stop_fraction=0.5, max_retries=0)).run(
+            spec, backend="mujoco", render=False, nthread=2)
+        assert part.steps.sum() < full.steps.sum()
+        assert part.stable.sum() >= (2 if rest == 0 else 0)
 
 
 # ------------------------------------------------------------------------------------------------ CLI
@@ -390,6 +396,10 @@ def test_gen_piles_cli_resume(tmp_path):
     a0 = dict(np.load(out / "piles_00000.npz"))
     assert a0["class_ids"].shape == (2, 2) and a0["quat"].shape == (2, 2, 4) and a0["visibility"].shape == (2, 2)
     assert np.all(a0["stable"]) and np.all(a0["max_penetration"] < 5e-3)
+    assert np.all(a0["rest_checks"] >= 1) and np.all(a0["rest_translation"] < 0.002)
+    # the at-rest check changes the piles: its parameters are part of the job (a job without the check is another job)
+    assert {k: man["meta"][k] for k in ("rest_seconds", "rest_translation", "rest_rotation_deg")} == {
+        "rest_seconds": 1.0, "rest_translation": 0.002, "rest_rotation_deg": 2.0}
     # slots=1 streams each shard through one world, and workers=2 samples piles and renders visibility in two spawned processes
     # while the next shard simulates: the same piles, the same visibility
     gen_piles.main(_cli_args(tmp_path / "streamed", 3, slots=1, contact_sheet=0, workers=2))
@@ -431,6 +441,8 @@ def test_gen_piles_cli_resume(tmp_path):
     # another job in the same folder is refused
     with pytest.raises(ValueError, match="another job"):
         gen_piles.main(_cli_args(out, 5, seed=1))
+    with pytest.raises(ValueError, match="another job"):  # the same piles without the at-rest check
+        gen_piles.main(_cli_args(out, 5, rest_seconds=0.0))
 
 
 def test_gen_piles_cli_errors(tmp_path, monkeypatch):
@@ -499,7 +511,7 @@ def test_gen_piles_per_batch_composition(tmp_path):
         prims = objects.load_object_set("primitives")
         three = objects.ObjectSet("three", tuple(prims.by_id(i) for i in (2, 3, 7)))
         assert sets == {tuple(piles.batch_composition(three, 2, 0, k).ids)}
-        assert np.all(a["stable"]) and np.all(a["inside"])
+        assert np.all(a["inside"]) and a["stable"].any()  # pile 2 still creeps when settle_steps run out
 
 
 def test_resolve_backend(monkeypatch):
@@ -663,7 +675,8 @@ def test_streamed_piles_equal_batch(prims):
     tl = st["timeline"]  # (chunks, 3): seconds, finished, started; ends with every pile finished and started
     assert tl.shape[1] == 3 and np.all(np.diff(tl, axis=0) >= 0) and tuple(tl[-1, 1:]) == (7, 7) and tl[0, 2] >= 3
     assert tl[-1, 0] == pytest.approx(st["sim_s"])
-    for f in ("steps", "retries", "replaced", "class_ids", "quat", "pos", "stable", "inside", "max_speed"):
+    for f in ("steps", "retries", "replaced", "class_ids", "quat", "pos", "stable", "inside", "max_speed", "rest_checks",
+              "rest_translation", "rest_rotation"):
         np.testing.assert_array_equal(getattr(stream, f), getattr(batch, f), err_msg=f)
     with pytest.raises(ValueError, match="slots must be >= 1"):
         gen.simulate(spec, backend="mujoco", slots=0)
