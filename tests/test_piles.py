@@ -475,12 +475,18 @@ def test_bench_piles_smoke(tmp_path):
     from experiments import bench_piles
 
     out = tmp_path / "bench.json"
-    res = bench_piles.main(["backends=[mujoco]", "batches=[2]", "classes=[2,3,7]", "objects_per_pile=2", "nthread=2", f"out={out}"])
+    res = bench_piles.main(["backends=[mujoco]", "batches=[2]", "classes=[2,3,7]", "objects_per_pile=2", "nthread=2",
+                            "rest_baseline=true", f"out={out}"])
     saved = json.loads(out.read_text())
-    (row,) = saved["rows"]
-    assert row["backend"] == "mujoco" and row["batch"] == 2
+    row, row0 = saved["rows"]  # with the at-rest check, then the same piles without it (rest_seconds=0)
+    assert row["backend"] == "mujoco" and row["batch"] == 2 and (row["rest_seconds"], row0["rest_seconds"]) == (1.0, 0.0)
     assert row["piles_per_s"] > 0 and row["env_steps_per_s"] > 0
     assert row["stable_fraction"] == 1.0 and row["max_penetration"] < 5e-3 and row["max_speed"] < 1e-2
+    # the promise recomputed with plain mj_step on both stable piles; the check costs its 250 steps per pile at least
+    assert row["verified"] == 2 and row["stable_moved"] == 0 and row["moved_max_mm"] < 2 and row["turned_max_deg"] < 2
+    assert row["rest_checks_mean"] >= 1 and row0["rest_checks_mean"] == 0
+    (cost,) = saved["rest_cost"]
+    assert cost["extra_steps_per_pile"] == pytest.approx(row["steps_mean"] - row0["steps_mean"]) and cost["extra_steps_per_pile"] >= 250
     assert res["rows"][0]["mean_height"] == pytest.approx(row["mean_height"])
     with pytest.raises(ValueError, match="unknown backend"):
         bench_piles.main(["backends=[bullet]", f"out={out}"])
