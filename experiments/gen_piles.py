@@ -17,7 +17,8 @@ piles are done.
 Output folder ``out``:
 * ``piles_{k:05d}.npz``: shard ``k`` = piles ``k*batch .. (k+1)*batch-1`` (the last one may be shorter),
   arrays of :class:`sim.piles.PileResult` (index, class_ids (B,N), quat (B,N,4) wxyz, pos (B,N,3) m,
-  visibility (B,N), inside (B,N), stable (B,), replaced, retries, steps, max_speed, max_penetration, height).
+  visibility (B,N), inside (B,N), stable (B,): at rest (``rest_*`` keys), replaced, retries, steps, max_speed,
+  max_penetration, height, rest_checks, rest_translation (m), rest_rotation (deg)).
 * ``manifest.json`` (``sim.io.ShardedOutput``): the config that defines the job + finished shards with a
   summary each. Shards are written atomically and recorded after they are complete, so an interrupted
   job rerun with the same arguments continues with the missing shards (no pile lost or duplicated);
