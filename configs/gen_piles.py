@@ -20,6 +20,9 @@ class PileSettings(config.Config):
     drop_steps: int
     settle_steps: int
     speed_threshold: float
+    rest_seconds: float
+    rest_translation: float
+    rest_rotation_deg: float
     max_retries: int
     timestep: float
     cone: Literal["pyramidal", "elliptic"]

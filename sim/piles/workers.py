@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sim.piles.measure import PileResult
+from sim.piles.phases import DIAG_KEYS
 from sim.piles.sampling import PileParams, PileSpec, sample_pile_specs
 
 if TYPE_CHECKING:
@@ -127,8 +128,8 @@ class PileWorkers:
         qpos = np.asarray(qpos, np.float64)
         self._check_qpos(gen, qpos, spec.class_ids)
         B = len(spec)
-        if set(diag) != {"steps", "replaced", "retries", "max_speed"} or any(len(v) != B for v in diag.values()):
-            raise ValueError(f"diag must map steps / replaced / retries / max_speed to ({B},) arrays, got "
+        if set(diag) != set(DIAG_KEYS) or any(len(v) != B for v in diag.values()):
+            raise ValueError(f"diag must map {' / '.join(DIAG_KEYS)} to ({B},) arrays, got "
                              f"{ {k: np.shape(v) for k, v in diag.items()} }")
         return self._submit(_measure_job, gen, B, lambda a, e: (spec.take(np.arange(a, e)), qpos[a:e],
                                                                 {k: np.asarray(v)[a:e] for k, v in diag.items()}, render),
