@@ -26,6 +26,9 @@ class Config(PileSettings):
     time_budget_s: int
     xla_fast_compile: bool
     height_tolerance: float
+    rest_baseline: bool
+    verify_piles: int
+    verify_seconds: float
     iterations: int
     ls_iterations: int
     stop_fraction: float

@@ -16,7 +16,8 @@ piles are done.
 Output folder ``out``:
 * ``piles_{k:05d}.npz``: shard ``k`` = piles ``k*batch .. (k+1)*batch-1`` (the last one may be shorter),
   arrays of :class:`sim.piles.PileResult` (index, class_ids (B,N), quat (B,N,4) wxyz, pos (B,N,3) m,
-  visibility (B,N), inside (B,N), stable (B,), replaced, retries, steps, max_speed, max_penetration, height).
+  visibility (B,N), inside (B,N), stable (B,): at rest (``rest_*`` keys), replaced, retries, steps, max_speed,
+  max_penetration, height, rest_checks, rest_translation (m), rest_rotation (deg)).
 * ``manifest.json`` (``sim.io.ShardedOutput``): the config that defines the job + finished shards with a
   summary each. Shards are written atomically and recorded after they are complete, so an interrupted
   job rerun with the same arguments continues with the missing shards (no pile lost or duplicated);
@@ -90,6 +91,9 @@ def pile_params(cfg) -> piles.PileParams:
         drop_steps=cfg.drop_steps,
         settle_steps=cfg.settle_steps,
         speed_threshold=cfg.speed_threshold,
+        rest_seconds=cfg.rest_seconds,
+        rest_translation=cfg.rest_translation,
+        rest_rotation_deg=cfg.rest_rotation_deg,
         max_retries=cfg.max_retries,
         collision=cfg.collision,
         options=scene.SceneOptions(timestep=cfg.timestep, cone=cfg.cone),

@@ -7,6 +7,8 @@ Pipeline (MoreFusion thesis data generation), one concern a module:
    orientations, stacked drop layers), :func:`batch_composition`, re-sampling of objects that end outside.
 2. :mod:`sim.piles.phases`: the drop phase with the bin (mocap walls) present, then the bin is moved away
    (``scene.BIN_AWAY``) and the pile settles again, in chunks with settled piles frozen, and region retries;
+   a pile is settled only once :mod:`sim.piles.rest`'s at-rest check passed (:func:`rest_motion`: simulated
+   ``rest_seconds`` further, every object moved less than ``rest_translation`` / ``rest_rotation_deg``);
    batch mode (:func:`~sim.piles.phases.simulate_batch`) or streamed through fewer worlds
    (:func:`~sim.piles.phases.simulate_stream`). Runs on any :class:`sim.backends.Sim`.
 3. :mod:`sim.piles.measure`: region check (an object is *inside* when its centre lies within the bin footprint +
@@ -32,14 +34,15 @@ Units: metres, seconds, radians; quaternions (w, x, y, z), poses ``T_world_obj``
 from sim.backends.options import PAD_MODES, WARP_CONTACTS_PER_OBJECT, WARP_GRAPH_MODES
 from sim.piles.generator import PARK_ORIGIN, PileGenerator, generate_piles, implementation
 from sim.piles.measure import PileResult
-from sim.piles.phases import settle_phase, simulate_batch, simulate_stream
+from sim.piles.phases import DIAG_KEYS, settle_phase, simulate_batch, simulate_stream
 from sim.piles.rates import GPU_FASTER, WARP_STREAM_FACTOR, WARP_STREAM_WORLDS, default_batch, default_slots, steady_piles_per_s
+from sim.piles.rest import rest_motion
 from sim.piles.sampling import _quat_to_mat  # noqa: F401 - wxyz -> rotation matrix, used by tests and scripts
 from sim.piles.sampling import PileParams, PileSpec, batch_composition, check_object_set, resample, sample_pile_specs
 from sim.piles.workers import PileWorkers, WorkerJob
 
-__all__ = ["GPU_FASTER", "PARK_ORIGIN", "PAD_MODES", "WARP_CONTACTS_PER_OBJECT", "WARP_GRAPH_MODES", "WARP_STREAM_FACTOR",
+__all__ = ["DIAG_KEYS", "GPU_FASTER", "PARK_ORIGIN", "PAD_MODES", "WARP_CONTACTS_PER_OBJECT", "WARP_GRAPH_MODES", "WARP_STREAM_FACTOR",
            "WARP_STREAM_WORLDS", "PileGenerator", "PileParams", "PileResult", "PileSpec", "PileWorkers", "WorkerJob",
            "batch_composition", "check_object_set", "default_batch", "default_slots", "generate_piles",
-           "implementation", "resample", "sample_pile_specs", "settle_phase", "simulate_batch", "simulate_stream",
+           "implementation", "resample", "rest_motion", "sample_pile_specs", "settle_phase", "simulate_batch", "simulate_stream",
            "steady_piles_per_s"]

@@ -34,10 +34,14 @@ class PileResult:
     """Settled piles (host numpy). B piles, N objects each.
 
     class_ids (B, N) int32; quat (B, N, 4) wxyz; pos (B, N, 3) m: world pose ``T_world_obj``.
-    visibility (B, N) float32 in [0, 1] (NaN if not rendered); inside (B, N) bool; stable (B,) bool.
-    replaced (B,) int32 objects re-sampled; retries (B,) int32; steps (B,) int32 physics steps simulated
-    for the pile (all attempts); max_speed (B,) m/s at the end; max_penetration (B,) m (>= 0, deepest
-    contact involving a pile object at the end); height (B, N) m: z of each object's centre.
+    visibility (B, N) float32 in [0, 1] (NaN if not rendered); inside (B, N) bool; stable (B,) bool: settled and
+    at rest (the at-rest check passed: simulated ``rest_seconds`` further, every object moved less than
+    ``rest_translation`` and turned less than ``rest_rotation_deg``; with ``rest_seconds=0``: below the speed
+    threshold). replaced (B,) int32 objects re-sampled; retries (B,) int32; steps (B,) int32 physics steps simulated
+    for the pile (all attempts, at-rest checks included); max_speed (B,) m/s at the end; max_penetration (B,) m
+    (>= 0, deepest contact involving a pile object at the end); height (B, N) m: z of each object's centre.
+    rest_checks (B,) int32 at-rest checks run (all attempts); rest_translation (B,) m and rest_rotation (B,) deg
+    float32: largest object motion in the pile's last check (NaN: none ran).
     """
 
     index: np.ndarray
@@ -53,6 +57,9 @@ class PileResult:
     max_speed: np.ndarray
     max_penetration: np.ndarray
     height: np.ndarray
+    rest_checks: np.ndarray
+    rest_translation: np.ndarray
+    rest_rotation: np.ndarray
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
@@ -134,13 +141,16 @@ def measure(gen, spec: PileSpec, qpos: np.ndarray, diag: dict, render: bool = Tr
         pos=pos.astype(np.float32),
         visibility=vis.astype(np.float32),
         inside=gen.inside(ctr),
-        stable=diag["max_speed"] < gen.params.speed_threshold,
+        stable=np.asarray(diag["at_rest"], bool).copy(),
         replaced=diag["replaced"],
         retries=diag["retries"],
         steps=diag["steps"].astype(np.int32),
         max_speed=diag["max_speed"].astype(np.float32),
         max_penetration=penetration(gen, qpos, spec.class_ids).astype(np.float32),
         height=ctr[..., 2].astype(np.float32),
+        rest_checks=np.asarray(diag["rest_checks"], np.int32).copy(),
+        rest_translation=np.asarray(diag["rest_translation"], np.float32),
+        rest_rotation=np.asarray(diag["rest_rotation"], np.float32),
     )
 
 

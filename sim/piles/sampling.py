@@ -34,13 +34,23 @@ class PileParams:
     chunk_steps: int = 50  # steps between settle checks
     drop_steps: int = 1000  # max steps with the bin
     settle_steps: int = 1500  # max steps after the bin is removed
-    speed_threshold: float = 1e-2  # m/s, settled below this
+    speed_threshold: float = 1e-2  # m/s, below this a pile's at-rest check starts (settled below this if rest_seconds=0)
+    rest_seconds: float = 1.0  # s simulated further by the at-rest check (rounded up to chunks; 0: no check)
+    rest_translation: float = 0.002  # m, an object at rest moves less than this over rest_seconds
+    rest_rotation_deg: float = 2.0  # deg, an object at rest turns less than this over rest_seconds
     stop_fraction: float = 1.0  # a phase ends once this fraction of its piles is settled (rest: unstable / not settled)
     max_retries: int = 5  # re-samplings of objects that end outside the region
     fill_fraction: float = 0.5  # max (sum of object bbox volumes) / (bin volume)
     collision: str = "hulls"  # "hulls" (all ObjectClass.hulls) | "convex" (one hull per object)
     options: scn.SceneOptions = scn.SceneOptions()
     render_size: int = 128  # px, square top-down visibility renders
+
+    @property
+    def rest_steps(self) -> int:
+        """Physics steps of the at-rest check (``sim.piles.rest``): ``rest_seconds`` rounded up to whole chunks
+        (0: no check)."""
+        n = int(np.ceil(self.rest_seconds / self.options.timestep - 1e-6))
+        return -(-n // self.chunk_steps) * self.chunk_steps
 
     def __post_init__(self):
         if self.objects_per_pile < 1:
@@ -49,6 +59,10 @@ class PileParams:
             raise ValueError("chunk_steps, drop_steps and settle_steps must be >= 1")
         if not self.speed_threshold > 0:
             raise ValueError(f"speed_threshold must be > 0 m/s, got {self.speed_threshold}")
+        if not (self.rest_seconds >= 0 and self.rest_translation > 0 and self.rest_rotation_deg > 0):
+            raise ValueError(f"rest_seconds must be >= 0 s (0: no at-rest check), rest_translation > 0 m and "
+                             f"rest_rotation_deg > 0 deg; got {self.rest_seconds}, {self.rest_translation}, "
+                             f"{self.rest_rotation_deg}")
         if self.max_retries < 0:
             raise ValueError(f"max_retries must be >= 0, got {self.max_retries}")
         if not 0 < self.stop_fraction <= 1:
