@@ -27,6 +27,17 @@ class PileSettings(config.Config):
 
 
 @dataclasses.dataclass(frozen=True)
+class Distributed(config.Config):
+    """Keys of ``sim.distributed.DistSettings`` (the job split over processes / GPUs / hosts)."""
+
+    enabled: bool
+    coordinator: Optional[str]
+    num_processes: int
+    process_id: int
+    timeout_s: float
+
+
+@dataclasses.dataclass(frozen=True)
 class Config(PileSettings):
     out: str
     n: int
@@ -48,3 +59,4 @@ class Config(PileSettings):
     render: bool
     contact_sheet: int
     sheet_tile: int
+    distributed: Distributed

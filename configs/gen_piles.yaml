@@ -23,6 +23,12 @@ nthread: 0                # mujoco backend threads; 0 = all CPU cores
 render: true              # compute top-down visibility
 contact_sheet: 16         # piles shown in contact_sheet.png (0 = none)
 sheet_tile: 192           # px per contact-sheet tile
+distributed:              # the job over several processes (GPUs / hosts); sim.distributed; shard k goes to process k % P
+  enabled: false          # start jax.distributed (one process per GPU: python -m sim.distributed launch N --one-gpu-each -- python -m experiments.gen_piles ...)
+  coordinator: null       # HOST:PORT of process 0 (null: $JAX_COORDINATOR_ADDRESS)
+  num_processes: 0        # processes of the job (0: $JAX_NUM_PROCESSES, else 1); > 1 with enabled=false: split without the runtime
+  process_id: -1          # this process (-1: $JAX_PROCESS_ID, else 0)
+  timeout_s: 86400.0      # s process 0 waits for the others before merging the manifest parts
 collision: hulls          # hulls (all convex parts) | convex (one hull per object; cheaper in MJX)
 bin_half_size: [0.15, 0.15] # m, inner half extents of the temporary bin
 bin_height: 0.3           # m

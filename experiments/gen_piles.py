@@ -18,9 +18,13 @@ Output folder ``out``:
   arrays of :class:`sim.piles.PileResult` (index, class_ids (B,N), quat (B,N,4) wxyz, pos (B,N,3) m,
   visibility (B,N), inside (B,N), stable (B,), replaced, retries, steps, max_speed, max_penetration, height).
 * ``manifest.json`` (``sim.io.ShardedOutput``): the config that defines the job + finished shards with a
-  summary each. Shards are written atomically and recorded after they are complete, so an interrupted
+  summary each (during a multi-process job: one part ``manifest.p{p}.json`` per process, merged on read and
+  into ``manifest.json`` at the end). Shards are written atomically and recorded after they are complete, so an interrupted
   job rerun with the same arguments continues with the missing shards (no pile lost or duplicated);
   a larger ``n`` extends the job (pile i depends only on (seed, i)).
+* Several processes (``distributed.*``, :mod:`sim.distributed`; one per GPU, hosts sharing the folder): process p
+  of P simulates the shards k with k % P == p into the same folder; the output equals a one-process run pile for
+  pile, and a resumed job (any P) skips the shards any process finished.
 * ``contact_sheet.png``: top-down RGB renders of the first ``contact_sheet`` piles, labelled
   ``#index classes`` and ``stable`` / ``UNSTABLE``.
 """
@@ -37,13 +41,15 @@ import cv2
 import numpy as np
 
 from experiments import harness
+from sim import distributed
 from sim import io as sio
 from sim import objects as sobj
 from sim import backends, piles, scene
 from sim.backends.warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
-_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "compile_cache", "slots", "workers")  # do not change piles
+_NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "compile_cache", "slots", "workers",
+                "distributed")  # do not change piles
 
 
 STREAM_MAX_PILES = 1 << 18  # piles of one streamed group of shards (host memory: specs and final states, ~1 GB)
@@ -72,13 +78,11 @@ def load_objects(cfg):
 def resume_batch(out: pathlib.Path) -> int:
     """The batch of the job already in folder ``out`` (its manifest), 0 if none: batch=0 resumes a job with the
     batch it started with, whatever the backend of this machine prefers (shard k holds piles k*batch ...)."""
-    m = out / "manifest.json"
-    if not m.exists():
-        return 0
+    meta = sio.read_meta(out) if out.is_dir() else None
     try:
-        return int(json.loads(m.read_text()).get("meta", {}).get("batch") or 0)
+        return int((meta or {}).get("batch") or 0)
     except (ValueError, TypeError, AttributeError) as e:
-        raise ValueError(f"{m}: unreadable manifest ({e}); use a new out folder") from None
+        raise ValueError(f"{out}: unreadable manifest ({e}); use a new out folder") from None
 
 
 def pile_params(cfg) -> piles.PileParams:
@@ -161,6 +165,10 @@ def run(cfg) -> dict:
                          f"slots={cfg.slots}, workers={cfg.workers}")
     if cfg.backend in ("auto", "mjx") and cfg.mjx_collision in ("auto", "warp"):
         leave_gpu_memory_for_warp()  # before JAX's first device use
+    dist = distributed.DistSettings.from_config(cfg.get("distributed"))
+    topo = distributed.initialize(dist)  # before JAX's first device use
+    if topo.num_processes > 1:
+        print(f"process {topo.process_id} of {topo.num_processes}" + ("" if topo.runtime else " (no runtime)"), flush=True)
     impl, why, platform = backends.resolve(cfg.backend, mjx_impl(cfg.mjx_collision), gpu_faster=piles.GPU_FASTER)
     options = backend_options(cfg)
     record = backend_record(impl, options)
@@ -189,7 +197,7 @@ def run(cfg) -> dict:
         print(f"slots: each shard streams through {slots} worlds" + (" (slots=0: by backend)" if not cfg.slots else ""), flush=True)
     meta = {k: v for k, v in cfg.to_dict().items() if k not in _NOT_IN_META}
     meta["object_set"] = {"name": oset.name, "ids": list(oset.ids), "names": list(oset.names)}
-    shards = sio.ShardedOutput(out, meta, path_keys=("objects_dir", "cache_dir"))
+    shards = sio.ShardedOutput(out, meta, path_keys=("objects_dir", "cache_dir"), part=topo.part)
     nshard = -(-cfg.n // cfg.batch)
     keys = [f"piles_{k:05d}.npz" for k in range(nshard)]
     counts = [min(cfg.batch, cfg.n - k * cfg.batch) for k in range(nshard)]
@@ -197,9 +205,10 @@ def run(cfg) -> dict:
     # shard is redone when n grows
     todo = [
         k
-        for k in range(nshard)
+        for k in distributed.process_shards(nshard, topo)
         if (shards.items.get(keys[k]) or {}).get("count", 0) < counts[k] or not (out / keys[k]).exists()
     ]
+    mine = distributed.process_shards(nshard, topo)
     nthread = cfg.nthread or None
     n_todo = sum(counts[k] for k in todo)
     workers = cfg.workers or (min(os.cpu_count() or 1, 16) if n_todo > 256 else 1)
@@ -252,7 +261,8 @@ def run(cfg) -> dict:
 
     # a worker's error re-raises at its shard's finish(); leaving the block then stops the other renders
     with piles.PileWorkers(oset, params, workers) if workers > 1 else contextlib.nullcontext() as pool, \
-            sio.progress(total=cfg.n, initial=cfg.n - sum(counts[k] for k in todo), desc="piles", unit="pile") as bar:
+            sio.progress(total=sum(counts[k] for k in mine), initial=sum(counts[k] for k in mine) - n_todo, desc="piles",
+                         unit="pile") as bar:
         if streamed and todo:
             # one stream per group of shards (one model for the whole job): worlds refill across shard boundaries,
             # so only a group's last piles leave worlds idle; each shard is measured and written as soon as all its
@@ -292,7 +302,18 @@ def run(cfg) -> dict:
                 finish_ready(block=False)  # rendered in-process (no pool): written now
         finish_ready(block=True)
     summary = {"out": str(out), "shards": nshard, "new_shards": len(todo), "seconds": time.perf_counter() - t0}
-    if cfg.contact_sheet > 0:
+    if topo.num_processes > 1:
+        summary.update(process_id=topo.process_id, num_processes=topo.num_processes)
+        if not topo.runtime:  # independent processes: this one's shards only; a later run merges the parts
+            keys = [keys[k] for k in mine]
+        else:
+            distributed.barrier("gen_piles:shards_written", topo, dist.timeout_s)
+            if topo.process_id == 0:
+                shards.merge()
+            distributed.barrier("gen_piles:merged", topo, dist.timeout_s)
+            if topo.process_id != 0:
+                return summary
+    if cfg.contact_sheet > 0 and topo.process_id == 0 and (topo.runtime or topo.num_processes == 1):
         m = min(cfg.contact_sheet, cfg.n)
         imgs, parts = [], []
         for k in range(-(-m // cfg.batch)):

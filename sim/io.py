@@ -121,40 +121,82 @@ def sigint_ignored_in_children():
         signal.signal(signal.SIGINT, old)
 
 
+def _read_json(path: pathlib.Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{path}: unreadable manifest ({e}); use a new out folder") from None
+
+
+def manifest_files(root: str | os.PathLike) -> list[pathlib.Path]:
+    """``manifest.json`` (if any) then the per-process parts ``manifest.p{p}.json`` of a folder, in process order."""
+    root = pathlib.Path(root)
+    parts = sorted(root.glob("manifest.p*.json"), key=lambda q: int(q.name[len("manifest.p"):-len(".json")])
+                   if q.name[len("manifest.p"):-len(".json")].isdigit() else -1)
+    main = root / "manifest.json"
+    return ([main] if main.exists() else []) + [q for q in parts if q.name[len("manifest.p"):-len(".json")].isdigit()]
+
+
+def read_meta(root: str | os.PathLike) -> dict | None:
+    """The job meta of a folder's manifest (or of a manifest part), None if there is none."""
+    files = manifest_files(root)
+    return _read_json(files[0]).get("meta") if files else None
+
+
 class ShardedOutput:
     """A folder of item files plus ``manifest.json`` listing finished ones.
 
     ``meta`` (config, object set, ...) is stored in the manifest; resuming into a folder whose
     manifest has different ``meta`` raises, so two jobs are never mixed in one folder.
+
+    Several writers (processes of one job): each passes its own ``part`` and records its items in
+    ``manifest.p{part}.json`` only (atomic rewrites of a file no other process writes: no locks). Reading merges
+    ``manifest.json`` and every part, so :attr:`done` lists what any process finished; :meth:`merge` (one process,
+    once all writers are done) writes the merged ``manifest.json`` and removes the parts. A single writer
+    (``part=None``) merges leftover parts of an earlier multi-process run when it opens the folder.
     """
 
-    def __init__(self, root: str | os.PathLike, meta: Mapping[str, Any], path_keys: Sequence[str] = ()):
+    def __init__(self, root: str | os.PathLike, meta: Mapping[str, Any], path_keys: Sequence[str] = (),
+                 part: int | None = None):
         """``path_keys``: top-level keys of ``meta`` holding file paths, stored resolved (absolute), so the same
         folder named by another path (relative, ``~``, a link) is the same job."""
         self.root = pathlib.Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.manifest_path = self.root / "manifest.json"
-        meta = json.loads(json.dumps(resolve_paths(meta, path_keys)))  # normalise (tuples -> lists)
-        if self.manifest_path.exists():
-            m = json.loads(self.manifest_path.read_text())
-            if m.get("meta") != meta:
-                raise ValueError(
-                    f"{self.root} holds output of another job (manifest meta differs in "
-                    f"{_differing_keys(m.get('meta'), meta)}); use a new out folder.\n"
-                    f"existing: {m.get('meta')}\nrequested: {meta}"
-                )
-            self.items: dict[str, Any] = m["items"]
+        self.part = part
+        self.part_path = None if part is None else self.root / f"manifest.p{int(part)}.json"
+        self.meta = json.loads(json.dumps(resolve_paths(meta, path_keys)))  # normalise (tuples -> lists)
+        self.refresh()
+        own = self.part_path if self.part_path is not None else self.manifest_path
+        self._own: dict[str, Any] = dict(_read_json(own)["items"]) if own.exists() else {}
+        if part is None:
+            self.merge()
         else:
-            self.items = {}
-        self.meta = meta
-        self._flush()
+            self._flush()
+
+    def refresh(self) -> None:
+        """Re-read the manifest and every part (other writers' progress); raises if one holds another job."""
+        items: dict[str, Any] = {}
+        for path in manifest_files(self.root):
+            m = _read_json(path)
+            if m.get("meta") != self.meta:
+                raise ValueError(
+                    f"{self.root} holds output of another job ({path.name} meta differs in "
+                    f"{_differing_keys(m.get('meta'), self.meta)}); use a new out folder.\n"
+                    f"existing: {m.get('meta')}\nrequested: {self.meta}"
+                )
+            items.update(m["items"])
+        self.items: dict[str, Any] = items
 
     @property
     def done(self) -> set[str]:
         return set(self.items)
 
     def _flush(self) -> None:
-        atomic_write_json(self.manifest_path, {"meta": self.meta, "items": self.items})
+        if self.part_path is None:
+            atomic_write_json(self.manifest_path, {"meta": self.meta, "items": self.items})
+        else:
+            atomic_write_json(self.part_path, {"meta": self.meta, "items": self._own})
 
     def add(self, key: str, info: Any = None) -> None:
         """Record item ``key`` as finished (call after its files are written atomically)."""
@@ -163,4 +205,17 @@ class ShardedOutput:
     def add_many(self, items: Mapping[str, Any]) -> None:
         """Record several finished items with one manifest rewrite."""
         self.items.update(items)
+        self._own.update(items)
         self._flush()
+
+    def merge(self) -> None:
+        """Write ``manifest.json`` with the items of every part and remove the parts (call when no other writer
+        is running: after the job's last barrier, or as the only writer)."""
+        parts = [q for q in manifest_files(self.root) if q != self.manifest_path]
+        self.refresh()
+        atomic_write_json(self.manifest_path, {"meta": self.meta, "items": self.items})
+        for q in parts:
+            q.unlink(missing_ok=True)
+        if self.part_path is not None:
+            self._own = {}
+            self.part_path = None  # the merged manifest is this writer's from now on
