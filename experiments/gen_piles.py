@@ -327,6 +327,9 @@ def run(cfg) -> dict:
         ok, png = cv2.imencode(".png", cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
         sio.atomic_write_bytes(out / "contact_sheet.png", png.tobytes())
         summary["contact_sheet"] = str(out / "contact_sheet.png")
+    if not keys:  # a process of a split job with no shard of its own
+        print(f"0 piles in {out}: process {topo.process_id} of {topo.num_processes} has no shard of the {nshard}")
+        return summary
     arr = {f: v[: cfg.n] for f, v in read_shards(out, keys).items()}
     summary.update(
         piles=int(len(arr["index"])),

@@ -9,8 +9,9 @@
   header (large networks); :func:`save_params_npz` / :func:`load_params_npz`: float32 ``.npz`` (small networks).
 * :class:`JsonlLogger`: one JSON object per line (metrics log).
 * :func:`enable_compile_cache`: JAX's persistent compilation cache ("" / None: off).
-* :func:`make_mesh` / :func:`shard_batch` / :func:`replicate`: data parallelism over all local devices with
-  ``jax.sharding`` (batch split along axis 0, parameters replicated; XLA inserts the gradient all-reduce).
+* :func:`make_mesh` / :func:`shard_batch` / :func:`constrain_batch` / :func:`replicate`: data parallelism over all
+  devices of the job with ``jax.sharding`` (batch split along axis 0, parameters replicated; XLA inserts the
+  gradient all-reduce); a step on N devices equals the step on one device for the same global batch.
 """
 
 from __future__ import annotations
@@ -278,20 +279,50 @@ def enable_compile_cache(path: str | os.PathLike | None) -> None:
 
 
 def make_mesh(devices=None) -> jax.sharding.Mesh:
-    """1-D ``data`` mesh over all local devices (or ``devices``)."""
-    devices = list(jax.local_devices() if devices is None else devices)
+    """1-D ``data`` mesh over all devices of the job (every local device with one process; with
+    ``jax.distributed`` running, every device of every process), or over ``devices``."""
+    devices = list(jax.devices() if devices is None else devices)
     return jax.sharding.Mesh(np.asarray(devices), ("data",))
 
 
+def data_sharding(mesh: jax.sharding.Mesh) -> jax.sharding.NamedSharding:
+    """Sharding of a batch on ``mesh``: axis 0 split over the ``data`` axis."""
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+
+
+def _check_divisible(n_rows: int, n: int) -> None:
+    if n_rows % n:
+        raise ValueError(f"batch size {n_rows} is not divisible by the {n} devices of the mesh; choose a batch size "
+                         f"that is a multiple of {n}")
+
+
 def shard_batch(batch, mesh: jax.sharding.Mesh):
-    """Put a batch (any pytree with leading batch axis) on the mesh, split along axis 0."""
-    n = mesh.devices.size
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    """Put a batch (any pytree with leading batch axis) on the mesh, split along axis 0. With several processes
+    each passes its own rows (the global batch is their concatenation in process order)."""
+    sharding = data_sharding(mesh)
+    n_proc = len({d.process_index for d in mesh.devices.flat})
 
     def put(x):
-        if x.shape[0] % n:
-            raise ValueError(f"batch size {x.shape[0]} is not divisible by the {n} devices of the mesh")
+        if n_proc > 1:
+            _check_divisible(x.shape[0] * n_proc, mesh.devices.size)
+            return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+        _check_divisible(x.shape[0], mesh.devices.size)
         return jax.device_put(x, sharding)
+
+    return jax.tree_util.tree_map(put, batch)
+
+
+def constrain_batch(batch, mesh: jax.sharding.Mesh | None):
+    """Inside jit: mark a batch made on the devices (e.g. sampled from a replicated replay buffer) as split along
+    axis 0 over ``mesh`` (None: unchanged), so each device computes its rows' loss and gradients and XLA
+    all-reduces the gradients of the replicated parameters."""
+    if mesh is None:
+        return batch
+    sharding = data_sharding(mesh)
+
+    def put(x):
+        _check_divisible(x.shape[0], mesh.devices.size)
+        return jax.lax.with_sharding_constraint(x, sharding)
 
     return jax.tree_util.tree_map(put, batch)
 

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
+from mf import learning
 from skills.safepicking import replay
 
 __all__ = ["DQNConfig", "Transition", "DQNState", "make_optimizer", "init_state", "epsilon",
@@ -209,11 +210,17 @@ def update(state: DQNState, batch: Transition, weights: jax.Array, key: jax.Arra
 
 
 def learner_step(state: DQNState, buffer: replay.ReplayState, key: jax.Array, q_fn: QFn,
-                 cfg: DQNConfig) -> tuple[DQNState, replay.ReplayState, dict[str, jax.Array]]:
-    """Sample ``cfg.batch_size`` transitions by priority, :func:`update`, write ``sqrt(huber + eps)`` back."""
+                 cfg: DQNConfig, mesh: jax.sharding.Mesh | None = None
+                 ) -> tuple[DQNState, replay.ReplayState, dict[str, jax.Array]]:
+    """Sample ``cfg.batch_size`` transitions by priority, :func:`update`, write ``sqrt(huber + eps)`` back.
+
+    ``mesh`` (``mf.learning.make_mesh``; state and buffer replicated on it, ``cfg.batch_size`` divisible by its
+    devices): data parallel, the sampled batch split over the devices (:func:`mf.learning.constrain_batch`), the
+    same step as on one device."""
     k_sample, k_drop = jax.random.split(key)
     idx, batch, prio = replay.sample(buffer, k_sample, cfg.batch_size)
-    state, huber, metrics = update(state, batch, replay.importance_weights(prio), k_drop, q_fn, cfg)
+    batch, weights = learning.constrain_batch((batch, replay.importance_weights(prio)), mesh)
+    state, huber, metrics = update(state, batch, weights, k_drop, q_fn, cfg)
     buffer = replay.update_priorities(buffer, idx, replay.priority_from_loss(huber, cfg.priority_eps))
     return state, buffer, metrics
 

@@ -1,0 +1,255 @@
+"""Jobs over several devices and processes (sim.distributed, ShardedOutput parts, mf.learning meshes).
+
+Fake devices (``--xla_force_host_platform_device_count``) must be set before JAX starts, so every multi-device case
+runs in its own Python subprocess; the two-process cases start two real ``jax.distributed`` processes on localhost.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import numpy as np
+import pytest
+
+from experiments import gen_piles
+from sim import distributed
+from sim import io as sio
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+# tiny native-MuJoCo piles: 2 objects, short drop / settle, no renders
+PILE_ARGS = ["objects_per_pile=2", "backend=mujoco", "render=false", "contact_sheet=0", "workers=1", "nthread=1",
+             "drop_steps=150", "settle_steps=150", "seed=3"]
+
+
+def _env(devices: int = 1) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
+    for k in (distributed.ENV_COORDINATOR, distributed.ENV_NUM_PROCESSES, distributed.ENV_PROCESS_ID):
+        env.pop(k, None)
+    return env
+
+
+def _python(code: str, devices: int, timeout: float = 120) -> str:
+    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=_env(devices), cwd=ROOT, capture_output=True,
+                       text=True, timeout=timeout)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return r.stdout
+
+
+def _gen_piles(out, *args) -> list[str]:
+    return [sys.executable, "-m", "experiments.gen_piles", f"out={out}", *PILE_ARGS, *args]
+
+
+def _piles(out: pathlib.Path) -> dict[str, np.ndarray]:
+    m = json.loads((out / "manifest.json").read_text())
+    keys = sorted(m["items"])
+    parts = [dict(np.load(out / k)) for k in keys]
+    return {f: np.concatenate([p[f] for p in parts]) for f in parts[0]}
+
+
+def _assert_same_piles(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for f in a:  # the same backend, the same (seed, pile index): the same numbers
+        np.testing.assert_array_equal(a[f], b[f], err_msg=f)
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory):
+    """The reference: 8 piles, 2 per shard, one process."""
+    out = tmp_path_factory.mktemp("one") / "piles"
+    gen_piles.main(_gen_piles(out, "n=8", "batch=2")[3:])
+    return _piles(out)
+
+
+# ------------------------------------------------------------------------------------------------ shard assignment
+
+
+def test_process_shards_partition_and_settings(monkeypatch):
+    topos = [distributed.Topology(p, 3, False) for p in range(3)]
+    got = [distributed.process_shards(10, t) for t in topos]
+    assert got == [[0, 3, 6, 9], [1, 4, 7], [2, 5, 8]]
+    assert sorted(sum(got, [])) == list(range(10))
+    monkeypatch.setenv(distributed.ENV_NUM_PROCESSES, "4")
+    monkeypatch.setenv(distributed.ENV_PROCESS_ID, "2")
+    monkeypatch.setenv(distributed.ENV_COORDINATOR, "10.0.0.1:1234")
+    assert distributed.resolve(distributed.DistSettings()) == ("10.0.0.1:1234", 4, 2)
+    assert distributed.resolve(distributed.DistSettings(num_processes=2, process_id=0)) == ("10.0.0.1:1234", 2, 0)
+    monkeypatch.setenv(distributed.ENV_PROCESS_ID, "4")
+    with pytest.raises(ValueError, match=r"process_id 4 must be in \[0, num_processes=4\)"):
+        distributed.resolve(distributed.DistSettings())
+    t = distributed.initialize(distributed.DistSettings(num_processes=2, process_id=1))  # no runtime started
+    assert (t.process_id, t.num_processes, t.runtime, t.part) == (1, 2, False, 1)
+
+
+def test_sharded_output_parts_merge(tmp_path):
+    a = sio.ShardedOutput(tmp_path, {"job": 1}, part=0)
+    b = sio.ShardedOutput(tmp_path, {"job": 1}, part=1)
+    a.add("s0", {"n": 1})
+    b.add_many({"s1": {"n": 2}, "s3": {"n": 4}})
+    a.add("s2", {"n": 3})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.p0.json", "manifest.p1.json"]
+    assert sio.ShardedOutput(tmp_path, {"job": 1}, part=5).done == {"s0", "s1", "s2", "s3"}  # another writer sees all
+    with pytest.raises(ValueError, match="another job"):
+        sio.ShardedOutput(tmp_path, {"job": 2}, part=0)
+    assert sio.read_meta(tmp_path) == {"job": 1}
+    a.merge()
+    assert [p.name for p in tmp_path.iterdir()] == ["manifest.json"]
+    m = json.loads((tmp_path / "manifest.json").read_text())
+    assert m["items"] == {"s0": {"n": 1}, "s1": {"n": 2}, "s2": {"n": 3}, "s3": {"n": 4}}
+    sio.ShardedOutput(tmp_path, {"job": 1}, part=2).add("s4")  # a later multi-process run, stopped before merging
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["manifest.json", "manifest.p2.json"]
+    single = sio.ShardedOutput(tmp_path, {"job": 1})  # the only writer: merges leftovers at once
+    assert [p.name for p in tmp_path.iterdir()] == ["manifest.json"] and len(single.done) == 5
+
+
+# ------------------------------------------------------------------------------------------------ generation
+
+
+def test_split_generation_equals_one_process(tmp_path, one_process):
+    """8 processes (without the runtime, each its own shards k % 8 == p) fill one folder; merged = one process."""
+    out = tmp_path / "piles"
+    for p in range(8):  # in this process, one after the other (native MuJoCo: no JAX device); 4 shards: 4..7 have none
+        gen_piles.main(_gen_piles(out, "n=8", "batch=2", "distributed.num_processes=8", f"distributed.process_id={p}")[3:])
+    assert sorted(q.name for q in out.glob("manifest*")) == [f"manifest.p{p}.json" for p in range(8)]
+    for p in range(4):
+        assert list(json.loads((out / f"manifest.p{p}.json").read_text())["items"]) == [f"piles_{p:05d}.npz"]
+    summary = gen_piles.main(_gen_piles(out, "n=8", "batch=2")[3:])  # a later single run merges, has nothing to do
+    assert summary["new_shards"] == 0 and summary["piles"] == 8
+    assert [q.name for q in out.glob("manifest*")] == ["manifest.json"]
+    _assert_same_piles(_piles(out), one_process)
+
+
+def test_two_process_job_merges_manifest(tmp_path, one_process):
+    """Two jax.distributed processes (each with 4 fake CPU devices: 8 in the job) write one merged manifest."""
+    out = tmp_path / "piles"
+    procs = distributed.launch(2, _gen_piles(out, "n=8", "batch=2"), env=_env(4))
+    assert [p.wait(timeout=120) for p in procs] == [0, 0]
+    assert [q.name for q in out.glob("manifest*")] == ["manifest.json"]
+    m = json.loads((out / "manifest.json").read_text())
+    assert sorted(m["items"]) == [f"piles_{k:05d}.npz" for k in range(4)]  # every shard exactly once
+    assert [m["items"][f"piles_{k:05d}.npz"]["start"] for k in range(4)] == [0, 2, 4, 6]
+    _assert_same_piles(_piles(out), one_process)
+
+
+def test_resume_after_a_process_was_killed(tmp_path, one_process):
+    """Process 1 of 2 is killed after its first shard; the rerun (2 processes) keeps that shard, does the rest."""
+    out = tmp_path / "piles"
+    cmd = _gen_piles(out, "n=12", "batch=2", "distributed.num_processes=2", "distributed.process_id=1")
+    p = subprocess.Popen(cmd, env=_env(), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    part = out / "manifest.p1.json"
+    t0 = time.time()
+    while time.time() - t0 < 90 and p.poll() is None:
+        if part.exists() and json.loads(part.read_text())["items"]:
+            break
+        time.sleep(0.02)
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    first = json.loads(part.read_text())["items"]
+    assert 1 <= len(first) < 3, first  # shards 1, 3, 5 are process 1's: killed before the last
+    stat = {k: (out / k).stat().st_mtime_ns for k in first}
+    procs = distributed.launch(2, _gen_piles(out, "n=12", "batch=2"), env=_env())
+    assert [q.wait(timeout=120) for q in procs] == [0, 0]
+    m = json.loads((out / "manifest.json").read_text())
+    assert sorted(m["items"]) == [f"piles_{k:05d}.npz" for k in range(6)]
+    for k, info in first.items():  # finished shards were not redone: same record, same file
+        assert m["items"][k] == info and (out / k).stat().st_mtime_ns == stat[k]
+    got = _piles(out)
+    ref = {f: v[:8] for f, v in got.items()}
+    _assert_same_piles(ref, one_process)  # piles 0..7 as in the 8-pile job (pile i depends on (seed, i) only)
+
+
+# ------------------------------------------------------------------------------------------------ training
+
+_DP_PRELUDE = """
+import jax, jax.numpy as jnp, numpy as np
+from mf import learning
+assert jax.device_count() == 8, jax.devices()
+mesh = learning.make_mesh()
+def close(a, b, rtol, atol):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=rtol, atol=atol)
+"""
+
+
+def test_posenet_data_parallel_step_equals_one_device():
+    _python(_DP_PRELUDE + """
+from mf import posenet as pn, train as tr
+cfg = pn.PoseNetConfig(class_ids=(3, 7), symmetric=(False, True), image_size=32, grid_size=8, width_mult=0.125,
+                       trunk_blocks=(1, 1, 1, 1))
+opt = learning.OptimConfig(lr=1e-3)
+B, P = 8, 16
+rng = np.random.default_rng(0)
+T = np.tile(np.eye(4, dtype=np.float32), (B, 1, 1)); T[:, :3, :3] = np.linalg.qr(rng.normal(size=(B, 3, 3)))[0]
+T[:, :3, 3] = rng.normal(0, 0.05, (B, 3)) + [0, 0, 0.6]
+batch = pn.PoseBatch(rgb=jnp.asarray(rng.integers(0, 255, (B, 32, 32, 3)), jnp.uint8),
+    pix=jnp.asarray(rng.integers(0, 32, (B, P, 2)), jnp.int32), points=jnp.asarray(rng.normal(0, 0.03, (B, P, 3)) + [0, 0, 0.6], jnp.float32),
+    class_index=jnp.asarray(np.arange(B) % 2, jnp.int32), origin=jnp.full((B, 3), -0.04, jnp.float32) + jnp.asarray([0, 0, 0.6]),
+    pitch=jnp.full((B,), 0.01, jnp.float32), grid=jnp.asarray(rng.integers(0, 2, (B, 8, 8, 8)), jnp.uint8), T_cam_obj=jnp.asarray(T))
+mp = jnp.asarray(pn.box_model_points([[0.1, 0.06, 0.04], [0.05, 0.05, 0.12]], 48))
+kw = dict(model_cfg=cfg, opt_cfg=opt, aug_cfg=tr.AugmentConfig(), loss_cfg=tr.LossSettings())
+s0 = jax.device_get(tr.init_train_state(cfg, opt, jax.random.key(0), batch))  # host copy (train_step donates)
+key = jax.random.key(1)
+for adds in (False, True):
+    one, m1 = tr.train_step(jax.device_put(s0, jax.devices()[0]), jax.device_put(batch, jax.devices()[0]), key,
+                            mp, jnp.asarray(adds), **kw)
+    sb = learning.shard_batch(batch, mesh)
+    assert len(sb.rgb.sharding.device_set) == 8
+    dp, m8 = tr.train_step(learning.replicate(s0, mesh), sb, key, learning.replicate(mp, mesh), jnp.asarray(adds), **kw)
+    assert dp.params is not None and jax.tree_util.tree_leaves(dp.params)[0].sharding.is_fully_replicated
+    close(m1, m8, 1e-4, 1e-5)
+    close(one.params, dp.params, 1e-4, 1e-6)
+    moved = max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree_util.tree_leaves(one.params), jax.tree_util.tree_leaves(s0.params)))
+    assert moved > 1e-4, moved  # the step changed the parameters
+print("ok")
+""", devices=8)
+
+
+def test_dqn_data_parallel_learner_step_equals_one_device():
+    _python(_DP_PRELUDE + """
+import functools
+import flax.linen as nn
+from skills.safepicking import dqn as D, replay as R
+M = 4
+class TinyQ(nn.Module):
+    @nn.compact
+    def __call__(self, x, key=None, train=False):
+        h = nn.relu(nn.Dense(32)(x))
+        if train:  # dropout: the same random bits whatever the batch layout
+            h = jnp.where(jax.random.bernoulli(key, 0.9, h.shape), h / 0.9, 0.0)
+        return nn.Dense(M * 2)(h).reshape(x.shape[0], M, 2)
+q_fn = lambda p, obs, key=None, train=False: TinyQ().apply(p, obs, key, train)
+cfg = D.DQNConfig(batch_size=16, replay_capacity=64)
+ks = jax.random.split(jax.random.key(5), 4)
+n = 40
+obs = jax.random.normal(ks[0], (n, 6))
+data = D.Transition(obs=obs, motion=jnp.arange(n, dtype=jnp.int32) % M, terminate=jnp.arange(n, dtype=jnp.int32) % 2,
+                    reward=jax.random.normal(ks[1], (n,)), done=jnp.arange(n) % 3 == 0, next_obs=obs[::-1],
+                    next_valid=jnp.ones((n, M), bool))
+buf = R.add_batch(R.init(jax.tree_util.tree_map(lambda x: x[0], data), cfg.replay_capacity), data)
+buf = R.update_priorities(buf, jnp.arange(n), jnp.linspace(0.2, 2.0, n))
+state = D.init_state(TinyQ().init(jax.random.key(0), obs[:1]), cfg)
+step1 = jax.jit(functools.partial(D.learner_step, q_fn=q_fn, cfg=cfg))
+step8 = jax.jit(functools.partial(D.learner_step, q_fn=q_fn, cfg=cfg, mesh=mesh))
+a_s, a_b, a_m = step1(state, buf, ks[2])
+b_s, b_b, b_m = step8(learning.replicate(state, mesh), learning.replicate(buf, mesh), ks[2])
+lowered = step8.lower(learning.replicate(state, mesh), learning.replicate(buf, mesh), ks[2]).compile().as_text()
+assert "all-reduce" in lowered  # gradients reduced across the 8 devices by XLA
+close(a_s, b_s, 1e-4, 1e-6)
+close(a_b.priority, b_b.priority, 1e-4, 1e-6)
+close(a_m, b_m, 1e-4, 1e-6)
+assert float(jnp.abs(a_s.params["params"]["Dense_0"]["kernel"] - state.params["params"]["Dense_0"]["kernel"]).max()) > 1e-5
+try:
+    D.learner_step(state, buf, ks[2], q_fn, D.DQNConfig(batch_size=12, replay_capacity=64), mesh=mesh)
+except ValueError as e:
+    assert "not divisible by the 8 devices" in str(e), e
+else:
+    raise AssertionError("batch 12 on 8 devices must fail")
+print("ok")
+""", devices=8)
