@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal, Optional
 
+from configs.gen_piles import Distributed
 from experiments import config
 
 
@@ -38,3 +39,4 @@ class Config(config.Config):
     pile_threads: int
     pile_collision: Literal["hulls", "convex"]
     progress: bool
+    distributed: Distributed

@@ -30,3 +30,9 @@ pile_backend: mujoco              # mujoco | mjx (on MuJoCo Warp when warp-lang 
 pile_threads: 0                   # threads of the mujoco backend (0 = all cores)
 pile_collision: hulls             # hulls | convex
 progress: true
+distributed:                      # the job over several processes (GPUs / hosts); sim.distributed; scene s goes to process s % P
+  enabled: false                  # start jax.distributed (python -m sim.distributed launch N -- python -m experiments.gen_dataset ...)
+  coordinator: null               # HOST:PORT of process 0 (null: $JAX_COORDINATOR_ADDRESS)
+  num_processes: 0                # processes of the job (0: $JAX_NUM_PROCESSES, else 1); > 1 with enabled=false: split without the runtime
+  process_id: -1                  # this process (-1: $JAX_PROCESS_ID, else 0)
+  timeout_s: 86400.0              # s a process waits for the others (piles.npz, merging the manifest parts)

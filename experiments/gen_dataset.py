@@ -18,6 +18,11 @@ command resumes (frames in the manifest are skipped, others are re-rendered; pil
 are rendered by ``workers`` processes (spawned; each builds one ``sim.render.ObjectSceneRenderer`` =
 one model + GL context reused for all its scenes).
 
+Several processes (``distributed.*``, :mod:`sim.distributed`; one per GPU / host, sharing the folder): process p
+of P renders the scenes s with s % P == p and records its frames in ``manifest.p{p}.json`` (merged on read; process
+0 writes the merged ``manifest.json`` at the end); with the runtime, process 0 settles ``piles.npz`` and the others
+wait for it. The frames equal those of a one-process run; a resumed job skips what any process finished.
+
 Visibility = visible pixels / pixels of the object rendered alone from the same camera (per frame).
 """
 
@@ -33,13 +38,14 @@ from typing import Any, Callable
 
 import numpy as np
 
+from sim import distributed
 from sim import io as sio
 
 # RNG stream tags (np.random.default_rng([seed, scene, TAG])), disjoint from sim.piles' [seed, pile(, retry)]
 _TAG_N_OBJECTS = 1 << 20
 _TAG_CAMERA = (1 << 20) + 1
 # config keys that do not change the content of the output (excluded from the manifest meta)
-_NON_CONTENT_KEYS = ("out", "workers", "progress", "manifest_flush_s", "pile_threads", "scene_range")
+_NON_CONTENT_KEYS = ("out", "workers", "progress", "manifest_flush_s", "pile_threads", "scene_range", "distributed")
 
 
 # ------------------------------------------------------------------------------------------------ planning
@@ -294,6 +300,8 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
     from sim import objects
 
     check_config(cfg)
+    dist = distributed.DistSettings.from_config(cfg.get("distributed"))
+    topo = distributed.initialize(dist)
     progress = bool(cfg["progress"])
     t_start = time.perf_counter()
     oset = objects.load_object_set(cfg["objects"], cfg["objects_dir"])
@@ -301,19 +309,18 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
     meta = {k: v for k, v in cfg.items() if k not in _NON_CONTENT_KEYS}
     meta["object_set_ids"] = list(oset.ids)
     meta["format"] = "morefusion-frames-v1"
-    shard = sio.ShardedOutput(root, meta, path_keys=("objects_dir",))
+    shard = sio.ShardedOutput(root, meta, path_keys=("objects_dir",), part=topo.part)
     splits = split_scenes(int(cfg["scenes"]), float(cfg["val_ratio"]))
     split_of = {s: name for name, ids in splits.items() for s in ids}
     sio.atomic_write_json(root / "splits.json", splits)
 
     t0 = time.perf_counter()
     piles_path = root / "piles.npz"
-    if piles_path.exists():
-        with np.load(piles_path) as z:
-            pile = {k: z[k] for k in z.files}
-    else:
-        pile = make_piles(cfg, oset, progress=progress)
-        sio.atomic_save_npz(piles_path, compress=True, **pile)
+    if not piles_path.exists() and (topo.process_id == 0 or not topo.runtime):  # (without the runtime: each the same)
+        sio.atomic_save_npz(piles_path, compress=True, **make_piles(cfg, oset, progress=progress))
+    distributed.barrier("gen_dataset:piles", topo, dist.timeout_s)
+    with np.load(piles_path) as z:
+        pile = {k: z[k] for k in z.files}
     t_piles = time.perf_counter() - t0
 
     n_frames = int(cfg["frames"]) + int(bool(cfg["top_down"]))
@@ -321,6 +328,7 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
     jobs = []
     sr = cfg.get("scene_range")
     scene_ids = range(int(cfg["scenes"])) if sr is None else range(int(sr[0]), int(sr[1]))
+    scene_ids = [s for s in scene_ids if s % topo.num_processes == topo.process_id]
     for s in scene_ids:
         todo = [f for f in range(n_frames) if frame_key(s, f) not in done]
         if todo:
@@ -376,6 +384,12 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
         if pending:
             shard.add_many(pending)
     t_render = time.perf_counter() - t1
+    if topo.runtime and topo.num_processes > 1:
+        distributed.barrier("gen_dataset:frames_written", topo, dist.timeout_s)
+        if topo.process_id == 0:
+            shard.merge()
+        distributed.barrier("gen_dataset:merged", topo, dist.timeout_s)
+        shard.refresh()
     summary = {
         "frames_written": total,
         "frames_skipped": skipped,
@@ -394,7 +408,11 @@ def generate(cfg: dict, write_bytes: Callable[[str, bytes], None] | None = None)
         "frames_per_scene": n_frames,
         "size_bytes": int(sum(p.stat().st_size for p in root.glob("*/*.npz"))),
     }
-    sio.atomic_write_json(root / "generate_summary.json", summary)
+    if topo.num_processes > 1:
+        summary.update(process_id=topo.process_id, num_processes=topo.num_processes)
+    name = "generate_summary.json" if topo.process_id == 0 and (topo.runtime or topo.num_processes == 1) else \
+        f"generate_summary.p{topo.process_id}.json"
+    sio.atomic_write_json(root / name, summary)
     return summary
 
 
@@ -414,7 +432,7 @@ def run(config) -> dict:
     print(f"{'metric':<{width}} | value")
     for k, v in summary.items():
         print(f"{k:<{width}} | {harness.fmt(v)}")
-    print(f"summary written to {pathlib.Path(cfg['out']) / 'generate_summary.json'}")
+    print(f"summary written to {pathlib.Path(cfg['out'])}/generate_summary*.json")
     return summary
 
 

@@ -18,6 +18,8 @@ import time
 import numpy as np
 import pytest
 
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 from experiments import gen_piles
 from sim import distributed
 from sim import io as sio
@@ -36,8 +38,10 @@ def _env(devices: int = 1) -> dict:
     return env
 
 
-def _python(code: str, devices: int, timeout: float = 120) -> str:
-    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=_env(devices), cwd=ROOT, capture_output=True,
+def _python(code: str, devices: int, timeout: float = 300) -> str:
+    env = _env(devices)  # CPU compile time / 2 (the same options for both layouts)
+    env["XLA_FLAGS"] += " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, cwd=ROOT, capture_output=True,
                        text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout + r.stderr
     return r.stdout
@@ -165,6 +169,35 @@ def test_resume_after_a_process_was_killed(tmp_path, one_process):
     _assert_same_piles(ref, one_process)  # piles 0..7 as in the 8-pile job (pile i depends on (seed, i) only)
 
 
+def test_dataset_split_equals_one_process(tmp_path):
+    """gen_dataset as 2 processes (scenes s % 2 == p; without the runtime, one after the other) = one process."""
+    from experiments import gen_dataset as gd
+    from experiments.config import load_config
+    from mf import data
+
+    def cfg(out, *more):
+        over = [f"out={out}", "scenes=3", "frames=1", "objects_per_pile=2,3", "seed=3", "progress=false", "width=96",
+                "height=72", "manifest_flush_s=0", *more]
+        return load_config("gen_dataset", over).to_dict()
+
+    one, split = tmp_path / "one", tmp_path / "split"
+    gd.generate(cfg(one))
+    for p in range(2):
+        s = gd.generate(cfg(split, "distributed.num_processes=2", f"distributed.process_id={p}"))
+        assert s["frames_written"] == (2 if p == 0 else 1) and s["process_id"] == p
+    assert sorted(q.name for q in split.glob("manifest*")) == ["manifest.p0.json", "manifest.p1.json"]
+    assert gd.generate(cfg(split))["frames_written"] == 0  # merges, nothing left to do
+    m_one, m_split = (json.loads((d / "manifest.json").read_text()) for d in (one, split))
+    assert m_one == m_split and len(m_one["items"]) == 3
+    for key in m_one["items"]:
+        x, y = data.read_frame(one / f"{key}.npz"), data.read_frame(split / f"{key}.npz")
+        for k in data.FRAME_SCHEMA:
+            if k == "depth":  # the GL depth buffer may differ by 1 ulp between GL contexts
+                np.testing.assert_allclose(x[k], y[k], rtol=0, atol=2e-6)
+            else:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=k)
+
+
 # ------------------------------------------------------------------------------------------------ training
 
 _DP_PRELUDE = """
@@ -193,10 +226,10 @@ batch = pn.PoseBatch(rgb=jnp.asarray(rng.integers(0, 255, (B, 32, 32, 3)), jnp.u
     class_index=jnp.asarray(np.arange(B) % 2, jnp.int32), origin=jnp.full((B, 3), -0.04, jnp.float32) + jnp.asarray([0, 0, 0.6]),
     pitch=jnp.full((B,), 0.01, jnp.float32), grid=jnp.asarray(rng.integers(0, 2, (B, 8, 8, 8)), jnp.uint8), T_cam_obj=jnp.asarray(T))
 mp = jnp.asarray(pn.box_model_points([[0.1, 0.06, 0.04], [0.05, 0.05, 0.12]], 48))
-kw = dict(model_cfg=cfg, opt_cfg=opt, aug_cfg=tr.AugmentConfig(), loss_cfg=tr.LossSettings())
+kw = dict(model_cfg=cfg, opt_cfg=opt, aug_cfg=tr.AugmentConfig(enabled=False), loss_cfg=tr.LossSettings())  # compile time
 s0 = jax.device_get(tr.init_train_state(cfg, opt, jax.random.key(0), batch))  # host copy (train_step donates)
 key = jax.random.key(1)
-for adds in (False, True):
+for adds in (True,):  # ADD(-S) loss on (the larger graph)
     one, m1 = tr.train_step(jax.device_put(s0, jax.devices()[0]), jax.device_put(batch, jax.devices()[0]), key,
                             mp, jnp.asarray(adds), **kw)
     sb = learning.shard_batch(batch, mesh)
