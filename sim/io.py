@@ -181,7 +181,8 @@ class ShardedOutput:
             m = _read_json(path)
             if m.get("meta") != self.meta:
                 raise ValueError(
-                    f"{self.root} holds output of another job ({path.name} meta differs in "
+                    f"{self.root} holds output of another job "
+                    f"({'manifest' if path == self.manifest_path else 'manifest part ' + path.name} meta differs in "
                     f"{_differing_keys(m.get('meta'), self.meta)}); use a new out folder.\n"
                     f"existing: {m.get('meta')}\nrequested: {self.meta}"
                 )

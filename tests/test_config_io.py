@@ -116,9 +116,9 @@ def test_every_yaml_loads_into_its_dataclass_with_exactly_its_keys(name):
     assert from_mapping(cls, cfg.to_dict()) == cfg  # round trip
 
 
-def test_fourteen_scripts_have_configs():
+def test_every_script_has_a_config():
     scripts = sorted(p.stem for p in (ROOT / "experiments").glob("*.py") if p.stem not in ("__init__", "config", "harness"))
-    assert scripts == configs.names() and len(scripts) == 14
+    assert scripts == configs.names() and len(scripts) == 15
 
 
 def test_configs_are_package_data_found_by_importlib_resources():
