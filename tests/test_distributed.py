@@ -286,3 +286,29 @@ else:
     raise AssertionError("batch 12 on 8 devices must fail")
 print("ok")
 """, devices=8)
+
+
+# ------------------------------------------------------------------------------------------------ benchmark
+
+
+def test_bench_scaling_rows_and_efficiency(tmp_path):
+    from experiments import bench_scaling as bs
+
+    assert bs.device_counts([8, 1, 2, 2, 4], 4) == [1, 2, 4]
+    with pytest.raises(ValueError, match="none fits the 1 device"):
+        bs.device_counts([2, 4], 1)
+    rows = bs.efficiency([{"task": "a", "devices": 1, "rate": 10.0}, {"task": "a", "devices": 4, "rate": 30.0}])
+    assert [r["efficiency"] for r in rows] == [1.0, 0.75]
+    out = tmp_path / "bench"
+    _python(f"""
+from experiments import bench_scaling
+bench_scaling.main(["out={out}", "devices=[1,2,16]", "tasks=[train_dqn]", "xla_flags=", "train.steps=1"])
+""", devices=2)
+    s = json.loads((out / "summary.json").read_text())
+    rows = s["rows"]
+    assert s["n_devices"] == 2 and [(r["task"], r["devices"], r["work"]) for r in rows] == [("train_dqn", 1, 2),
+                                                                                           ("train_dqn", 2, 4)]
+    for r in rows:  # every reported number recomputed from the others
+        assert r["rate"] == pytest.approx(1 / r["seconds"]) and r["samples_per_s"] == pytest.approx(r["work"] / r["seconds"])
+    assert rows[1]["efficiency"] == pytest.approx(rows[1]["rate"] / (2 * rows[0]["rate"]))
+    assert "| train_dqn | 2 | 4 |" in (out / "table.md").read_text()
