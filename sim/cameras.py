@@ -5,7 +5,7 @@ Conventions
 * ``K`` (3, 3): pinhole intrinsics in pixels, OpenCV convention: pixel ``(u, v)`` = (column, row), the
   centre of pixel (0, 0) is at ``(0, 0)``, so the image centre of a W x H image is ``((W-1)/2, (H-1)/2)``.
   This matches what MuJoCo's OpenGL rasteriser does for a symmetric frustum (tested by back-projection
-  in ``tests/test_render.py``).
+  in ``tests/sim/test_render.py``).
 * ``T_world_cam`` (4, 4): maps camera-frame points to the world frame; the camera frame is OpenCV's
   (x right, y down, z forward). MuJoCo/OpenGL cameras look along -z with y up:
   ``R_cv = R_gl @ diag(1, -1, -1)``.

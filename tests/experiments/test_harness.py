@@ -20,7 +20,7 @@ from experiments import config as cf
 from experiments import harness
 from sim import io as sio
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 def run_script(name, *args, cwd, timeout=240):

@@ -24,7 +24,7 @@ from experiments import gen_piles
 from sim import distributed
 from sim import io as sio
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 # tiny native-MuJoCo piles: 2 objects, short drop / settle, no renders
 PILE_ARGS = ["objects_per_pile=2", "backend=mujoco", "render=false", "contact_sheet=0", "workers=1", "nthread=1",
              "drop_steps=150", "settle_steps=150", "seed=3"]

@@ -16,7 +16,7 @@ from experiments import config as cf
 from experiments.config import ConfigError, combine_levers, from_mapping, lever_file, load_config
 from sim import io as sio
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 
 
 @dataclasses.dataclass(frozen=True)

@@ -43,7 +43,7 @@ def mujoco_result(prims, small_params):
 
 
 def _check_quality(r: piles.PileResult, params: piles.PileParams, min_stable: float = 1.0):
-    """Quality of settled piles; ``min_stable``: fraction that must be stable (at rest: tests/test_pile_rest.py)."""
+    """Quality of settled piles; ``min_stable``: fraction that must be stable (at rest: tests/sim/test_pile_rest.py)."""
     assert r.stable.mean() >= min_stable, (r.stable, r.rest_checks, r.rest_translation)
     assert np.all(r.max_speed[r.stable] < params.speed_threshold), r.max_speed
     assert np.all(r.max_penetration < 5e-3), r.max_penetration
