@@ -16,6 +16,7 @@ import pathlib
 import signal
 import sys
 import tempfile
+import warnings
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -46,6 +47,15 @@ def atomic_save_npz(path: str | os.PathLike, compress: bool = True, **arrays: np
     buf = io.BytesIO()
     (np.savez_compressed if compress else np.savez)(buf, **arrays)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def save_cache_npz(path: str | os.PathLike, compress: bool = True, **arrays: np.ndarray) -> None:
+    """Atomic cache write (``atomic_save_npz``); an unwritable cache folder only warns (the caller still
+    returns its result)."""
+    try:
+        atomic_save_npz(path, compress=compress, **arrays)
+    except OSError as e:
+        warnings.warn(f"could not write cache file {path}: {e}")
 
 
 def atomic_write_json(path: str | os.PathLike, obj: Any) -> None:
