@@ -2,6 +2,7 @@
 
 Modules (imported lazily, so ``import sim`` stays cheap):
   objects  -- object sets: ``load_object_set("primitives" | "ycb", objects_dir)`` -> ObjectSet of ObjectClass records
+  hulls    -- coacd convex decomposition, cached by mesh hash; hull caps; point-in-hull tests
   scene    -- ``build_scene(classes, bin=...)`` -> (MjModel, SceneInfo): floor, removable bin, object slots
   backends -- one ``Sim`` interface over native MuJoCo, MJX-JAX and MuJoCo Warp: ``resolve``, ``make``
   piles    -- ``generate_piles(...)``: batched pile settling on any backend
@@ -14,7 +15,7 @@ Modules (imported lazily, so ``import sim`` stays cheap):
 
 import importlib
 
-_MODULES = ("objects", "scene", "backends", "piles", "render", "cameras", "drops", "robot", "io")
+_MODULES = ("objects", "hulls", "scene", "backends", "piles", "render", "cameras", "drops", "robot", "io")
 __all__ = list(_MODULES)
 
 

@@ -43,7 +43,7 @@ def collision_hulls(obj, cfg: DropConfig) -> tuple[np.ndarray, ...]:
     _check_class(obj)
     if cfg.collision == "hulls":
         return tuple(np.asarray(h, np.float64) for h in obj.hulls)
-    from sim.objects import cap_hull_vertices
+    from sim.hulls import cap_hull_vertices
 
     pts = np.concatenate([np.asarray(h, np.float64) for h in obj.hulls])
     return (cap_hull_vertices(pts, cfg.union_max_vertices if cfg.union_max_vertices else len(pts)),)

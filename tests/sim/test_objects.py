@@ -4,11 +4,8 @@ import numpy as np
 import pytest
 import scipy.spatial
 import trimesh
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
-from sim import objects
-from sim import _primitives
+from sim import hulls, objects
 
 
 @pytest.fixture(scope="module")
@@ -99,7 +96,7 @@ def test_primitives_points(prims):
         _, dist, _ = trimesh.proximity.closest_point(geom, c.surface_points[:300])
         assert dist.max() < 1e-6, c.name
         assert 1000 <= len(c.surface_points) <= 2000
-        assert objects.points_in_hulls(c.solid_points, c.hulls).all(), c.name
+        assert hulls.points_in_hulls(c.solid_points, c.hulls).all(), c.name
         assert geom.contains(c.solid_points[::7]).all(), c.name
         assert 256 * 0.5 <= len(c.solid_points) <= 4096, (c.name, len(c.solid_points))
         # solid points are a regular grid: nearest-neighbour spacing is constant
@@ -120,157 +117,6 @@ def test_primitives_deterministic_and_cached(prims):
         np.testing.assert_array_equal(a.solid_points, b.solid_points)
         for ha, hb in zip(a.hulls, b.hulls):
             np.testing.assert_array_equal(ha, hb)
-
-
-# ---------------------------------------------------------------------------------------- hull helpers
-
-
-@settings(max_examples=25, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(40, 300), st.integers(4, 32))
-def test_cap_hull_vertices_property(seed, n, cap):
-    rng = np.random.default_rng(seed)
-    pts = rng.normal(size=(n, 3)) * rng.uniform(0.01, 0.2, size=3)
-    v = objects.cap_hull_vertices(pts, cap)
-    assert 4 <= len(v) <= cap
-    # a subset of the input points, forming a hull inside the original hull
-    assert np.all(np.min(np.linalg.norm(v[:, None] - pts[None], axis=-1), axis=1) == 0)
-    assert objects.points_in_hulls(v, [pts], tol=1e-12).all()
-    assert len(scipy.spatial.ConvexHull(v).vertices) == len(v)
-
-
-def test_cap_hull_vertices_keeps_small_hulls():
-    cube = _primitives.box_part([0, 0, 0], [1, 2, 3])
-    inner = np.random.default_rng(0).uniform([0.1] * 3, [0.9, 1.9, 2.9], size=(50, 3))
-    v = objects.cap_hull_vertices(np.concatenate([inner, cube]), 32)
-    assert sorted(map(tuple, v)) == sorted(map(tuple, cube))
-    # a 64-gon disc prism (128 vertices) is cut to 32, keeping most of the volume
-    disc = _primitives.prism(_primitives.ngon(1.0, 64), 0, 1)
-    v = objects.cap_hull_vertices(disc, 32)
-    assert len(v) == 32
-    assert scipy.spatial.ConvexHull(v).volume > 0.9 * np.pi
-    with pytest.raises(ValueError, match="NaN"):
-        objects.cap_hull_vertices(np.full((10, 3), np.nan))
-    with pytest.raises(ValueError, match=r"\(N, 3\)"):
-        objects.cap_hull_vertices(np.zeros((10, 2)))
-    with pytest.raises(ValueError, match="degenerate"):
-        objects.cap_hull_vertices(np.c_[np.random.default_rng(0).normal(size=(10, 2)), np.zeros(10)])
-
-
-def test_cap_hull_count_merges_cheapest_pair():
-    # two touching unit boxes (merge adds no volume) and a far box: cap 2 merges the touching pair
-    a = _primitives.box_part([0, 0, 0], [1, 1, 1])
-    b = _primitives.box_part([1, 0, 0], [2, 1, 1])
-    c = _primitives.box_part([5, 5, 5], [6, 6, 6])
-    out = objects.cap_hull_count([c, a, b], 2)
-    assert len(out) == 2
-    vols = sorted(scipy.spatial.ConvexHull(h).volume for h in out)
-    np.testing.assert_allclose(vols, [1.0, 2.0])
-    # below the cap, merge_volume_tol merges the touching pair (adds nothing) but not the far box
-    out = objects.cap_hull_count([a, c, b], 8, merge_volume_tol=0.05)
-    np.testing.assert_allclose(sorted(scipy.spatial.ConvexHull(h).volume for h in out), [1.0, 2.0])
-    assert len(objects.cap_hull_count([a, c, b], 8, merge_volume_tol=0.0)) == 2  # adds ~0 volume: still merged
-    assert len(objects.cap_hull_count([a, c], 8, merge_volume_tol=0.0)) == 2
-    # an L of two boxes is not merged at 5% (its hull adds 50% of the volume) but is at 60%
-    l1 = _primitives.box_part([0, 0, 0], [2, 1, 1])
-    l2 = _primitives.box_part([0, 1, 0], [1, 2, 1])
-    assert len(objects.cap_hull_count([l1, l2], 8, merge_volume_tol=0.05)) == 2
-    assert len(objects.cap_hull_count([l1, l2], 8, merge_volume_tol=0.6)) == 1
-    hulls = objects.finalize_hulls([a, b, c], objects.HullParams(max_hulls=1))
-    assert len(hulls) == 1 and len(hulls[0]) <= 32
-    assert objects.points_in_hulls(np.concatenate([a, b, c]), hulls, tol=1e-9).all()
-
-
-@settings(max_examples=25, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.integers(5, 40))
-def test_points_in_hulls_matches_delaunay(seed, n):
-    rng = np.random.default_rng(seed)
-    hulls = [rng.normal(size=(n, 3)) * rng.uniform(0.02, 0.1, 3) + rng.normal(size=3) * 0.05 for _ in range(2)]
-    pts = rng.normal(size=(300, 3)) * 0.1
-    tri = [scipy.spatial.Delaunay(h) for h in hulls]
-    ref = np.any([t.find_simplex(pts) >= 0 for t in tri], axis=0)
-    got = objects.points_in_hulls(pts, hulls)
-    # equal except for points within 1e-9 m of a face (none, generically)
-    np.testing.assert_array_equal(got, ref)
-
-
-def test_points_in_hulls_analytic():
-    cube = _primitives.box_part([-1, -1, -1], [1, 1, 1])
-    pts = np.array([[0, 0, 0], [0.99, 0.5, -0.99], [1.01, 0, 0], [0, 0, -1.5]])
-    np.testing.assert_array_equal(objects.points_in_hulls(pts, [cube]), [True, True, False, False])
-    np.testing.assert_array_equal(objects.points_in_hulls(pts, [cube], tol=0.02), [True, True, True, False])
-
-
-def _l_shape():
-    a = trimesh.creation.box([0.1, 0.03, 0.03])
-    b = trimesh.creation.box([0.03, 0.1, 0.03])
-    a.apply_translation([0.035, 0, 0])
-    b.apply_translation([0, 0.035, 0])
-    return trimesh.boolean.union([a, b], engine="manifold")
-
-
-def test_convex_decomposition_cache(tmp_path):
-    mesh = _l_shape()
-    params = objects.HullParams(max_hulls=4)
-    n0 = objects.coacd_call_count()
-    h1 = objects.convex_decomposition(mesh.vertices, mesh.faces, params, tmp_path)
-    assert objects.coacd_call_count() == n0 + 1
-    files = sorted(tmp_path.glob("*.npz"))
-    assert [f.name.split("-")[0] for f in files] == ["coacd", "hulls"]
-    mtimes = [f.stat().st_mtime_ns for f in files]
-    h2 = objects.convex_decomposition(mesh.vertices, mesh.faces, params, tmp_path)
-    assert objects.coacd_call_count() == n0 + 1  # cache hit: no second coacd run
-    assert [f.stat().st_mtime_ns for f in files] == mtimes and len(list(tmp_path.glob("*.npz"))) == 2
-    assert len(h1) == len(h2) and all(np.array_equal(a, b) for a, b in zip(h1, h2))
-    # other caps reuse the raw CoACD parts (no coacd run), only a new capped-hulls file
-    small = objects.HullParams(max_hulls=4, max_hull_vertices=8)
-    h_cap = objects.convex_decomposition(mesh.vertices, mesh.faces, small, tmp_path)
-    assert objects.coacd_call_count() == n0 + 1 and len(list(tmp_path.glob("hulls-*.npz"))) == 2
-    assert all(len(h) <= 8 for h in h_cap)
-    assert 2 <= len(h1) <= 4 and all(4 <= len(h) <= 32 for h in h1)
-    # the decomposition covers the L shape: solid points of the mesh are (nearly) all inside the hulls
-    inside = trimesh.sample.volume_mesh(mesh, 2000)
-    assert objects.points_in_hulls(inside, h1, tol=2e-3).mean() > 0.98
-    # and is not just the convex hull of the L (the empty corner stays mostly empty)
-    corner = np.array([[0.06, 0.06, 0.0]])
-    assert not objects.points_in_hulls(corner, h1, tol=1e-3).any()
-    # other CoACD params -> another CoACD run and cache entry
-    objects.convex_decomposition(mesh.vertices, mesh.faces, objects.HullParams(max_hulls=3), tmp_path)
-    assert objects.coacd_call_count() == n0 + 2 and len(list(tmp_path.glob("coacd-*.npz"))) == 2
-    # corrupt cache files are recomputed, not trusted
-    for f in files:
-        f.write_bytes(b"garbage")
-    with pytest.warns(UserWarning, match="unreadable hull cache"):
-        h3 = objects.convex_decomposition(mesh.vertices, mesh.faces, params, tmp_path)
-    assert objects.coacd_call_count() == n0 + 3
-    assert all(np.array_equal(a, b) for a, b in zip(h1, h3))  # CoACD is deterministic (seed)
-
-
-def test_unwritable_cache_warns(tmp_path):
-    ro = tmp_path / "ro"
-    ro.mkdir()
-    ro.chmod(0o500)
-    try:
-        if os.access(ro, os.W_OK):  # root ignores permissions: make the "folder" a file instead
-            ro.chmod(0o700)
-            ro.rmdir()
-            ro.write_text("not a folder")
-        mesh = trimesh.creation.box([0.1, 0.1, 0.1])
-        with pytest.warns(UserWarning, match="could not write cache file"):
-            h = objects.convex_decomposition(mesh.vertices, mesh.faces, objects.HullParams(max_hulls=1), ro)
-        assert len(h) == 1 and len(h[0]) == 8  # a box: its 8 corners
-    finally:
-        if ro.is_dir():
-            ro.chmod(0o700)
-
-
-def test_convex_decomposition_bad_input(tmp_path):
-    v = np.zeros((8, 3))
-    with pytest.raises(ValueError, match="out of range"):
-        objects.convex_decomposition(v, np.array([[0, 1, 9]]), cache_dir=tmp_path)
-    with pytest.raises(ValueError, match="NaN"):
-        objects.convex_decomposition(np.full((8, 3), np.nan), np.array([[0, 1, 2]]), cache_dir=tmp_path)
-    with pytest.raises(ValueError, match="max_hull_vertices"):
-        objects.HullParams(max_hull_vertices=64)
 
 
 def test_object_class_validation(prims):
@@ -381,10 +227,10 @@ def test_ycb_points_and_hulls(ycb):
         geom = trimesh.Trimesh(c.visual_mesh.vertices, c.visual_mesh.faces)
         _, dist, _ = trimesh.proximity.closest_point(geom, c.surface_points[:100])
         assert dist.max() < 1e-6, c.name
-        assert objects.points_in_hulls(c.solid_points, c.hulls).all(), c.name
+        assert hulls.points_in_hulls(c.solid_points, c.hulls).all(), c.name
         assert len(c.solid_points) >= 128, c.name
         # hulls approximate the surface: nearly all surface points within 2 mm of a hull
-        frac = objects.points_in_hulls(c.surface_points, c.hulls, tol=0.002).mean()
+        frac = hulls.points_in_hulls(c.surface_points, c.hulls, tol=0.002).mean()
         assert frac > 0.97, (c.name, frac)
         # and do not bloat it: bbox within 1 cm, hull volume at most 1.5x the mesh's convex hull volume
         allv = np.concatenate(c.hulls)
@@ -404,9 +250,9 @@ def test_ycb_cache_reuse(ycb, ycb_dir, tmp_path):
     sub.mkdir()
     for n in names:
         os.symlink(ycb_dir / n, sub / n)
-    n0 = objects.coacd_call_count()
+    n0 = hulls.coacd_call_count()
     s = objects.load_object_set("ycb", sub)
-    assert objects.coacd_call_count() == n0
+    assert hulls.coacd_call_count() == n0
     assert s.names == tuple(names)
     for n in names:
         for a, b in zip(s.by_name(n).hulls, ycb.by_name(n).hulls):
