@@ -1,0 +1,78 @@
+"""Statistics of pose-network comparisons: paired bootstrap confidence intervals (pure NumPy, seeded).
+
+* :func:`paired_bootstrap`: percentile bootstrap interval of ``stat(a) - stat(b)`` where ``a`` and ``b`` are
+  per-instance values of two methods on the same instances (e.g. ADD(-S) errors of two variants on one val set):
+  each replicate resamples the instances (or whole clusters, e.g. frames) with replacement and applies the same
+  resample to both, so the interval reflects the paired difference, not the two spreads.
+* :func:`auc_stat` / :func:`class_averaged_auc_stat`: statistics for it (pooled / class-averaged AUC of
+  ``mf.metrics``).
+
+Hand-written (a few lines of NumPy) rather than ``scipy.stats.bootstrap``: scipy is no dependency of the project,
+and the resampling of clusters with the class-averaged AUC is not one of its statistics' vectorised forms.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from mf import metrics
+
+__all__ = ["paired_bootstrap", "auc_stat", "class_averaged_auc_stat"]
+
+
+def auc_stat(max_threshold: float = 0.1) -> Callable[[np.ndarray, np.ndarray], float]:
+    """``stat(errors, idx)``: pooled AUC (``mf.metrics.auc``) of ``errors[idx]``."""
+    return lambda e, idx: metrics.auc(e[idx], max_threshold)
+
+
+def class_averaged_auc_stat(class_ids, max_threshold: float = 0.1) -> Callable[[np.ndarray, np.ndarray], float]:
+    """``stat(errors, idx)``: class-averaged AUC of ``errors[idx]`` with ``class_ids[idx]`` (classes absent from a
+    resample do not count)."""
+    c = np.asarray(class_ids).reshape(-1)
+    return lambda e, idx: metrics.class_averaged_auc(e[idx], c[idx], max_threshold)[0]
+
+
+def paired_bootstrap(a, b, stat: Callable[[np.ndarray, np.ndarray], float] | None = None, n_boot: int = 1000,
+                     seed: int = 0, level: float = 0.95, clusters=None) -> dict:
+    """Percentile bootstrap interval of ``stat(a, idx) - stat(b, idx)``.
+
+    a, b: (N,) per-instance values of two methods on the same N instances. ``stat(values, idx)`` -> float, a
+    statistic of ``values[idx]`` (default: the mean). ``clusters``: (N,) labels (e.g. scene * 100000 + frame);
+    None resamples instances, else whole clusters (instances of one frame are not independent). Returns
+    ``{"estimate", "lo", "hi", "level", "n_boot", "n", "p_le_0"}`` where ``estimate`` is the difference on all
+    instances, ``lo``/``hi`` the (1 - level)/2 and (1 + level)/2 quantiles of the bootstrap differences and
+    ``p_le_0`` the fraction of replicates with a difference <= 0 (a one-sided bootstrap p-value for a > b).
+    """
+    a = np.asarray(a, np.float64).reshape(-1)
+    b = np.asarray(b, np.float64).reshape(-1)
+    if a.shape != b.shape or a.size == 0:
+        raise ValueError(f"paired_bootstrap: a and b must be non-empty and of one length, got {a.size} and {b.size}")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"paired_bootstrap: level must be in (0, 1), got {level}")
+    if n_boot < 1:
+        raise ValueError(f"paired_bootstrap: n_boot must be >= 1, got {n_boot}")
+    if stat is None:
+        stat = lambda v, idx: float(np.mean(v[idx]))  # noqa: E731
+    n = a.size
+    rng = np.random.default_rng(seed)
+    if clusters is None:
+        groups = None
+    else:
+        cl = np.asarray(clusters).reshape(-1)
+        if cl.shape != a.shape:
+            raise ValueError(f"paired_bootstrap: clusters must have {n} labels, got {cl.size}")
+        _, inv = np.unique(cl, return_inverse=True)
+        groups = [np.flatnonzero(inv == g) for g in range(inv.max() + 1)]
+    diffs = np.empty(n_boot)
+    for k in range(n_boot):
+        if groups is None:
+            idx = rng.integers(0, n, n)
+        else:
+            idx = np.concatenate([groups[g] for g in rng.integers(0, len(groups), len(groups))])
+        diffs[k] = stat(a, idx) - stat(b, idx)
+    full = np.arange(n)
+    lo, hi = np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2])
+    return {"estimate": float(stat(a, full) - stat(b, full)), "lo": float(lo), "hi": float(hi), "level": level,
+            "n_boot": n_boot, "n": n, "p_le_0": float(np.mean(diffs <= 0))}
