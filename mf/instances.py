@@ -66,6 +66,39 @@ def _fusion_grids_fn(fparams):
     return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0, None)))
 
 
+def _single_view_fn(fparams, bg_size: float, with_bg: bool):
+    """Jitted single-view occupancy of one frame in one XLA call: empty map (background grid centred on the median
+    of the valid instance centres, one object grid per valid row) -> fuse the frame -> (no-entry, target) grids
+    in the rows' voxel frames, each (N, D, D, D). Same steps as ``new_map`` + ``fuse`` + ``grids`` (which
+    dispatch ~20 small device ops and host checks per frame).
+
+    Arguments: depth (H, W), instance_label (H, W) int, K (3, 3), T_cam2world (4, 4), slots (N,) int32 (rows past
+    the real instances: slot = max_objects, dropped by the scatters), centers_world (N, 3), pitches (N,), valid
+    (N,) bool, origins_cam (N, 3).
+    """
+    from mf import fusion
+
+    Kmax = fparams.max_objects
+    bg_pitch = bg_size / fparams.bg_dim
+
+    def f(depth, label, K, T, slots, centers, pitches, valid, origins):
+        c = jnp.nanmedian(jnp.where(valid[:, None], centers, jnp.nan), axis=0)
+        state = fusion.init_state(fparams, c - bg_pitch * (fparams.bg_dim - 1) / 2, bg_pitch)
+        state = fusion._start_slots(fparams, state, slots, jnp.zeros_like(slots), centers, pitches)
+        lab = label.astype(jnp.int32) - 1
+        if not with_bg:
+            lab = jnp.where(lab < 0, fusion.IGNORE, lab)
+        state = fusion._fuse_frame_impl(fparams, state, depth.astype(jnp.float32), lab, K, T)
+
+        def one(slot, origin, pitch):
+            g = fusion.target_grids_in_frame(fparams, state, slot, origin, pitch, T)
+            return g.no_entry, g.target
+
+        return jax.vmap(one)(jnp.minimum(slots, Kmax - 1), origins, pitches)
+
+    return jax.jit(f)
+
+
 class OccupancyBuilder:
     """No-entry grids of instances in the network's camera-frame voxel frames, built with ``mf.fusion``.
 
@@ -83,6 +116,30 @@ class OccupancyBuilder:
                                           ray_samples=ray_samples)
         self.bg_size = bg_size
         self._grids = _fusion_grids_fn(self.params)
+        self._single = {b: _single_view_fn(self.params, bg_size, b) for b in (False, True)}
+
+    def single_view_grids(self, frame: dict[str, np.ndarray], instance_ids: np.ndarray, centers_world: np.ndarray,
+                          pitches: np.ndarray, origins_cam: np.ndarray, with_bg: bool):
+        """Single-view (no-entry, target) (N, D, D, D) uint8 of instances of one frame in one jitted call (the
+        result of ``new_map`` with these centres + ``fuse`` + ``grids``). ids (N,) 1..max_objects, centres (N, 3)
+        world m (grid centres), pitches (N,) m, origins_cam (N, 3) camera-frame voxel-0 centres."""
+        n = len(instance_ids)
+        ids = np.asarray(instance_ids)
+        if n == 0 or ids.max() > self.params.max_objects or ids.min() < 1 or len(np.unique(ids)) != n:
+            raise ValueError(f"instance ids must be distinct in 1..{self.params.max_objects}, got {ids}")
+        c = np.asarray(centers_world, np.float32)
+        if not np.all(np.isfinite(c)):
+            raise ValueError("single_view_grids: centres contain NaN or inf values")
+        pad = min(self.params.max_objects, -(-n // 8) * 8) - n  # few compiles, as in grids()
+        slots = np.concatenate([ids - 1, np.full(pad, self.params.max_objects)]).astype(np.int32)
+        args = (np.concatenate([c, np.zeros((pad, 3), np.float32)]),
+                np.concatenate([np.asarray(pitches, np.float32), np.ones(pad, np.float32)]),
+                np.arange(n + pad) < n,
+                np.concatenate([np.asarray(origins_cam, np.float32), np.zeros((pad, 3), np.float32)]))
+        g = self._single[bool(with_bg)](frame["depth"], frame["instance_label"].astype(np.int32),
+                                        np.asarray(frame["intrinsic_matrix"], np.float32),
+                                        np.asarray(frame["T_cam2world"], np.float32), slots, *args)
+        return tuple((np.asarray(x[:n]) > 0.5).astype(np.uint8) for x in g)
 
     def new_map(self, centers_world: dict[int, np.ndarray], pitches: dict[int, float]):
         """Empty map with one object grid per instance id (centres (3,) world m, pitches m)."""
@@ -121,7 +178,7 @@ class OccupancyBuilder:
 def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diagonals: np.ndarray,
                           levels: tuple[str, ...] = ("single_bg",), max_frames: int = 0, seed: int = 0,
                           progress: bool = True, max_objects: int = 16, with_target: bool = False,
-                          workers: int = 1, stats: dict | None = None) -> dict[str, np.ndarray]:
+                          workers: int = 1, stats: dict | None = None, single_view: str = "jit") -> dict[str, np.ndarray]:
     """All eligible instances of a ``mf.data.FrameDataset`` as stacked numpy arrays (host memory).
 
     Keys: rgb (N, S, S, 3) uint8, pix (N, P, 2) int32, points (N, P, 3) float32, class_index (N,) int32, origin
@@ -133,6 +190,9 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
     threads build scenes concurrently (host sampling overlaps the fusion on the device); the rows and their order
     do not depend on it (each frame's sampling seed is ``[seed, scene, frame]``). ``stats``: a dict that receives
     the time per stage summed over threads (read_s, sample_s, occupancy_s), wall_s, frames and workers.
+    ``single_view``: "jit" builds each frame's single-view grids in one jitted call
+    (:meth:`OccupancyBuilder.single_view_grids`), "steps" with the separate map / fuse / grid calls (same grids
+    up to float rounding at the 0.5 threshold).
     """
     import concurrent.futures as cf
 
@@ -145,6 +205,8 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
         raise ValueError(f"sample crop_size {sample_cfg.crop_size} != network image_size {model_cfg.image_size}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if single_view not in ("jit", "steps"):
+        raise ValueError(f"single_view must be 'jit' or 'steps', got {single_view!r}")
     D = model_cfg.grid_size
     n = len(frames) if max_frames <= 0 else min(max_frames, len(frames))
     if n == 0:
@@ -208,6 +270,10 @@ def build_instance_arrays(frames, model_cfg: pn.PoseNetConfig, sample_cfg, diago
                 if lv == "none":
                     grids[lv] = np.zeros((len(out), D, D, D), np.uint8)
                     targets[lv] = grids[lv]
+                elif lv.startswith("single") and single_view == "jit":
+                    cw = np.stack([T[:3, :3] @ np.median(s["points"], 0) + T[:3, 3] for s in out])
+                    grids[lv], targets[lv] = occ.single_view_grids(fr, ids, cw, pitches_a, origins,
+                                                                   lv.endswith("bg"))
                 elif lv.startswith("single"):
                     c = {int(s["instance_id"]): T[:3, :3] @ np.median(s["points"], 0) + T[:3, 3] for s in out}
                     st = occ.new_map(c, {int(s["instance_id"]): float(s["pitch"]) for s in out})

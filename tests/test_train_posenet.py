@@ -225,16 +225,24 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     # a checkpoint of another variant in the run folder is refused
     with pytest.raises(ValueError, match="holds a 'morefusion' network but a 'densefusion'"):
         tr.load_params(dataclasses.replace(CFG, variant="densefusion"), out / "params", prefix="morefusion")
-    # the instance cache depends neither on the number of build threads (2 scenes in parallel vs one by one) nor on
-    # the number of fusion slots beyond the instance ids (16 vs 24: inactive slots and padded rows are ignored)
+    # the instance cache depends neither on the number of build threads (2 scenes in parallel vs one by one), nor on
+    # the number of fusion slots beyond the instance ids (16 vs 24: inactive slots and padded rows are ignored), nor
+    # on how the single-view grids are built (one jitted call per frame vs separate map / fuse / grid steps: the
+    # same grids up to float rounding at the 0.5 threshold)
     scfg = mdata.SampleConfig(crop_size=32, n_points=32)
     st = {}
-    a1, a2 = (inst.build_instance_arrays(frames, CFG, scfg, DIAGONALS, ("single_bg", "fused_bg"), progress=False,
-                                       workers=w, max_objects=k, with_target=True, stats=st) for w, k in ((1, 16), (2, 24)))
+    a1, a2 = (inst.build_instance_arrays(frames, CFG, scfg, DIAGONALS, ("single_bg", "single_target", "fused_bg"),
+                                         progress=False, workers=w, max_objects=k, with_target=True, stats=st,
+                                         single_view=sv) for w, k, sv in ((1, 16, "steps"), (2, 24, "jit")))
     assert st["frames"] == len(frames) and st["workers"] == 2 and st["occupancy_s"] > 0
     assert set(a1) == set(a2) and len(a1["rgb"]) >= 1
     for k in a1:
-        np.testing.assert_array_equal(a1[k], a2[k], err_msg=k)
+        if k.startswith(("grid_single", "target_single")):
+            assert 0.05 < a1[k].mean() < 0.95 and np.mean(a1[k] != a2[k]) < 1e-3, k
+        else:
+            np.testing.assert_array_equal(a1[k], a2[k], err_msg=k)
+    with pytest.raises(ValueError, match="single_view must be 'jit' or 'steps'"):
+        inst.build_instance_arrays(frames, CFG, scfg, DIAGONALS, single_view="fast")
     with pytest.raises(ValueError, match="workers must be >= 1"):
         inst.build_instance_arrays(frames, CFG, scfg, DIAGONALS, workers=0)
 
