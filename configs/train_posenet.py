@@ -49,12 +49,18 @@ class Train(config.Config):
     lr: float
     grad_clip: float
     warmup_steps: int
+    schedule: Literal["constant", "warmup_cosine"]
+    decay_steps: int
     max_steps: int
     max_minutes: float
     adds_warmup_epochs: float
     log_every: int
     ckpt_minutes: float
     init_params: Optional[str]
+    val_every: int
+    val_frames: int
+    patience: int
+    min_delta: float
 
 
 @dataclasses.dataclass(frozen=True)

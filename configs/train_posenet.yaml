@@ -35,13 +35,19 @@ train:
   batch_size: 4                  # thesis: 16
   lr: 1.0e-4
   grad_clip: 10.0
-  warmup_steps: 0
+  warmup_steps: 0                # linear LR warm-up steps
+  schedule: constant             # constant | warmup_cosine (optax.warmup_cosine_decay_schedule to 1 % of lr)
+  decay_steps: 0                 # end of the cosine decay (0 = max_steps); set it to the steps a time budget allows
   max_steps: 20                  # per variant (per run: a rerun continues from the checkpoint up to this)
   max_minutes: 0.0               # wall-clock budget of all variants together, 0 = none (split evenly)
   adds_warmup_epochs: 1.0        # plain ADD for every class during this many epochs, then ADD-S for symmetric
   log_every: 1
   ckpt_minutes: 2.0              # checkpoint interval
   init_params: null              # folder with exported <variant>.json params to start from (e.g. carried back)
+  val_every: 0                   # steps between validations (val loss, val ADD(-S) AUC -> metrics.jsonl); 0 = off
+  val_frames: 0                  # val frames used for it (0 = all)
+  patience: 0                    # stop after this many validations without val-AUC gain > min_delta; 0 = never
+  min_delta: 0.002
 augment:
   enabled: true
   brightness: 0.2

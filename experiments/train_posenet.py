@@ -97,12 +97,31 @@ def instance_arrays(cfg, root, split, model_cfg, diagonals, levels, out_dir, max
     return arrays
 
 
-def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s: float | None, out: pathlib.Path):
-    """Train (or resume) one variant; returns its summary dict."""
+def _read_log(path: pathlib.Path, upto_step: int | None = None) -> list[dict]:
+    """Records of a metrics.jsonl; with ``upto_step``, the file is rewritten without the records past that step
+    (a run cut off after its last checkpoint logged steps that the resumed run repeats)."""
+    if not path.exists():
+        return []
+    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    if upto_step is not None and any(r["step"] > upto_step for r in recs):
+        recs = [r for r in recs if r["step"] <= upto_step]
+        sio.atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in recs).encode())
+    return recs
+
+
+def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s: float | None, out: pathlib.Path,
+                  val_arrays=None):
+    """Train (or resume) one variant; returns its summary dict. ``val_arrays``: val instance rows, validated every
+    ``train.val_every`` steps (val loss, val ADD(-S) AUC in metrics.jsonl; plateau stop; curves.png)."""
+    from experiments import train_monitor as mon
     from mf import data as mdata
 
     model_cfg = inst.network_config_for(object_set, variant, **model_kwargs(cfg))
-    opt_cfg = learning.OptimConfig(lr=cfg.train.lr, grad_clip=cfg.train.grad_clip, warmup_steps=cfg.train.warmup_steps)
+    decay = 0
+    if cfg.train.schedule == "warmup_cosine":
+        decay = cfg.train.decay_steps if cfg.train.decay_steps > 0 else cfg.train.max_steps
+    opt_cfg = learning.OptimConfig(lr=cfg.train.lr, grad_clip=cfg.train.grad_clip, warmup_steps=cfg.train.warmup_steps,
+                                   decay_steps=decay)
     aug_cfg = tr.AugmentConfig(**cfg.augment.to_dict())
     loss_cfg = tr.LossSettings()
     run = out / variant
@@ -149,8 +168,17 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
         return {k: arrays[k][i] for k in ("rgb", "pix", "points", "class_index", "origin", "pitch", "T_cam_obj",
                                             f"grid_{level}")}
 
-    loader = mdata.Loader(N, get, B, seed=cfg.seed + step0, epochs=None, num_threads=cfg.data.threads,
-                          prefetch=8, transform=to_device)
+    # batch k of the run is the same on a resumed run (start_batch) as on an uninterrupted one
+    loader = mdata.Loader(N, get, B, seed=cfg.seed, epochs=None, num_threads=cfg.data.threads,
+                          prefetch=8, transform=to_device, start_batch=step0)
+    history = _read_log(run / "metrics.jsonl", upto_step=step0)
+    plateau = mon.Plateau(cfg.train.patience, cfg.train.min_delta)
+    for r in history:
+        if "val_auc" in r:
+            plateau.update(r["val_auc"], r["step"])
+    val_every = cfg.train.val_every if val_arrays is not None else 0
+    stop_reason = None
+    lr_at = learning.make_lr(opt_cfg)
     logger = learning.JsonlLogger(run / "metrics.jsonl", flush_every=10)
     base_key = jax.random.key(cfg.seed + 1)
     t_start = time.time()
@@ -163,7 +191,15 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     try:
         bar = sio.progress(total=max_steps - step0, desc=variant, disable=not cfg.progress)
         t_prev = time.time()
-        for batch in loader:
+        stall, n_int, t_val = 0.0, 0, 0.0
+        it = iter(loader)
+        while True:
+            t_wait = time.perf_counter()
+            batch = next(it, None)
+            if batch is None:
+                break
+            stall += time.perf_counter() - t_wait  # host waiting for the input pipeline
+            n_int += 1
             adds = jnp.asarray(step >= warmup)
             state, m = tr.train_step(state, batch, jax.random.fold_in(base_key, step), mp, adds,
                                      model_cfg=model_cfg, opt_cfg=opt_cfg, aug_cfg=aug_cfg, loss_cfg=loss_cfg)
@@ -173,18 +209,36 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
                 if not m["grads_finite"] or not np.isfinite(m["loss"]):
                     raise FloatingPointError(f"[{variant}] non-finite loss/gradients at step {step}: {m}")
                 now = time.time()
+                rate = {}
                 if t_compile is None:
                     t_compile = now - t_start
                 else:
                     t_steady += now - t_prev
-                    n_steady += cfg.train.log_every
+                    n_steady += n_int
+                    dt = max(now - t_prev - t_val, 1e-9)  # validation time excluded
+                    rate = {"steps_per_s": n_int / dt, "images_per_s": B * n_int / dt}
+                rate["stall_ms"] = 1e3 * stall / max(n_int, 1)  # mean input wait per step since the last record
+                stall, n_int, t_val = 0.0, 0, 0.0
                 t_prev = now
-                logger.log(step=step, epoch=step / steps_per_epoch, adds=bool(step - 1 >= warmup), **m)
+                logger.log(step=step, epoch=step / steps_per_epoch, adds=bool(step - 1 >= warmup),
+                           lr=float(lr_at(step - 1) if callable(lr_at) else lr_at), **m, **rate)
                 losses.append(m["loss"])
                 bar.set_postfix(loss=f"{m['loss']:.4f}", dist=f"{m['dist_selected']:.3f}")
             bar.update(1)
+            if val_every and (step % val_every == 0 or step >= max_steps):
+                tv = time.time()
+                v = mon.validate(state.params, model_cfg, val_arrays, mp, B, level)
+                t_val += time.time() - tv
+                logger.log(step=step, epoch=step / steps_per_epoch, **v)
+                if plateau.update(v["val_auc"], step):
+                    stop_reason = plateau.reason
+                    break
             now = time.time()
-            if step >= max_steps or (deadline is not None and now >= deadline):
+            if step >= max_steps:
+                stop_reason = f"max_steps {max_steps} reached"
+                break
+            if deadline is not None and now >= deadline:
+                stop_reason = f"time budget {budget_s:.0f} s spent"
                 break
             if now - last_ck >= 60.0 * cfg.train.ckpt_minutes:
                 ck.save(state, extra={"epoch": step / steps_per_epoch})
@@ -193,6 +247,14 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     finally:
         loader.close()
         logger.close()
+    if stop_reason is None:
+        stop_reason = "input exhausted"
+    recs = _read_log(run / "metrics.jsonl")
+    tr_recs = [r for r in recs if "loss" in r]
+    va_recs = [r for r in recs if "val_auc" in r]
+    mon.plot_training([r["step"] for r in tr_recs], [r["loss"] for r in tr_recs], [r["step"] for r in va_recs],
+                      [r["val_loss"] for r in va_recs], [r["val_auc"] for r in va_recs], run / "curves.png",
+                      title=variant)
     jax.block_until_ready(state.params)
     wall = time.time() - t_start
     ck.save(state, extra={"epoch": step / steps_per_epoch})
@@ -205,6 +267,14 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
         "images_per_s": round(B / step_s, 1) if step_s else None,
         "loss_first": losses[0] if losses else None, "loss_last": losses[-1] if losses else None,
         "loss_last10": float(np.mean(losses[-10:])) if losses else None, "epochs": round(step / steps_per_epoch, 3),
+        "stop_reason": stop_reason,
+        "val_auc_last": va_recs[-1]["val_auc"] if va_recs else None,
+        "val_auc_best": max(r["val_auc"] for r in va_recs) if va_recs else None,
+        "val_loss_last": va_recs[-1]["val_loss"] if va_recs else None,
+        # how close to converged: relative change over the last 20 % of the steps (near 0: flat)
+        "val_auc_rel_change_last20": mon.convergence([r["step"] for r in va_recs], [r["val_auc"] for r in va_recs]),
+        "loss_rel_change_last20": mon.convergence([r["step"] for r in tr_recs], [r["loss"] for r in tr_recs]),
+        "stall_ms_mean": float(np.mean([r["stall_ms"] for r in tr_recs if "stall_ms" in r])) if tr_recs else None,
     })
     if cfg.export.enabled:
         paths = tr.export_params(state.params, model_cfg, out / "params", prefix=variant,
@@ -237,7 +307,8 @@ def pack_dir(src: pathlib.Path, dst: pathlib.Path, name: str, max_part_mib: floa
 
 def format_summary(rows) -> str:
     keys = ["variant", "n_params", "n_train", "batch_size", "start_step", "end_step", "epochs", "wall_s",
-            "compile_and_first_step_s", "step_s", "images_per_s", "loss_first", "loss_last10", "params_mib"]
+            "compile_and_first_step_s", "step_s", "images_per_s", "stall_ms_mean", "loss_first", "loss_last10",
+            "val_loss_last", "val_auc_best", "val_auc_last", "val_auc_rel_change_last20", "stop_reason", "params_mib"]
     return harness.table(rows, keys)
 
 
@@ -256,6 +327,10 @@ def run(cfg):
         raise ValueError(f"data.occupancy must be one of {inst.OCCUPANCY_LEVELS}, got {cfg.data.occupancy!r}")
     if not cfg.train.max_minutes >= 0:
         raise ValueError(f"train.max_minutes must be >= 0 (0 = no time limit), got {cfg.train.max_minutes}")
+    if cfg.train.schedule not in ("constant", "warmup_cosine"):
+        raise ValueError(f"train.schedule must be constant or warmup_cosine, got {cfg.train.schedule!r}")
+    if cfg.train.val_every < 0 or cfg.train.patience < 0:
+        raise ValueError("train.val_every and train.patience must be >= 0 (0 = off)")
     if cfg.data.cache_threads < 1:
         raise ValueError(f"data.cache_threads must be >= 1, got {cfg.data.cache_threads}")
     out = pathlib.Path(cfg.out)
@@ -269,6 +344,10 @@ def run(cfg):
     t1 = time.time()
     arrays = instance_arrays(cfg, root, "train", ref_cfg, diagonals, (cfg.data.occupancy,), out,
                              max_frames=cfg.data.max_frames, progress=cfg.progress)
+    val_arrays = None
+    if cfg.train.val_every > 0:
+        val_arrays = instance_arrays(cfg, root, "val", ref_cfg, diagonals, (cfg.data.occupancy,), out,
+                                     max_frames=cfg.train.val_frames, progress=cfg.progress)
     t_data = time.time() - t1
     budget = None
     if cfg.train.max_minutes > 0:
@@ -278,7 +357,7 @@ def run(cfg):
         if cfg.train.max_minutes > 0:
             spent = sum(r.get("wall_s", 0.0) for r in rows)
             budget = max(10.0, (60.0 * cfg.train.max_minutes - spent) / (len(cfg.variants) - i))
-        rows.append(train_variant(cfg, v, arrays, model_points, oset, budget, out))
+        rows.append(train_variant(cfg, v, arrays, model_points, oset, budget, out, val_arrays))
     if cfg.export.enabled and cfg.export.pack:
         parts = pack_dir(out / "params", out / "carry", "params.tar", cfg.export.max_part_mib)
         print(f"[export] params of all variants packed into {len(parts)} part(s) under {out / 'carry'} "

@@ -426,6 +426,8 @@ class Loader:
     ``transform`` (e.g. ``jax.device_put``) runs in the producer thread on each finished batch.
     ``order(epoch) -> permutation`` replaces the uniform shuffle (e.g. ``lambda e:
     ds.grouped_order(np.random.default_rng([seed, e]))`` for frame-cache-friendly orders).
+    ``start_batch`` skips that many batches of the sequence (a resumed training run continues with the batches it
+    would have seen).
 
     Iterate with ``for batch in loader``; call :meth:`close` (or use ``with``) to stop the threads early.
     """
@@ -433,7 +435,7 @@ class Loader:
     def __init__(self, n_items: int, get: Callable[[int, np.random.Generator], dict], batch_size: int, *,
                  shuffle: bool = True, seed: int = 0, drop_last: bool = True, epochs: int | None = 1,
                  num_threads: int = 4, prefetch: int = 4, transform: Callable[[dict], Any] | None = None,
-                 order: Callable[[int], np.ndarray] | None = None):
+                 order: Callable[[int], np.ndarray] | None = None, start_batch: int = 0):
         if n_items < 1:
             raise ValueError(f"dataset is empty (n_items={n_items}); check the split and the sample filters")
         if batch_size < 1:
@@ -446,6 +448,9 @@ class Loader:
         self.shuffle, self.seed, self.drop_last, self.epochs = shuffle, int(seed), drop_last, epochs
         self.num_threads, self.prefetch, self.transform = int(num_threads), int(prefetch), transform
         self.order = order
+        if start_batch < 0:
+            raise ValueError(f"start_batch must be >= 0, got {start_batch}")
+        self.start_batch = int(start_batch)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._queue: queue.Queue | None = None
@@ -474,13 +479,13 @@ class Loader:
     def _produce(self) -> None:
         q = self._queue
         try:
-            epoch = 0
+            epoch, skip = divmod(self.start_batch, self.batches_per_epoch())
             while not self._stop.is_set() and (self.epochs is None or epoch < self.epochs):
-                for idx in self.epoch_batches(epoch):
+                for idx in self.epoch_batches(epoch)[skip:]:
                     fut = self._pool.submit(self._make_batch, epoch, idx)
                     if not self._put(fut):
                         return
-                epoch += 1
+                epoch, skip = epoch + 1, 0
         except BaseException as e:  # hand the error to the consumer (re-raised by fut.result())
             fut = cf.Future()
             fut.set_exception(e)

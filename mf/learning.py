@@ -41,12 +41,25 @@ class OptimConfig:
     lr: float = 1e-4  # Adam learning rate
     grad_clip: float = 10.0  # global-norm clip (<= 0: off)
     warmup_steps: int = 0  # linear LR warm-up
+    decay_steps: int = 0  # > 0: cosine decay to end_lr_frac * lr at this step (optax.warmup_cosine_decay_schedule)
+    end_lr_frac: float = 0.01
+
+
+def make_lr(opt_cfg: OptimConfig):
+    """Learning rate (a float or an optax schedule of the step) of ``opt_cfg``."""
+    lr = opt_cfg.lr
+    if opt_cfg.decay_steps > 0:
+        if opt_cfg.decay_steps <= opt_cfg.warmup_steps:
+            raise ValueError(f"decay_steps ({opt_cfg.decay_steps}) must exceed warmup_steps ({opt_cfg.warmup_steps})")
+        lr = optax.warmup_cosine_decay_schedule(0.0, opt_cfg.lr, opt_cfg.warmup_steps, opt_cfg.decay_steps,
+                                                end_value=opt_cfg.lr * opt_cfg.end_lr_frac)
+    elif opt_cfg.warmup_steps > 0:
+        lr = optax.linear_schedule(0.0, opt_cfg.lr, opt_cfg.warmup_steps)
+    return lr
 
 
 def make_optimizer(opt_cfg: OptimConfig) -> optax.GradientTransformation:
-    lr = opt_cfg.lr
-    if opt_cfg.warmup_steps > 0:
-        lr = optax.linear_schedule(0.0, opt_cfg.lr, opt_cfg.warmup_steps)
+    lr = make_lr(opt_cfg)
     parts = [optax.clip_by_global_norm(opt_cfg.grad_clip)] if opt_cfg.grad_clip > 0 else []
     return optax.chain(*parts, optax.adam(lr))
 
