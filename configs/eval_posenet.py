@@ -34,6 +34,7 @@ class Config(config.Config):
     objects: str
     objects_dir: Optional[str]
     variants: list[str]
+    n_boot: int
     levels: list[str]
     main_level: str
     refine: list[str]

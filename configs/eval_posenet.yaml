@@ -10,6 +10,7 @@ levels: [none, single_target, single_bg, fused_target, fused_bg]   # occupancy i
 main_level: single_bg            # occupancy input of the variant comparison (Table 3.2) and of refinement
 refine: [none, icp, icc, icc+icp]
 refine_variant: morefusion
+n_boot: 1000                     # paired bootstrap replicates of the variant / occupancy differences (frames resampled)
 vis_threshold: 0.3               # "heavily occluded" subset: visibility < this
 n_points: 128                    # must match training (data.n_points)
 min_visible_pixels: 50

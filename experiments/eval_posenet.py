@@ -74,10 +74,39 @@ def auc_summary(errors: dict, class_ids: np.ndarray, visibility: np.ndarray, vis
     for subset, m in (("all", np.ones(len(class_ids), bool)), ("occluded", visibility < vis_threshold)):
         out[f"n_{subset}"] = int(m.sum())
         for k in ("add_or_adds", "add_s"):
-            out[f"{k}_auc_{subset}"] = (metrics.class_averaged_auc(errors[k][m], class_ids[m])[0] if m.any()
-                                        else float("nan"))
+            mean, per = metrics.class_averaged_auc(errors[k][m], class_ids[m]) if m.any() else (float("nan"), {})
+            out[f"{k}_auc_{subset}"] = mean  # class-averaged (YCB-Video tables)
+            out[f"{k}_auc_pooled_{subset}"] = metrics.auc(errors[k][m]) if m.any() else float("nan")
+            out[f"{k}_auc_per_class_{subset}"] = {str(c): v for c, v in per.items()}
         out[f"adds_lt_2cm_{subset}"] = metrics.accuracy_at(errors["add_s"][m], 0.02) if m.any() else float("nan")
     return out
+
+
+def comparisons(errs: dict, pairs, class_ids, visibility, clusters, vis_threshold: float, n_boot: int,
+                seed: int) -> list[dict]:
+    """Paired bootstrap 95 % intervals (``mf.stats``, frames resampled as clusters) of ADD(-S) AUC differences
+    ``A - B`` (class-averaged and pooled) for ``pairs`` of keys of ``errs`` (per-instance ADD(-S) errors on the
+    same val instances), on all instances and at visibility < ``vis_threshold``."""
+    from mf import stats
+
+    rows = []
+    for a, b in pairs:
+        for subset, m in (("all", np.ones(len(class_ids), bool)), ("occluded", visibility < vis_threshold)):
+            if m.sum() < 2:
+                continue
+            for name, st in (("class_avg", stats.class_averaged_auc_stat(class_ids[m])), ("pooled", stats.auc_stat())):
+                r = stats.paired_bootstrap(errs[a][m], errs[b][m], st, n_boot=n_boot, seed=seed, clusters=clusters[m])
+                rows.append({"a": a, "b": b, "subset": subset, "auc": name, **r})
+    return rows
+
+
+def comparison_pairs(errs: dict, variants, levels, main_level: str) -> list[tuple[str, str]]:
+    """Every pair of variants at ``main_level``; morefusion at each occupancy level against level none."""
+    vs = [f"{v}/{main_level}" for v in variants if f"{v}/{main_level}" in errs]
+    pairs = [(vs[i], vs[j]) for i in range(len(vs)) for j in range(i + 1, len(vs))]
+    pairs += [(f"morefusion/{lv}", "morefusion/none") for lv in levels
+              if lv != "none" and f"morefusion/{lv}" in errs and "morefusion/none" in errs]
+    return pairs
 
 
 # ---------------------------------------------------------------------------------------------- refinement
@@ -200,6 +229,14 @@ def markdown(results: dict, vis_threshold: float) -> str:
         parts.append(table("MoreFusion occupancy inputs (Table 3.3)", list(results["levels"].items())))
     if results["refinement"]:
         parts.append(table(f"Refinement of {results['refine_variant']}", list(results["refinement"].items())))
+    if results.get("comparisons"):
+        lines = ["### Paired differences (ADD(-S) AUC x100, bootstrap over val frames, 95 % interval)", "",
+                 "| A - B | subset | AUC | difference | 95 % interval | P(diff <= 0) |", "|---|---|---|---|---|---|"]
+        for r in results["comparisons"]:
+            sub = "all" if r["subset"] == "all" else f"vis<{vis_threshold}"
+            lines.append(f"| {r['a']} - {r['b']} | {sub} | {r['auc']} | {100 * r['estimate']:+.1f} | "
+                         f"[{100 * r['lo']:+.1f}, {100 * r['hi']:+.1f}] | {r['p_le_0']:.3f} |")
+        parts.append("\n".join(lines) + "\n")
     return "\n".join(parts)
 
 
@@ -228,9 +265,18 @@ def run(cfg):
         raise ValueError(f"threads must be >= 1, got {cfg.threads}")
     if cfg.icc.frames_per_batch < 1:
         raise ValueError(f"icc.frames_per_batch must be >= 1, got {cfg.icc.frames_per_batch}")
+    for v in cfg.variants:
+        if v not in pn.VARIANTS:
+            raise ValueError(f"unknown variant {v!r}; expected some of {list(pn.VARIANTS)}")
+    if cfg.n_boot < 1:
+        raise ValueError(f"n_boot must be >= 1, got {cfg.n_boot}")
     t0 = time.time()
     oset = load_object_set(cfg.objects, cfg.objects_dir)
+    frames = mdata.FrameDataset(cfg.dataset, cfg.split)
+    inst.check_dataset(frames, oset)
     nets = {v: load_variant(params_dir, v) for v in cfg.variants}
+    for v, (mc, _) in nets.items():
+        inst.check_dataset(frames, oset, mc.class_ids)
     if cfg.compute_dtype is not None:  # e.g. float32 on a CPU, where bfloat16 convolutions are emulated and slow
         nets = {v: (dataclasses.replace(mc, compute_dtype=cfg.compute_dtype), p) for v, (mc, p) in nets.items()}
     ref_cfg = next(iter(nets.values()))[0]
@@ -239,7 +285,6 @@ def run(cfg):
             raise ValueError(f"variant {v} was trained with another crop / grid size / class set than "
                              f"{ref_cfg.variant}; evaluate them separately")
     model_points, diagonals = inst.class_tables(ref_cfg, oset, cfg.n_model_points, seed=cfg.seed)
-    frames = mdata.FrameDataset(cfg.dataset, cfg.split)
     levels = tuple(dict.fromkeys(["none", cfg.main_level, *(cfg.levels if "morefusion" in nets else [])]))
     scfg = mdata.SampleConfig(crop_size=ref_cfg.image_size, n_points=cfg.n_points,
                               min_visible_pixels=cfg.min_visible_pixels)
@@ -256,7 +301,7 @@ def run(cfg):
                "n_frames": int(n_fr),
                "main_level": cfg.main_level, "variants": {}, "levels": {}, "refinement": {},
                "refine_variant": cfg.refine_variant, "timing_s": {}}
-    curves, preds = {}, {}
+    curves, preds, errs = {}, {}, {}
 
     def save_partial(what: str) -> None:  # a run cut off later still leaves the finished sections
         results["timing_s"]["total"] = round(time.time() - t0, 2)
@@ -273,6 +318,7 @@ def run(cfg):
             e = pose_errors(T, arrays, model_points, mc.symmetric)
             s = auc_summary(e, cid, vis, cfg.vis_threshold)
             preds[f"{v}/{lv}"] = T
+            errs[f"{v}/{lv}"] = e["add_or_adds"]
             if lv == cfg.main_level:
                 results["variants"][v] = s
                 curves[v] = e["add_s"]
@@ -280,6 +326,12 @@ def run(cfg):
                 results["levels"][lv] = s
         results["timing_s"][f"predict_{v}"] = round(time.time() - t, 2)
         save_partial(f"variant {v}")
+    t = time.time()
+    clusters = arrays["scene"].astype(np.int64) * 100000 + arrays["frame"]
+    results["comparisons"] = comparisons(errs, comparison_pairs(errs, list(nets), cfg.levels, cfg.main_level), cid,
+                                         vis, clusters, cfg.vis_threshold, cfg.n_boot, cfg.seed)
+    results["timing_s"]["bootstrap"] = round(time.time() - t, 2)
+    save_partial("comparisons")
     rv = cfg.refine_variant
     if cfg.refine and rv in nets:
         mc, _ = nets[rv]

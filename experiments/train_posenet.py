@@ -339,6 +339,10 @@ def run(cfg):
     root = ensure_dataset(cfg)
     t_gen = time.time() - t0
     oset = load_object_set(cfg.objects, cfg.objects_dir)
+    from mf import data as mdata
+
+    for split in ("train", "val") if cfg.train.val_every > 0 else ("train",):
+        inst.check_dataset(mdata.FrameDataset(root, split), oset)
     ref_cfg = inst.network_config_for(oset, cfg.variants[0], **model_kwargs(cfg))
     model_points, diagonals = inst.class_tables(ref_cfg, oset, cfg.data.n_model_points, seed=cfg.seed)
     t1 = time.time()

@@ -54,6 +54,25 @@ def network_config_for(object_set, variant: str, **kw) -> pn.PoseNetConfig:
                             symmetric=tuple(bool(c.symmetric) for c in object_set.classes), **kw)
 
 
+def check_dataset(frames, object_set, class_ids=None) -> None:
+    """Clear errors for a ``mf.data.FrameDataset`` that does not fit: generated with another object set than
+    ``object_set`` (its manifest's ``objects``), no frames in its split, or (``class_ids``: the network's classes)
+    a network trained on another class set."""
+    made = frames.meta.get("objects")
+    if made is not None and made != object_set.name:
+        raise ValueError(f"dataset {frames.root} was generated with objects={made}, but objects={object_set.name} "
+                         f"is used here: pass objects={made} (and its objects_dir) or a dataset of "
+                         f"{object_set.name}")
+    if len(frames) == 0:
+        raise ValueError(f"dataset {frames.root} has no {frames.split!r} frames: generate more scenes (the val split "
+                         "takes every n-th scene, val_ratio in its manifest) or choose another split")
+    if class_ids is not None:
+        have = sorted(int(c.class_id) for c in object_set.classes)
+        if sorted(int(c) for c in class_ids) != have:
+            raise ValueError(f"the network was trained on class ids {sorted(class_ids)}, but objects="
+                             f"{object_set.name} has {have}: pass the objects= (and objects_dir=) it was trained on")
+
+
 def _fusion_grids_fn(fparams):
     """Jitted (state, slots (N,), origins (N, 3), pitches (N,), T_world_cam) -> (no-entry, target) grids, each
     (N, D, D, D)."""
