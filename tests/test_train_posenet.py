@@ -155,15 +155,28 @@ def test_end_to_end_dataset_train_eval(tmp_path):
         "gen.scenes=2", "gen.frames=2", "gen.width=320", "gen.height=240", "gen.objects_per_pile=[3,4]",
         "model.image_size=32", "model.grid_size=8", "model.width_mult=0.125", "model.trunk_blocks=[1,1,1,1]",
         "data.n_points=32", "data.n_model_points=48", "train.batch_size=4", "train.lr=0.002", "train.max_steps=3",
-        "augment.enabled=false", "eval.enabled=true",
+        "augment.enabled=false", "eval.enabled=true", "train.val_every=2", "train.schedule=warmup_cosine",
+        "train.warmup_steps=1", "train.decay_steps=4",
         'eval.args=["levels=[none,single_bg,fused_bg]", "batch_size=4", "icp.max_iters=10", "icc.n_iters=5", '
-        '"icc.n_points=200", "overlays=2"]',
+        '"icc.n_points=200", "overlays=2", "n_boot=50"]',
     ])
     row = summary["variants"][0]
-    assert row["end_step"] == 3 and row["n_train"] >= 4
-    lines = [json.loads(l) for l in (out / "morefusion" / "metrics.jsonl").read_text().splitlines()]
+    assert row["end_step"] == 3 and row["n_train"] >= 4 and row["stop_reason"] == "max_steps 3 reached"
+    recs = [json.loads(l) for l in (out / "morefusion" / "metrics.jsonl").read_text().splitlines()]
+    lines = [r for r in recs if "loss" in r]
+    vals = [r for r in recs if "val_auc" in r]
     assert [l["step"] for l in lines] == [1, 2, 3]
     assert all(l["grads_finite"] == 1.0 and np.isfinite(l["loss"]) for l in lines)
+    # warm-up then cosine decay (optax.warmup_cosine_decay_schedule(0, 0.002, 1, 4)): lr at steps 0, 1, 2
+    np.testing.assert_allclose([l["lr"] for l in lines], [0.0, 0.002, 0.002 * (0.01 + 0.99 * 0.75)], rtol=1e-5)
+    assert all(l["stall_ms"] >= 0 for l in lines) and lines[1]["images_per_s"] == pytest.approx(
+        4 * lines[1]["steps_per_s"])
+    # validation at steps 2 and 3 (the last); the summary's numbers are those of the records
+    assert [v["step"] for v in vals] == [2, 3] and all(0 <= v["val_auc"] <= 1 and v["val_n"] >= 4 for v in vals)
+    assert row["val_auc_last"] == vals[-1]["val_auc"] and row["val_auc_best"] == max(v["val_auc"] for v in vals)
+    assert row["val_auc_rel_change_last20"] == pytest.approx(
+        (vals[1]["val_auc"] - vals[0]["val_auc"]) / abs(vals[1]["val_auc"]))
+    assert (out / "morefusion" / "curves.png").stat().st_size > 0
     # parameters exported and loadable; the checkpoint is at the last step
     params = tr.load_params(CFG, out / "params", prefix="morefusion")
     assert pn.count_params(params) == row["n_params"]
@@ -181,6 +194,37 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     assert res["n_instances"] >= 1
     for f in ("accuracy_vs_threshold.png", "overlays.png", "predictions.npz"):
         assert (out / "eval" / f).stat().st_size > 0
+    # statistics: pooled AUC and per-class AUCs beside the class-averaged one (its mean), paired bootstrap rows of
+    # morefusion at each occupancy level against none, recomputed here from the saved predictions
+    r = res["variants"]["morefusion"]
+    assert np.mean(list(r["add_or_adds_auc_per_class_all"].values())) == pytest.approx(r["add_or_adds_auc_all"])
+    assert 0.0 <= r["add_or_adds_auc_pooled_all"] <= 1.0
+    pairs = {(c["a"], c["b"]) for c in res["comparisons"]}
+    assert pairs == {("morefusion/single_bg", "morefusion/none"), ("morefusion/fused_bg", "morefusion/none")}
+    assert "Paired differences" in table
+    from experiments import eval_posenet
+    from mf import metrics
+
+    c = next(c for c in res["comparisons"] if c["a"] == "morefusion/fused_bg" and c["subset"] == "all"
+             and c["auc"] == "pooled")
+    pz = np.load(out / "eval" / "predictions.npz")
+    ea, eb = (eval_posenet.pose_errors(pz[k], {"class_index": CFG.class_index(pz["class_id"]), "T_cam_obj": pz["T_gt"]},
+                                       inst.class_tables(CFG, OSET, 500)[0], CFG.symmetric)["add_or_adds"]
+              for k in ("morefusion__fused_bg", "morefusion__none"))
+    assert c["estimate"] == pytest.approx(metrics.auc(ea) - metrics.auc(eb), abs=1e-6)
+    assert c["lo"] <= c["estimate"] + 1e-9 and c["estimate"] <= c["hi"] + 1e-9
+    # resume: 2 steps, then a rerun to 3 continues with the batches and losses of the uninterrupted run above
+    common = [f"dataset={data}", "variants=[morefusion]", "progress=false", "gen.enabled=false",
+              "model.image_size=32", "model.grid_size=8", "model.width_mult=0.125", "model.trunk_blocks=[1,1,1,1]",
+              "data.n_points=32", "data.n_model_points=48", "train.batch_size=4", "train.lr=0.002",
+              "augment.enabled=false", "train.schedule=warmup_cosine", "train.warmup_steps=1", "train.decay_steps=4",
+              "eval.enabled=false", "export.enabled=false", f"out={tmp_path / 'run_resume'}"]
+    train_posenet.main([*common, "train.max_steps=2"])
+    train_posenet.main([*common, "train.max_steps=3"])
+    res_lines = [json.loads(l) for l in (tmp_path / "run_resume" / "morefusion" / "metrics.jsonl").read_text()
+                 .splitlines()]
+    assert [l["step"] for l in res_lines] == [1, 2, 3]
+    np.testing.assert_allclose([l["loss"] for l in res_lines], [l["loss"] for l in lines], rtol=1e-4, atol=1e-7)
     # the packed carry-off parts restore the parameters
     import io
     import tarfile
