@@ -38,7 +38,7 @@ case $STEP in
   for s in p y; do
     eval O=\$OBJ_$s
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 python3 -m experiments.train_posenet out=$R/cache_$s dataset=$R/ds_$s $O \
-      gen.enabled=false $M $D data.cache_threads=${CACHE_THREADS:-8} train.max_steps=0 train.val_every=1 \
+      gen.enabled=false variants=[densefusion] $M $D data.cache_threads=${CACHE_THREADS:-8} train.max_steps=0 train.val_every=1 \
       eval.enabled=false export.enabled=false progress=false compile_cache=/tmp/jc > $R/cache_$s.log 2>&1 &
     P="$P $!"
   done
