@@ -9,7 +9,8 @@
 # Sizes (env): SCENES_P / SCENES_Y (720 / 480) scenes of FPS (15) frames, FRAMES (3000) train and VAL_FRAMES (300)
 # val frames of the caches, TRAIN_MIN (7) minutes per variant, VAL_EVERY (250) steps, PATIENCE (8) validations,
 # DECAY_MF / DECAY_DF (8000 / 12000) cosine-decay steps of morefusion(-occ) / densefusion, EVAL_FRAMES (150),
-# N_BOOT (1000), BATCH (32), MODEL (network keys), W / H (640 / 480) image size, WORKERS (16) generation processes,
+# N_BOOT (1000), EVAL_ARGS (refine=[none,icp]: ICC did not fit a call before), BATCH (32), MODEL (network keys),
+# W / H (640 / 480) image size, WORKERS (16) generation processes,
 # YCB (YCB_DIR of setup.sh, else ../shared/ycb/models), R (/tmp/pnc) work folder, NO_SETUP=1 (CPU dry run).
 [ -n "$NO_SETUP" ] || source tools/gpu/setup.sh
 R=${R:-/tmp/pnc}; mkdir -p $R $OUT; T0=$(date +%s); STEP=${STEP:-1}
@@ -78,7 +79,7 @@ case $STEP in
     [ -d $R/params_$s ] || { echo "no params for $s: run STEP=$([ $s = p ] && echo 2 || echo 3) first"; continue; }
     timeout $L python3 -m experiments.eval_posenet out=$R/eval_$s params_dir=$R/params_$s dataset=$R/ds_$s $O \
       max_frames=${EVAL_FRAMES:-150} n_points=$NP n_boot=${N_BOOT:-1000} threads=12 progress=false \
-      ${EVAL_ARGS:-} compile_cache=/tmp/jc > $R/eval_$s.log 2>&1; echo "eval $s rc=$?"; tail -30 $R/eval_$s.log
+      ${EVAL_ARGS:-refine=[none,icp]} compile_cache=/tmp/jc > $R/eval_$s.log 2>&1; echo "eval $s rc=$?"; tail -30 $R/eval_$s.log
   done ;;
 *) echo "STEP must be 1, 2, 3 or 4"; exit 2 ;;
 esac
