@@ -47,7 +47,7 @@ train:
   val_every: 0                   # steps between validations (val loss, val ADD(-S) AUC -> metrics.jsonl); 0 = off
   val_frames: 0                  # val frames used for it (0 = all)
   patience: 0                    # stop after this many validations without val-AUC gain > min_delta; 0 = never
-  min_delta: 0.002
+  min_delta: 0.002               # val-AUC gain that counts as an improvement for the plateau criterion
 augment:
   enabled: true
   brightness: 0.2
