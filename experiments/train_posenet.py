@@ -225,21 +225,20 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
                 losses.append(m["loss"])
                 bar.set_postfix(loss=f"{m['loss']:.4f}", dist=f"{m['dist_selected']:.3f}")
             bar.update(1)
-            if val_every and (step % val_every == 0 or step >= max_steps):
+            if step >= max_steps:
+                stop_reason = f"max_steps {max_steps} reached"
+            elif deadline is not None and time.time() >= deadline:
+                stop_reason = f"time budget {budget_s:.0f} s spent"
+            if val_every and (step % val_every == 0 or stop_reason is not None):  # and a last one at the end
                 tv = time.time()
                 v = mon.validate(state.params, model_cfg, val_arrays, mp, B, level)
                 t_val += time.time() - tv
                 logger.log(step=step, epoch=step / steps_per_epoch, **v)
-                if plateau.update(v["val_auc"], step):
+                if plateau.update(v["val_auc"], step) and stop_reason is None:
                     stop_reason = plateau.reason
-                    break
+            if stop_reason is not None:
+                break
             now = time.time()
-            if step >= max_steps:
-                stop_reason = f"max_steps {max_steps} reached"
-                break
-            if deadline is not None and now >= deadline:
-                stop_reason = f"time budget {budget_s:.0f} s spent"
-                break
             if now - last_ck >= 60.0 * cfg.train.ckpt_minutes:
                 ck.save(state, extra={"epoch": step / steps_per_epoch})
                 last_ck = now
