@@ -1,14 +1,14 @@
 # Pose network to convergence on both object sets (issue "Pose network trained to convergence inside one device
 # budget"): four device calls of <= 10 min on one warm GPU machine (datasets, caches and checkpoints stay in /tmp):
-#   STEP=1 bash tools/gpu/posenet_converge.sh   # ~6 min: primitives + YCB datasets, train / val instance caches
-#   STEP=2 bash tools/gpu/posenet_converge.sh   # ~8 min: primitives, the three variants concurrently (val curves)
-#   STEP=3 bash tools/gpu/posenet_converge.sh   # ~8 min: YCB, the same
+#   STEP=1 bash tools/gpu/posenet_converge.sh   # ~7 min: primitives + YCB datasets, train / val instance caches
+#   STEP=2 bash tools/gpu/posenet_converge.sh   # ~7 min: primitives, the three variants concurrently (val curves)
+#   STEP=3 bash tools/gpu/posenet_converge.sh   # ~7 min: YCB, the same
 #   STEP=4 bash tools/gpu/posenet_converge.sh   # ~4 min: evaluation of both sets with bootstrap statistics
 # A step cut off can be rerun: generation, caches and training resume (train.max_minutes is per call, the cosine
 # schedule runs over DECAY steps in total). Each call leaves <= 8 files (< 16 MiB) in $OUT, packed on exit.
 # Sizes (env): SCENES_P / SCENES_Y (720 / 480) scenes of FPS (15) frames, FRAMES (3000) train and VAL_FRAMES (300)
-# val frames of the caches, TRAIN_MIN (7) minutes per variant, VAL_EVERY (250) steps, PATIENCE (8) validations,
-# DECAY_MF / DECAY_DF (8000 / 12000) cosine-decay steps of morefusion(-occ) / densefusion, EVAL_FRAMES (150),
+# val frames of the caches, TRAIN_MIN (6) minutes per variant, VAL_EVERY (250) steps, PATIENCE (8) validations,
+# DECAY_MF / DECAY_DF (6500 / 9500) cosine-decay steps of morefusion(-occ) / densefusion, EVAL_FRAMES (150),
 # N_BOOT (1000), EVAL_ARGS (refine=[none,icp]: ICC did not fit a call before), BATCH (32), MODEL (network keys),
 # W / H (640 / 480) image size, WORKERS (16) generation processes,
 # YCB (YCB_DIR of setup.sh, else ../shared/ycb/models), R (/tmp/pnc) work folder, NO_SETUP=1 (CPU dry run).
@@ -16,7 +16,7 @@
 R=${R:-/tmp/pnc}; mkdir -p $R $OUT; T0=$(date +%s); STEP=${STEP:-1}
 YCB=${YCB:-${YCB_DIR:-../shared/ycb/models}}
 SCENES_P=${SCENES_P:-720}; SCENES_Y=${SCENES_Y:-480}; FPS=${FPS:-15}; FRAMES=${FRAMES:-3000}; VAL_FRAMES=${VAL_FRAMES:-300}
-TRAIN_MIN=${TRAIN_MIN:-7}; VAL_EVERY=${VAL_EVERY:-250}; PATIENCE=${PATIENCE:-8}; BATCH=${BATCH:-32}
+TRAIN_MIN=${TRAIN_MIN:-6}; VAL_EVERY=${VAL_EVERY:-250}; PATIENCE=${PATIENCE:-8}; BATCH=${BATCH:-32}
 M=${MODEL:-"model.image_size=128 model.grid_size=32 model.width_mult=0.5 model.trunk_blocks=[2,2,2,2] model.compute_dtype=bfloat16"}
 NP=${NP:-500}; NMP=${NMP:-300}
 D="data.n_points=$NP data.n_model_points=$NMP data.max_frames=$FRAMES data.threads=4 data.max_objects=16 train.val_frames=$VAL_FRAMES"
@@ -50,7 +50,7 @@ case $STEP in
   trap "pack train_$s \"train_${s}_*.log summary_${s}_*.md metrics_${s}_*.jsonl curves_${s}_*.png\"" EXIT
   TP=""
   for v in morefusion morefusion-occ densefusion; do
-    [ $v = densefusion ] && DEC=${DECAY_DF:-12000} || DEC=${DECAY_MF:-8000}
+    [ $v = densefusion ] && DEC=${DECAY_DF:-9500} || DEC=${DECAY_MF:-6500}
     mkdir -p $R/run_${s}_$v; ln -sfn $R/cache_$s/cache $R/run_${s}_$v/cache
     XLA_PYTHON_CLIENT_MEM_FRACTION=0.28 python3 -m experiments.train_posenet out=$R/run_${s}_$v dataset=$R/ds_$s $O \
       gen.enabled=false variants=[$v] $M $D train.batch_size=$BATCH train.lr=${LR:-0.0003} train.max_steps=${MAX_STEPS:-1000000} \
