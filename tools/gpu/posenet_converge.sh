@@ -7,7 +7,7 @@
 # A step cut off can be rerun: generation, caches and training resume (train.max_minutes is per call, the cosine
 # schedule runs over DECAY steps in total). Each call leaves <= 8 files (< 16 MiB) in $OUT, packed on exit.
 # Sizes (env): SCENES_P / SCENES_Y (720 / 480) scenes of FPS (15) frames, FRAMES (3000) train and VAL_FRAMES (300)
-# val frames of the caches, TRAIN_MIN (6) minutes per variant, VAL_EVERY (250) steps, PATIENCE (8) validations,
+# val frames of the caches, TRAIN_MIN (6) minutes per variant, VAL_EVERY (500) steps, PATIENCE (6) validations,
 # DECAY_MF / DECAY_DF (6500 / 9500) cosine-decay steps of morefusion(-occ) / densefusion, EVAL_FRAMES (150),
 # N_BOOT (1000), EVAL_ARGS (refine=[none,icp]: ICC did not fit a call before), BATCH (32), MODEL (network keys),
 # W / H (640 / 480) image size, WORKERS (16) generation processes,
@@ -16,7 +16,7 @@
 R=${R:-/tmp/pnc}; mkdir -p $R $OUT; T0=$(date +%s); STEP=${STEP:-1}
 YCB=${YCB:-${YCB_DIR:-../shared/ycb/models}}
 SCENES_P=${SCENES_P:-720}; SCENES_Y=${SCENES_Y:-480}; FPS=${FPS:-15}; FRAMES=${FRAMES:-3000}; VAL_FRAMES=${VAL_FRAMES:-300}
-TRAIN_MIN=${TRAIN_MIN:-6}; VAL_EVERY=${VAL_EVERY:-250}; PATIENCE=${PATIENCE:-8}; BATCH=${BATCH:-32}
+TRAIN_MIN=${TRAIN_MIN:-6}; VAL_EVERY=${VAL_EVERY:-500}; PATIENCE=${PATIENCE:-6}; BATCH=${BATCH:-32}
 M=${MODEL:-"model.image_size=128 model.grid_size=32 model.width_mult=0.5 model.trunk_blocks=[2,2,2,2] model.compute_dtype=bfloat16"}
 NP=${NP:-500}; NMP=${NMP:-300}
 D="data.n_points=$NP data.n_model_points=$NMP data.max_frames=$FRAMES data.threads=4 data.max_objects=16 train.val_frames=$VAL_FRAMES"
