@@ -20,11 +20,10 @@ import time
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from experiments import harness
-from mf import fusion, icc, pipeline
+from mf import fusion, icc, metrics, pipeline
 from mf import instances as inst
 from mf import posenet as pn
 from mf import train as tr
@@ -39,32 +38,6 @@ def load_variant(params_dir: pathlib.Path, variant: str):
     if model_cfg.variant != variant:
         raise ValueError(f"{path} holds a {model_cfg.variant!r} network, not {variant!r}")
     return model_cfg, tr.load_params(model_cfg, params_dir, prefix=variant)
-
-
-def _padded_batches(n: int, B: int):
-    for s in range(0, n, B):
-        idx = np.arange(s, min(s + B, n))
-        yield idx, np.concatenate([idx, np.full(B - len(idx), idx[0])])
-
-
-@jax.jit
-def _errors(T_pred, T_gt, points):
-    from mf import metrics
-
-    return metrics.add(T_pred, T_gt, points), metrics.add_s(T_pred, T_gt, points)
-
-
-def pose_errors(T_pred, arrays, model_points, symmetric, B: int = 64):
-    """ADD, ADD-S and ADD(-S) (ADD-S for symmetric classes) of every instance, metres."""
-    n = len(T_pred)
-    e_add = np.zeros(n)
-    e_s = np.zeros(n)
-    for idx, pidx in _padded_batches(n, B):
-        ci = arrays["class_index"][pidx]
-        a, s = _errors(jnp.asarray(T_pred[pidx]), jnp.asarray(arrays["T_cam_obj"][pidx]), jnp.asarray(model_points[ci]))
-        e_add[idx], e_s[idx] = np.asarray(a)[: len(idx)], np.asarray(s)[: len(idx)]
-    sym = np.asarray(symmetric)[arrays["class_index"]]
-    return {"add": e_add, "add_s": e_s, "add_or_adds": np.where(sym, e_s, e_add)}
 
 
 def auc_summary(errors: dict, class_ids: np.ndarray, visibility: np.ndarray, vis_threshold: float) -> dict:
@@ -315,7 +288,7 @@ def run(cfg):
         for lv in lvls:
             T, conf = pipeline.predict_poses(mc, params, inst.batch_from_arrays(arrays, slice(None), lv),
                                              cfg.batch_size)
-            e = pose_errors(T, arrays, model_points, mc.symmetric)
+            e = metrics.instance_errors(T, arrays, model_points, mc.symmetric)
             s = auc_summary(e, cid, vis, cfg.vis_threshold)
             preds[f"{v}/{lv}"] = T
             errs[f"{v}/{lv}"] = e["add_or_adds"]
@@ -348,7 +321,7 @@ def run(cfg):
                 done[r] = done[r].astype(np.float32)
             else:
                 done[r] = pipeline.refine(pcfg, tables, inp, key, methods=(r,)).poses[r].astype(np.float32)
-            e = pose_errors(done[r], arrays, model_points, mc.symmetric)
+            e = metrics.instance_errors(done[r], arrays, model_points, mc.symmetric)
             results["refinement"][r] = auc_summary(e, cid, vis, cfg.vis_threshold)
             results["timing_s"][f"refine_{r}"] = round(time.time() - t, 2)
             save_partial(f"refinement {r}")

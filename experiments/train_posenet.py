@@ -113,7 +113,7 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
                   val_arrays=None):
     """Train (or resume) one variant; returns its summary dict. ``val_arrays``: val instance rows, validated every
     ``train.val_every`` steps (val loss, val ADD(-S) AUC in metrics.jsonl; plateau stop; curves.png)."""
-    from experiments import train_monitor as mon
+    from mf import monitor as mon
     from mf import data as mdata
 
     model_cfg = inst.network_config_for(object_set, variant, **model_kwargs(cfg))

@@ -29,6 +29,7 @@ __all__ = [
     "add_s",
     "add_or_adds",
     "pose_errors",
+    "instance_errors",
     "auc",
     "accuracy_at",
     "class_averaged_auc",
@@ -270,3 +271,29 @@ def format_table(rows: Sequence[Mapping], scale: float = 100.0) -> str:
             cells.append(f"{v * scale:.1f}" if isinstance(v, float) else str(v))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _padded_batches(n: int, B: int):
+    for s in range(0, n, B):
+        idx = np.arange(s, min(s + B, n))
+        yield idx, np.concatenate([idx, np.full(B - len(idx), idx[0])])
+
+
+@jax.jit
+def _errors(T_pred, T_gt, points):
+    return add(T_pred, T_gt, points), add_s(T_pred, T_gt, points)
+
+
+def instance_errors(T_pred, arrays, model_points, symmetric, B: int = 64):
+    """ADD, ADD-S and ADD(-S) (ADD-S for symmetric classes) of every instance, metres: ``T_pred`` (N, 4, 4),
+    ``arrays`` with ``class_index`` (N,) and ``T_cam_obj`` (N, 4, 4), ``model_points`` (C, P, 3) per class index,
+    ``symmetric`` (C,) bool. Batches of ``B`` (the last padded: one compiled shape)."""
+    n = len(T_pred)
+    e_add = np.zeros(n)
+    e_s = np.zeros(n)
+    for idx, pidx in _padded_batches(n, B):
+        ci = arrays["class_index"][pidx]
+        a, s = _errors(jnp.asarray(T_pred[pidx]), jnp.asarray(arrays["T_cam_obj"][pidx]), jnp.asarray(model_points[ci]))
+        e_add[idx], e_s[idx] = np.asarray(a)[: len(idx)], np.asarray(s)[: len(idx)]
+    sym = np.asarray(symmetric)[arrays["class_index"]]
+    return {"add": e_add, "add_s": e_s, "add_or_adds": np.where(sym, e_s, e_add)}

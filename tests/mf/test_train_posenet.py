@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mf import instances as inst
-from mf import learning
+from mf import learning, metrics
 from mf import posenet as pn
 from mf import train as tr
 from sim.objects import load_object_set
@@ -202,13 +202,10 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     pairs = {(c["a"], c["b"]) for c in res["comparisons"]}
     assert pairs == {("morefusion/single_bg", "morefusion/none"), ("morefusion/fused_bg", "morefusion/none")}
     assert "Paired differences" in table
-    from experiments import eval_posenet
-    from mf import metrics
-
     c = next(c for c in res["comparisons"] if c["a"] == "morefusion/fused_bg" and c["subset"] == "all"
              and c["auc"] == "pooled")
     pz = np.load(out / "eval" / "predictions.npz")
-    ea, eb = (eval_posenet.pose_errors(pz[k], {"class_index": CFG.class_index(pz["class_id"]), "T_cam_obj": pz["T_gt"]},
+    ea, eb = (metrics.instance_errors(pz[k], {"class_index": CFG.class_index(pz["class_id"]), "T_cam_obj": pz["T_gt"]},
                                        inst.class_tables(CFG, OSET, 500)[0], CFG.symmetric)["add_or_adds"]
               for k in ("morefusion__fused_bg", "morefusion__none"))
     assert c["estimate"] == pytest.approx(metrics.auc(ea) - metrics.auc(eb), abs=1e-6)

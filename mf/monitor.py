@@ -25,8 +25,6 @@ from mf import train as tr
 def validate(params, model_cfg, arrays, model_points, batch_size: int, level: str) -> dict:
     """{"val_loss", "val_auc" (pooled ADD(-S) AUC, 0-10 cm), "val_auc_class" (class-averaged), "val_n"} on the
     first ``floor(N / batch_size) * batch_size`` rows of ``arrays`` (whole batches: one compiled shape)."""
-    from experiments.eval_posenet import pose_errors
-
     n = (len(arrays["rgb"]) // batch_size) * batch_size
     if n == 0:
         raise ValueError(f"{len(arrays['rgb'])} val instances < batch_size {batch_size}; use more val frames")
@@ -38,7 +36,7 @@ def validate(params, model_cfg, arrays, model_points, batch_size: int, level: st
         losses.append(float(loss))
         T.append(np.asarray(tr.predict(model_cfg, params, b)[0]))
     rows = {k: v[:n] for k, v in arrays.items()}
-    e = pose_errors(np.concatenate(T), rows, np.asarray(model_points), model_cfg.symmetric)["add_or_adds"]
+    e = metrics.instance_errors(np.concatenate(T), rows, np.asarray(model_points), model_cfg.symmetric)["add_or_adds"]
     cid = np.asarray(model_cfg.class_ids)[rows["class_index"]]
     return {"val_loss": float(np.mean(losses)), "val_auc": metrics.auc(e),
             "val_auc_class": metrics.class_averaged_auc(e, cid)[0], "val_n": int(n)}

@@ -4,7 +4,7 @@ learning rate, the plateau criterion, the convergence number and the curves PNG.
 import numpy as np
 import pytest
 
-from experiments import train_monitor as mon
+from mf import monitor as mon
 from mf import data as mdata
 from mf import learning
 
