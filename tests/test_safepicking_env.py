@@ -11,6 +11,7 @@ from mf import geometry as geo
 from skills.safepicking import actions as act
 from skills.safepicking import baselines as bl
 from skills.safepicking import env as E
+from skills.safepicking import heightmap as hmap
 from skills.safepicking import piles as sp
 
 N_OBJ = 4
@@ -197,10 +198,10 @@ def test_baselines_finite_metrics(env, episode, method):
     assert out["reached"] and out["extracted"]
 
 
-def test_heightmap_stand_in_and_normals_analytic():
+def test_heightmap_from_points_and_normals_analytic():
     # two points in the centre cell (the higher one, the target, wins), one in the +x neighbour, one out of range
     pts = np.array([[0.001, 0.001, 0.10], [0.002, 0.003, 0.20], [0.005, 0.001, 0.05], [0.0, 0.0, 0.9]])
-    hm, mask = E.heightmap_from_points(pts, np.array([0, 3, -1, 0]), 3, (0.0, 0.0))
+    hm, mask = map(np.asarray, hmap.heightmap_from_points(pts, np.array([0, 3, -1, 0]), 3, (0.0, 0.0)))
     assert hm[64, 64] == pytest.approx(0.25) and mask[64, 64]
     assert hm[64, 65] == pytest.approx(0.10) and not mask[64, 65]
     assert np.count_nonzero(hm) == 2 and mask.sum() == 1

@@ -40,8 +40,8 @@ Differences from the authors (PyBullet): renders use the visual meshes (primitiv
 the scans), not convex collision copies; robot pixels are dropped from the point cloud; the helper camera renders
 at the wrist size 320 x 240 (its field of view is 60 deg vertically) instead of 128 x 128; grasp approach is a
 straight joint move stopped by the suction instead of 1 mm steps; timestep 4 ms (``EnvConfig.timestep``) with the
-per-step joint increment scaled to 1.2 rad/s. The heightmap here is a numpy max-height grid over the capture's
-world points (:func:`heightmap_from_points`): a stand-in for ``skills/safepicking/heightmap.py``, swap it there.
+per-step joint increment scaled to 1.2 rad/s. The heightmap is ``skills.safepicking.heightmap.heightmap_from_points``
+on the wrist capture's organised world points (NaN = missing / robot pixels) and slot labels.
 Units: m, rad, s; quaternions (w, x, y, z).
 """
 
@@ -62,6 +62,7 @@ from skills import kinematics as kin
 from skills import planning as pl
 from skills.execution import ContactMonitor
 from skills.safepicking import actions as act
+from skills.safepicking import heightmap as hmap
 from skills.safepicking import motion as mo
 from skills.safepicking import observation as ob
 from skills.safepicking import piles as sp
@@ -142,26 +143,8 @@ class State:
     key: jax.Array
 
 
-def heightmap_from_points(points: np.ndarray, labels: np.ndarray, target: int, center_xy, size: int = 128,
-                          resolution: float = 0.004, z_range=(-0.05, 0.5)) -> tuple[np.ndarray, np.ndarray]:
-    """Stand-in heightmap (see module doc): points (P, 3) world m, labels (P,) slot per point (-1 floor);
-    returns (heightmap (size, size) float32 = top z - z_range[0] per cell, 0 empty; rows +y, cols +x, centred on
-    ``center_xy``), mask (size, size) bool = the cell's top point is ``target``)."""
-    p = np.asarray(points, np.float64)
-    half = size * resolution / 2
-    col = np.floor((p[:, 0] - (center_xy[0] - half)) / resolution).astype(np.int64)
-    row = np.floor((p[:, 1] - (center_xy[1] - half)) / resolution).astype(np.int64)
-    ok = (col >= 0) & (col < size) & (row >= 0) & (row < size) & (p[:, 2] >= z_range[0]) & (p[:, 2] <= z_range[1])
-    cell, z, lab = row[ok] * size + col[ok], p[ok, 2], np.asarray(labels)[ok]
-    hm = np.zeros(size * size, np.float32)
-    mask = np.zeros(size * size, bool)
-    if len(cell):
-        order = np.lexsort((z, cell))
-        cell, z, lab = cell[order], z[order], lab[order]
-        last = np.r_[cell[1:] != cell[:-1], True]
-        hm[cell[last]] = (z[last] - z_range[0]).astype(np.float32)
-        mask[cell[last]] = lab[last] == target
-    return hm.reshape(size, size), mask.reshape(size, size)
+# the wrist capture is always (H, W, 3): one compile of the pure-JAX heightmap (design layout, 128 x 128 x 4 mm)
+_heightmap = jax.jit(hmap.heightmap_from_points, static_argnames=("cells", "cell", "z_window", "offset"))
 
 
 def surface_normals(P: np.ndarray, eye: np.ndarray, k: int = 2) -> np.ndarray:
@@ -396,8 +379,8 @@ class PickingEnv:
         self.data.ctrl[robot.actuator_ids] = robot.arm_q(d)  # hold here
         mujoco.mj_forward(m, d)
         tip_pos, tip_quat = self._tip()
-        hm, mask = heightmap_from_points(P[np.isfinite(P[..., 0])], lab[np.isfinite(P[..., 0])], target, tip_pos[:2],
-                                         ob.HEIGHTMAP_SIZE, ob.HEIGHTMAP_RESOLUTION)
+        hm, mask = _heightmap(P, lab.astype(np.int32), target, tip_pos[:2], cells=ob.HEIGHTMAP_SIZE,
+                              cell=ob.HEIGHTMAP_RESOLUTION)
         pos, quat = self._poses()
         present = np.arange(ob.N_OBJECTS) < N
         cls8 = np.full(ob.N_OBJECTS, ob.CLASS_IDS[0], np.int32)
