@@ -270,25 +270,37 @@ def _mean(infos: list, key: str):
     return float(np.mean(v)) if v else None
 
 
-def plot_curve(log_path, png_path) -> None:
-    """Training curve PNG from ``metrics.jsonl``: mean episode return and TD loss against env transitions."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def plot_curve(log_path, png_path, size: tuple[int, int] = (640, 240)) -> None:
+    """Training curve PNG from ``metrics.jsonl``: mean episode return (left) and TD loss (right) against env
+    transitions (OpenCV drawing: matplotlib is not a dependency)."""
+    import cv2
 
     rows = [json.loads(l) for l in pathlib.Path(log_path).read_text().splitlines() if l.strip()]
-    fig, ax = plt.subplots(1, 2, figsize=(8, 3))
-    x = [r["transitions"] for r in rows]
-    ax[0].plot(x, [r.get("mean_return") if r.get("mean_return") is not None else np.nan for r in rows], ".-")
-    ax[0].set(xlabel="env transitions", ylabel="mean episode return")
-    ax[1].plot(x, [r.get("loss", np.nan) for r in rows], ".-")
-    ax[1].set(xlabel="env transitions", ylabel="TD loss (PER-weighted Huber)")
-    fig.tight_layout()
+    W, H = size
+    img = np.full((H, W, 3), 255, np.uint8)
+    x = np.array([r["transitions"] for r in rows], float)
+    for k, (key, title) in enumerate((("mean_return", "mean episode return"), ("loss", "TD loss"))):
+        y = np.array([np.nan if r.get(key) is None else r[key] for r in rows], float)
+        x0, x1, y0, y1 = k * W // 2 + 40, (k + 1) * W // 2 - 10, 25, H - 30
+        cv2.rectangle(img, (x0, y0), (x1, y1), (0, 0, 0), 1)
+        cv2.putText(img, title, (x0, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1)
+        cv2.putText(img, "env transitions", (x0, H - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1)
+        ok = np.isfinite(y)
+        if ok.sum() == 0:
+            continue
+        lo, hi = float(y[ok].min()), float(y[ok].max())
+        hi = hi if hi > lo else lo + 1.0
+        for v, yy in ((lo, y1), (hi, y0 + 8)):
+            cv2.putText(img, f"{v:.3g}", (x0 - 38, yy), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
+        xr = max(x.max() - x.min(), 1.0)
+        pts = np.stack([x0 + (x[ok] - x.min()) / xr * (x1 - x0), y1 - (y[ok] - lo) / (hi - lo) * (y1 - y0)], 1)
+        cv2.polylines(img, [pts.astype(np.int32)], False, (200, 80, 0), 1, cv2.LINE_AA)
+        for p in pts.astype(np.int32):
+            cv2.circle(img, tuple(int(c) for c in p), 2, (200, 80, 0), -1)
     png_path = pathlib.Path(png_path)
     png_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(png_path, dpi=80)
-    plt.close(fig)
+    ok, buf = cv2.imencode(".png", img)
+    sio.atomic_write_bytes(png_path, buf.tobytes())
 
 
 def load_policy_params(path, variant: str):
