@@ -189,6 +189,7 @@ class PickingEnv:
         self.kin = kin.make_params("i", range_fraction=cfg.range_fraction)
         self._models: dict[tuple, tuple] = {}
         self._cur = None
+        self.extra_callbacks: tuple = ()  # more per-physics-step callbacks of movej (model, data), e.g. a recorder
         W, H = cfg.wrist_size
         self.K_wrist = cameras.intrinsics_from_fovy(cfg.wrist_fovy, W, H)
         self.K_helper = cameras.intrinsics_from_fovy(cfg.helper_fovy, W, H)
@@ -267,8 +268,8 @@ class PickingEnv:
     def movej(self, q_goal, timeout: float, speed: float | None = None, stop=None) -> mo.MoveResult:
         """movej in the live physics with the suction switch and the contact monitor as callbacks."""
         return mo.movej(self.model, self.data, self.robot, np.asarray(q_goal, np.float64), self.info.qpos_adr,
-                        speed=speed or self.cfg.joint_speed, timeout=timeout, callbacks=(self.suction, self.monitor),
-                        stop=stop)
+                        speed=speed or self.cfg.joint_speed, timeout=timeout,
+                        callbacks=(self.suction, self.monitor, *self.extra_callbacks), stop=stop)
 
     # -- reset -------------------------------------------------------------------------------------------
     def _capture(self, T_world_cam: np.ndarray, K) -> tuple[np.ndarray, np.ndarray]:

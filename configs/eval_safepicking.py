@@ -1,0 +1,31 @@
+"""Schema of ``experiments/eval_safepicking.py`` (defaults and meanings: ``eval_safepicking.yaml``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal, Optional
+
+from experiments import config
+
+
+@dataclasses.dataclass(frozen=True)
+class Piles(config.Config):
+    folder: Optional[str]
+    ids: list[int]
+    generate: int
+    objects_per_pile: int
+    objects: Literal["primitives", "ycb"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(config.Config):
+    out: str
+    methods: list[str]
+    with_errors: bool
+    max_steps: int
+    n_resamples: int
+    gif_episodes: int
+    gif_size: list[int]
+    gif_frames: int
+    piles: Piles
+    compile_cache: Optional[str]

@@ -1,0 +1,93 @@
+"""Evaluate SafePicking methods: ``python -m experiments.eval_safepicking methods=[naive,heuristic,rrt_connect,
+fusion_net:RUN] piles.folder=DIR ...`` (configs/eval_safepicking.yaml).
+
+Every method on the same test episodes (``skills.safepicking.evaluate``: same pile, target and grasp), without
+and with pose errors (noise 0.3, miss 0.2-0.5); piles with no valid target are skipped and counted. Output in
+``out``: ``episodes/`` (one JSON per episode, resumable: rerunning skips finished ones), ``tables.md`` (methods
+table and observation-ablation table: mean [95 % bootstrap interval] of translation (m) and max_speed (m/s)),
+``summary.json`` and ``gifs/pile_<id>.gif`` (the methods side by side).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+from experiments import harness
+
+
+def main(argv=None) -> dict:
+    """``python -m experiments.eval_safepicking key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("eval_safepicking", run, argv, resumable=True)
+
+
+def _table(rows, methods) -> str:
+    from skills.safepicking import evaluate as ev
+
+    out = [{"method": r["method"], "setting": r["setting"], "n": r["n"],
+            **{f"{k}": f"{harness.fmt(r[k])} [{harness.fmt(r[k + '_lo'])}, {harness.fmt(r[k + '_hi'])}]"
+               for k in ev.METRICS}} for r in rows if r["method"] in methods]
+    return harness.table(out, ["method", "setting", "n", "translation", "max_speed"]) if out else "(no episodes)"
+
+
+def run(cfg) -> dict:
+    from experiments.train_safepicking import load_or_generate_piles
+    from sim import io as sio
+    from skills.safepicking import evaluate as ev
+    from skills.safepicking import piles as sp
+    from skills.safepicking import qnet
+    from skills.safepicking import train as tr
+    from skills.safepicking.dqn import DQNConfig
+    from skills.safepicking.env import PickingEnv
+
+    if cfg.max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {cfg.max_steps}")
+    methods = ev.parse_methods(cfg.methods)
+    t0 = time.perf_counter()
+    piles, ids = load_or_generate_piles(cfg.piles, cfg.out, train_range=False)
+    out = pathlib.Path(cfg.out)
+    shards = sio.ShardedOutput(out / "episodes", {"methods": list(cfg.methods), "piles": cfg.piles.to_dict(),
+                                                  "with_errors": cfg.with_errors, "max_steps": cfg.max_steps})
+    env = PickingEnv(sp.object_set(cfg.piles.objects), cfg.piles.objects)
+    dcfg = DQNConfig(max_episode_steps=cfg.max_steps)
+    policies = {m.name: tr.make_policy(qnet.make_q_fn(qnet.make_qnet(m.variant)), dcfg)(m.params)
+                for m in methods if m.kind == "learned"}
+    jobs = [(p, m, s) for p in ids for m in methods for s in ev.settings(cfg.with_errors)
+            if m.kind == "learned" or s[0] == "clean"]
+    gif_piles = set(ids[: cfg.gif_episodes])
+    frames: dict[int, dict] = {}
+    try:
+        for p, m, (sname, noise, miss) in sio.progress(jobs, desc="eval", unit="ep"):
+            key = f"{p:05d}_{m.name.replace(':', '_').replace('/', '_')}_{sname}"
+            gif = p in gif_piles and sname == "clean"
+            if key in shards.done and not (gif and not (out / "gifs" / f"pile_{p:05d}.gif").exists()):
+                continue
+            rec_ = ev.FrameRecorder(every=25) if gif else None
+            rec = ev.run_episode(env, piles[p], m, noise, miss, policies.get(m.name), cfg.max_steps, rec_)
+            if gif and not rec["skipped"]:
+                frames.setdefault(p, {})[m.name] = ev.render_frames(env, rec_.qpos, tuple(cfg.gif_size), cfg.gif_frames)
+            harness.write_json(out / "episodes" / f"{key}.json", rec)
+            shards.add(key, {"skipped": rec["skipped"]})
+        for p, fr in frames.items():
+            if len(fr) == len(methods):
+                ev.side_by_side_gif(fr, out / "gifs" / f"pile_{p:05d}.gif")
+    finally:
+        env.close()
+    records = [json.loads((out / "episodes" / f"{k}.json").read_text()) for k in sorted(shards.done)]
+    names = [m.name for m in methods]
+    summ = ev.summarize(records, names, cfg.n_resamples)
+    learned = [m.name for m in methods if m.kind == "learned"]
+    text = ("## Methods (lower is better; mean [95 % bootstrap interval] over paired piles)\n\n" + _table(summ["rows"], names)
+            + "\n\n## Observation ablation (learned policies)\n\n" + _table(summ["rows"], learned)
+            + f"\n\npaired piles: {len(summ['piles'])}; skipped piles (reset failed): {len(summ['skipped'])}\n")
+    sio.atomic_write_bytes(out / "tables.md", text.encode())
+    result = {**summ, "episodes": len(records), "seconds": time.perf_counter() - t0, "config": cfg.to_dict(),
+              "gifs": sorted(str(p) for p in (out / "gifs").glob("*.gif"))}
+    harness.write_json(out / "summary.json", result)
+    print(text)
+    return result
+
+
+if __name__ == "__main__":
+    main()

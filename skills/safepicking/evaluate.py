@@ -1,0 +1,211 @@
+"""SafePicking evaluation protocol (design section 4): every method on the same test episodes, paired.
+
+Episode ``(pile, setting)``: ``env.reset(pile, PRNGKey(pile id))`` for every method, so target and grasp are the
+same (the reset's target / grasp keys do not depend on the noise; only the observation's ``*_init`` poses do).
+Settings: ``clean`` (noise 0) and, for the pose-error table, noise scale 0.3 with each miss threshold in
+0.2 ... 0.5 (:data:`NOISE_SCALE`, :data:`MISS_THRESHOLDS`). A pile whose reset fails is skipped and counted.
+
+Methods: ``naive`` / ``heuristic`` / ``rrt_connect`` (``skills.safepicking.baselines``, run from the reset state)
+and learned policies ``variant:path`` (a ``train_safepicking`` run folder or its ``params.npz``; greedy over the
+IK-valid motions, epsilon 0, flag forced at the last step). The baselines here plan and move with the true poses
+(the observation noise does not reach them), so they run in the ``clean`` setting only; learned policies run in
+every setting.
+
+Metrics per episode (over the whole extraction, non-target objects): ``translation`` (m, summed path length of
+their positions) and ``max_speed`` (m/s, summed per-object peak speed). Summaries keep the piles every method
+finished in every setting it runs (paired), average a pile over the miss thresholds for "with errors", and give
+the mean with a 95 % percentile bootstrap interval over piles (:func:`bootstrap_ci`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Sequence
+
+import jax
+import numpy as np
+
+from skills.safepicking import baselines as bl
+from skills.safepicking import train as tr
+from skills.safepicking.env import PickingEnv, ResetError
+
+NOISE_SCALE = 0.3
+MISS_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
+METRICS = ("translation", "max_speed")
+BASELINES = tuple(bl.METHODS)
+
+
+def settings(with_errors: bool = True) -> list[tuple[str, float, float]]:
+    """(name, noise scale, miss threshold) of the evaluation settings."""
+    out = [("clean", 0.0, 0.0)]
+    if with_errors:
+        out += [(f"noise{NOISE_SCALE:g}_miss{m:g}", NOISE_SCALE, m) for m in MISS_THRESHOLDS]
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Method:
+    """name (table label); kind: a baseline name or "learned"; variant and params for learned ones."""
+
+    name: str
+    kind: str
+    variant: str | None = None
+    params: object = None
+
+
+def parse_methods(specs: Sequence[str]) -> list[Method]:
+    """Methods from strings: a baseline name or ``variant:path``; ValueError listing the valid forms."""
+    out = []
+    for s in specs:
+        if s in BASELINES:
+            out.append(Method(s, s))
+        elif ":" in s and s.split(":", 1)[0] in tr.VARIANTS:
+            variant, path = s.split(":", 1)
+            out.append(Method(variant if variant not in [m.name for m in out] else f"{variant}@{path}", "learned",
+                              variant, tr.load_policy_params(path, variant)))
+        else:
+            raise ValueError(f"unknown method {s!r}; valid: {', '.join(BASELINES)} or VARIANT:PATH with VARIANT one "
+                             f"of {', '.join(tr.VARIANTS)} and PATH a train_safepicking output folder or params.npz")
+    if len({m.name for m in out}) != len(out):
+        raise ValueError(f"methods must be distinct, got {list(specs)}")
+    return out
+
+
+class FrameRecorder:
+    """movej callback keeping ``qpos`` every ``every`` physics steps (for GIFs)."""
+
+    def __init__(self, every: int):
+        self.every, self.n, self.qpos = max(1, int(every)), 0, []
+
+    def __call__(self, model, data):
+        if self.n % self.every == 0:
+            self.qpos.append(data.qpos.copy())
+        self.n += 1
+
+
+def run_learned(env: PickingEnv, state, obs, policy: Callable, max_steps: int) -> dict:
+    """Greedy rollout from a reset state -> {metrics, extracted, steps, return, ik_failed}."""
+    ret, info, n = 0.0, {}, 0
+    done = False
+    while not done:
+        valid = env.valid_motions(state)
+        m, f = policy(jax.random.PRNGKey(0), obs, valid, state.step + 1 >= max_steps, 0.0)
+        state, obs, r, done, info = env.step(state, m, f)
+        ret, n = ret + r, n + 1
+    return {"metrics": info["metrics"], "extracted": bool(info["extracted"]), "steps": n, "return": ret,
+            "ik_failed": not info["ik_success"]}
+
+
+def run_episode(env: PickingEnv, pile, method: Method, noise: float, miss: float, policy: Callable | None,
+                max_steps: int, recorder: FrameRecorder | None = None) -> dict:
+    """One (pile, method, setting) episode -> JSON-able record (``skipped`` with the reason if the reset fails)."""
+    env.cfg = dataclasses.replace(env.cfg, noise_scale=float(noise), miss_threshold=float(miss), max_steps=max_steps)
+    rec = {"pile": int(pile.index), "method": method.name, "noise_scale": noise, "miss_threshold": miss}
+    try:
+        state, obs = env.reset(pile, jax.random.PRNGKey(int(pile.index)))
+    except ResetError as e:
+        return {**rec, "skipped": type(e).__name__, "message": str(e)}
+    env.extra_callbacks = (recorder,) if recorder is not None else ()
+    try:
+        if recorder is not None:
+            recorder.qpos.append(env.data.qpos.copy())
+        if method.kind == "learned":
+            out = run_learned(env, state, obs, policy, max_steps)
+        else:
+            res = bl.METHODS[method.kind](env, state)
+            out = {"metrics": res["metrics"], "extracted": bool(res["extracted"]), "reached": bool(res["reached"])}
+    finally:
+        env.extra_callbacks = ()
+    return {**rec, "target": int(state.target), "skipped": None, **out["metrics"],
+            **{k: v for k, v in out.items() if k != "metrics"}}
+
+
+def bootstrap_ci(values, confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+    """(mean, lo, hi): the mean and its percentile-bootstrap interval (``scipy.stats.bootstrap``); NaN interval for
+    fewer than 2 values."""
+    import scipy.stats
+
+    v = np.asarray(values, np.float64).ravel()
+    if len(v) == 0:
+        return float("nan"), float("nan"), float("nan")
+    if len(v) < 2 or np.all(v == v[0]):
+        return float(v.mean()), (float(v[0]) if len(v) > 1 else float("nan")), (float(v[0]) if len(v) > 1 else float("nan"))
+    r = scipy.stats.bootstrap((v,), np.mean, confidence_level=confidence, n_resamples=n_resamples,
+                              method="percentile", random_state=np.random.default_rng(seed))
+    return float(v.mean()), float(r.confidence_interval.low), float(r.confidence_interval.high)
+
+
+def summarize(records: Sequence[dict], methods: Sequence[str], n_resamples: int = 2000) -> dict:
+    """Tables (module doc) from episode records: {"piles": paired pile ids, "skipped": {pile: reason},
+    "rows": [{method, setting ("clean" | "with errors"), n, <metric>, <metric>_lo, <metric>_hi}]}."""
+    ok = [r for r in records if not r.get("skipped")]
+    skipped = {r["pile"]: r["skipped"] for r in records if r.get("skipped")}
+    runs: dict[str, set] = {}  # method -> setting names it ran
+    for r in ok:
+        runs.setdefault(r["method"], set()).add(_setting(r))
+    piles = sorted({r["pile"] for r in ok})
+    have = {(r["pile"], r["method"], _setting(r)) for r in ok}
+    paired = [p for p in piles if all((p, m, s) in have for m in methods for s in runs.get(m, ()))]
+    rows = []
+    for m in methods:
+        for group in ("clean", "with errors"):
+            per_pile = []
+            for p in paired:
+                rs = [r for r in ok if r["pile"] == p and r["method"] == m and
+                      ((_setting(r) == "clean") == (group == "clean"))]
+                if rs:
+                    per_pile.append([np.mean([r[k] for r in rs]) for k in METRICS])
+            if not per_pile:
+                continue
+            a = np.asarray(per_pile)
+            row = {"method": m, "setting": group, "n": len(a)}
+            for j, k in enumerate(METRICS):
+                row[k], row[f"{k}_lo"], row[f"{k}_hi"] = bootstrap_ci(a[:, j], n_resamples=n_resamples)
+            rows.append(row)
+    return {"piles": paired, "skipped": skipped, "rows": rows}
+
+
+def _setting(r: dict) -> str:
+    return "clean" if r["noise_scale"] == 0 else f"noise{r['noise_scale']:g}_miss{r['miss_threshold']:g}"
+
+
+def render_frames(env: PickingEnv, qpos_list: Sequence[np.ndarray], size=(160, 120), n_frames: int = 12) -> list:
+    """RGB frames (H, W, 3) uint8 of recorded ``qpos`` snapshots (a fixed oblique camera over the pile)."""
+    import cv2
+    import mujoco
+
+    from sim import cameras
+
+    d = mujoco.MjData(env.model)
+    K = cameras.intrinsics_from_fovy(50.0, *env.cfg.wrist_size)
+    T = cameras.look_at(np.array([1.3, -0.6, 0.8]), np.array([0.45, 0.0, 0.2]))
+    pick = np.linspace(0, len(qpos_list) - 1, min(n_frames, len(qpos_list))).round().astype(int)
+    frames = []
+    for i in pick:
+        d.qpos[:] = qpos_list[i]
+        mujoco.mj_forward(env.model, d)
+        rgb = env.renderer.render(d, K, T, rgb=True, depth=False, segmentation=False, allow_empty=True).rgb
+        frames.append(cv2.resize(np.asarray(rgb), size, interpolation=cv2.INTER_AREA))
+    return frames
+
+
+def side_by_side_gif(frames_by_method: dict[str, list], path, fps: float = 4.0) -> None:
+    """One GIF with the methods' frame lists side by side (labelled; shorter lists hold their last frame)."""
+    import cv2
+    import imageio.v2 as imageio
+
+    from sim import io as sio
+
+    n = max(len(f) for f in frames_by_method.values())
+    tiles = []
+    for name, fr in frames_by_method.items():
+        fr = [fr[min(i, len(fr) - 1)].copy() for i in range(n)]
+        for f in fr:
+            cv2.putText(f, name, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(fr)
+    frames = [np.concatenate([t[i] for t in tiles], axis=1) for i in range(n)]
+    import io
+
+    buf = io.BytesIO()
+    imageio.mimsave(buf, frames, format="GIF", duration=1.0 / fps, loop=0)
+    sio.atomic_write_bytes(path, buf.getvalue())
