@@ -53,25 +53,29 @@ def run(cfg) -> dict:
     dcfg = DQNConfig(max_episode_steps=cfg.max_steps)
     policies = {m.name: tr.make_policy(qnet.make_q_fn(qnet.make_qnet(m.variant)), dcfg)(m.params)
                 for m in methods if m.kind == "learned"}
-    jobs = [(p, m, s) for p in ids for m in methods for s in ev.settings(cfg.with_errors)
-            if m.kind == "learned" or s[0] == "clean"]
-    gif_piles = set(ids[: cfg.gif_episodes])
-    frames: dict[int, dict] = {}
+    sets = ev.settings(cfg.with_errors)
+    jobs = [(p, [(m, st) for m in methods for st in sets if m.kind == "learned" or st[0] == "clean"]) for p in ids]
+    gifs = sorted((out / "gifs").glob("pile_*.gif"))
+    n_gifs = len(gifs)
     try:
-        for p, m, (sname, noise, miss) in sio.progress(jobs, desc="eval", unit="ep"):
-            key = f"{p:05d}_{m.name.replace(':', '_').replace('/', '_')}_{sname}"
-            gif = p in gif_piles and sname == "clean"
-            if key in shards.done and not (gif and not (out / "gifs" / f"pile_{p:05d}.gif").exists()):
-                continue
-            rec_ = ev.FrameRecorder(every=25) if gif else None
-            rec = ev.run_episode(env, piles[p], m, noise, miss, policies.get(m.name), cfg.max_steps, rec_)
-            if gif and not rec["skipped"]:
-                frames.setdefault(p, {})[m.name] = ev.render_frames(env, rec_.qpos, tuple(cfg.gif_size), cfg.gif_frames)
-            harness.write_json(out / "episodes" / f"{key}.json", rec)
-            shards.add(key, {"skipped": rec["skipped"]})
-        for p, fr in frames.items():
-            if len(fr) == len(methods):
-                ev.side_by_side_gif(fr, out / "gifs" / f"pile_{p:05d}.gif")
+        for p, pile_jobs in sio.progress(jobs, desc="eval", unit="pile"):
+            gif_path = out / "gifs" / f"pile_{p:05d}.gif"
+            gif = n_gifs < cfg.gif_episodes and not gif_path.exists()  # the first piles that reset get GIFs
+            frames = {}
+            for m, (sname, noise, miss) in pile_jobs:
+                key = f"{p:05d}_{m.name.replace(':', '_').replace('/', '_')}_{sname}"
+                want_frames = gif and sname == "clean"
+                if key in shards.done and not want_frames:
+                    continue
+                rec_ = ev.FrameRecorder(every=25) if want_frames else None
+                rec = ev.run_episode(env, piles[p], m, noise, miss, policies.get(m.name), cfg.max_steps, rec_)
+                if want_frames and not rec["skipped"]:
+                    frames[m.name] = ev.render_frames(env, rec_.qpos, tuple(cfg.gif_size), cfg.gif_frames)
+                harness.write_json(out / "episodes" / f"{key}.json", rec)
+                shards.add(key, {"skipped": rec["skipped"]})
+            if gif and len(frames) == len(methods):
+                ev.side_by_side_gif(frames, gif_path)
+                n_gifs += 1
     finally:
         env.close()
     records = [json.loads((out / "episodes" / f"{k}.json").read_text()) for k in sorted(shards.done)]
