@@ -36,7 +36,6 @@ def run(cfg) -> dict:
     from sim import io as sio
     from skills.safepicking import evaluate as ev
     from skills.safepicking import piles as sp
-    from skills.safepicking import qnet
     from skills.safepicking import train as tr
     from skills.safepicking.dqn import DQNConfig
     from skills.safepicking.env import PickingEnv
@@ -51,8 +50,7 @@ def run(cfg) -> dict:
                                                   "with_errors": cfg.with_errors, "max_steps": cfg.max_steps})
     env = PickingEnv(sp.object_set(cfg.piles.objects), cfg.piles.objects)
     dcfg = DQNConfig(max_episode_steps=cfg.max_steps)
-    policies = {m.name: tr.make_policy(qnet.make_q_fn(qnet.make_qnet(m.variant)), dcfg)(m.params)
-                for m in methods if m.kind == "learned"}
+    policies = {m.name: tr.compiled(m.variant, dcfg)[2](m.params) for m in methods if m.kind == "learned"}
     sets = ev.settings(cfg.with_errors)
     jobs = [(p, [(m, st) for m in methods for st in sets if m.kind == "learned" or st[0] == "clean"]) for p in ids]
     gifs = sorted((out / "gifs").glob("pile_*.gif"))

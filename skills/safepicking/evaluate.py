@@ -178,7 +178,7 @@ def render_frames(env: PickingEnv, qpos_list: Sequence[np.ndarray], size=(160, 1
 
     d = mujoco.MjData(env.model)
     K = cameras.intrinsics_from_fovy(50.0, *env.cfg.wrist_size)
-    T = cameras.look_at(np.array([1.3, -0.6, 0.8]), np.array([0.45, 0.0, 0.2]))
+    T = cameras.look_at(np.array([1.05, -0.55, 0.65]), np.array([0.45, 0.0, 0.2]))
     pick = np.linspace(0, len(qpos_list) - 1, min(n_frames, len(qpos_list))).round().astype(int)
     frames = []
     for i in pick:

@@ -28,6 +28,7 @@ counted; the episode then tries another pile (up to ``RESET_TRIES``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import pathlib
 from typing import Any, Callable, Sequence
@@ -96,14 +97,24 @@ def example_transition() -> dqn.Transition:
                           next_obs=o, next_valid=np.zeros((act.N_MOTIONS,), bool))
 
 
+@functools.lru_cache(maxsize=None)
+def compiled(variant: str, dqn_cfg: dqn.DQNConfig) -> tuple[Any, Callable, Callable, Callable]:
+    """(model, q_fn, policy_for, jitted learner step) of ``variant``, built once per process (reruns and resumes
+    in one process reuse the compiled functions)."""
+    model = qnet.make_qnet(check_variant(variant))
+    q_fn = qnet.make_q_fn(model)
+    step = jax.jit(lambda s, b, k: dqn.learner_step(s, b, k, q_fn, dqn_cfg))
+    return model, q_fn, make_policy(q_fn, dqn_cfg), step
+
+
 def init_carry(variant: str, dqn_cfg: dqn.DQNConfig, seed: int) -> tuple[Carry, Callable]:
     """Fresh :class:`Carry` and the Q function of ``variant``."""
-    model = qnet.make_qnet(check_variant(variant))
+    model, q_fn = compiled(variant, dqn_cfg)[:2]
     params = qnet.init_params(model, jax.random.PRNGKey(seed))
     carry = Carry(step=jnp.zeros((), jnp.int32), learner=dqn.init_state(params, dqn_cfg),
                   buffer=replay.init(example_transition(), dqn_cfg.replay_capacity),
                   counters=jnp.zeros((len(COUNTERS),), jnp.int32))
-    return jax.device_put(carry, jax.devices()[0]), qnet.make_q_fn(model)
+    return jax.device_put(carry, jax.devices()[0]), q_fn
 
 
 def make_policy(q_fn: Callable, dqn_cfg: dqn.DQNConfig) -> Callable:
@@ -217,8 +228,7 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
         carry = restored[0]
     log_path = out / "metrics.jsonl"
     _trim_log(log_path, int(carry.step))
-    policy_for = make_policy(q_fn, dqn_cfg)
-    step_fn = jax.jit(lambda s, b, k: dqn.learner_step(s, b, k, q_fn, dqn_cfg))
+    policy_for, step_fn = compiled(cfg.variant, dqn_cfg)[2:]
     learn_key = jax.random.PRNGKey(cfg.seed + 2)
     add = jax.jit(replay.add_batch)
     bar = sio.progress(total=cfg.n_transitions, initial=min(carry.count("transitions"), cfg.n_transitions),

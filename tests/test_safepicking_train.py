@@ -1,0 +1,192 @@
+"""SafePicking training and evaluation: the CLIs end to end on tiny real piles, exact resume, learning on a synthetic
+one-step task through the same loop and learner, user errors, the bootstrap interval."""
+
+import json
+import os
+import pathlib
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from experiments import eval_safepicking, train_safepicking
+from skills.safepicking import actions as act
+from skills.safepicking import dqn
+from skills.safepicking import evaluate as ev
+from skills.safepicking import observation as ob
+from skills.safepicking import train as tr
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+TINY = ["actors=1", "n_transitions=1", "dqn.max_episode_steps=1", "dqn.warmup_transitions=1", "dqn.batch_size=2",
+        "variant=conv_net", "piles.generate=3", "progress=false"]
+
+
+def _cli(script, *args):
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    return subprocess.run([sys.executable, "-m", f"experiments.{script}", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+# ------------------------------------------------------------------------------------------------ synthetic task
+
+
+class BanditActors:
+    """One-step episodes on fixed random observations; reward 1 for an upward motion (dz > 0) with the terminate
+    flag, else 0 (the learner sees real Observations, the same replay, DQN and loop as the env actors)."""
+
+    def __init__(self, n=2, seed=0, kill_at=None):
+        self.n, self.kill_at = n, kill_at
+        self.obs = [jax.tree_util.tree_map(np.asarray, ob.random_observation(jax.random.PRNGKey(seed + i)))
+                    for i in range(2)]
+        self.valid = np.ones(act.N_MOTIONS, bool)
+        self.writes = []
+
+    @staticmethod
+    def reward(m, f):
+        return float(act.MOTIONS[m][2] > 0 and f == 1)
+
+    def run_episodes(self, policy, episode_ids, eps):
+        eps_, infos = [], []
+        for e in episode_ids:
+            if e == self.kill_at:
+                raise KeyboardInterrupt  # a kill in the middle of a round
+            o = self.obs[e % 2]
+            m, f = policy(jax.random.fold_in(jax.random.PRNGKey(7), e), o, self.valid, False, eps)
+            r = self.reward(m, f)
+            self.writes.append(e)
+            eps_.append([dqn.Transition(obs=o, motion=np.int32(m), terminate=np.int32(f), reward=np.float32(r),
+                                        done=np.bool_(True), next_obs=o, next_valid=self.valid)])
+            infos.append({"return": r})
+        return eps_, infos, 0
+
+
+def _restore(run, variant, dcfg):
+    carry, _ = tr.init_carry(variant, dcfg, 0)
+    from mf import learning as L
+
+    ck = L.Checkpointer(pathlib.Path(run) / "checkpoints", {"variant": variant, "noise": False})
+    out = ck.restore(carry)[0]
+    ck.close()
+    return out
+
+
+BANDIT = dqn.DQNConfig(batch_size=16, replay_capacity=256, warmup_transitions=8, replay_ratio=64.0,
+                       epsilon_decay_iterations=60, max_episode_steps=1)
+
+
+def test_trained_policy_beats_random_on_bandit(tmp_path):
+    actors = BanditActors(n=4)
+    summary = tr.train(tr.TrainConfig(variant="conv_net", n_transitions=48, keep=1, ckpt_every=100), BANDIT,
+                       actors, tmp_path / "run", progress=False)
+    assert summary["updates"] == dqn.updates_due(BANDIT, summary["transitions"], 0)
+    params = tr.load_policy_params(tmp_path / "run", "conv_net")
+    policy = tr.compiled("conv_net", BANDIT)[2](params)
+    greedy = np.mean([actors.reward(*policy(jax.random.PRNGKey(0), o, actors.valid, False, 0.0)) for o in actors.obs])
+    rand = np.mean([actors.reward(*policy(jax.random.PRNGKey(i), actors.obs[i % 2], actors.valid, False, 1.0))
+                    for i in range(200)])
+    assert rand == pytest.approx(0.1, abs=0.07)  # P(dz > 0) 0.5 x P(flag) 0.2
+    assert greedy == 1.0 and greedy > rand + 0.5
+
+
+def test_resume_after_kill_is_exact(tmp_path):
+    tcfg = tr.TrainConfig(variant="conv_net", n_transitions=10_000, max_rounds=4, keep=2)
+    ref = BanditActors()
+    tr.train(tcfg, BANDIT, ref, tmp_path / "a", progress=False)
+    killed = BanditActors(kill_at=5)  # round 2 (episodes 4, 5): killed after episode 4 was played
+    with pytest.raises(KeyboardInterrupt):
+        tr.train(tcfg, BANDIT, killed, tmp_path / "b", progress=False)
+    again = BanditActors()
+    s = tr.train(tcfg, BANDIT, again, tmp_path / "b", progress=False)
+    assert again.writes == [4, 5, 6, 7]  # the unfinished round replayed, nothing before it
+    assert s["resumed_from"] == 4
+    a, b = _restore(tmp_path / "a", "conv_net", BANDIT), _restore(tmp_path / "b", "conv_net", BANDIT)
+    np.testing.assert_array_equal(np.asarray(a.counters), np.asarray(b.counters))
+    assert int(a.buffer.size) == int(b.buffer.size) == 8 and int(a.step) == int(b.step) == 4
+    for x, y in zip(jax.tree_util.tree_leaves(a.buffer), jax.tree_util.tree_leaves(b.buffer)):
+        np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), rtol=1e-5, atol=1e-6)
+    for x, y in zip(jax.tree_util.tree_leaves(a.learner.params), jax.tree_util.tree_leaves(b.learner.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    rounds = [json.loads(l)["round"] for l in (tmp_path / "b" / "metrics.jsonl").read_text().splitlines()]
+    assert rounds == [0, 1, 2, 3]
+
+
+def test_bootstrap_interval_known_answers():
+    # two values: resampled means are 0, 0.5, 1 with probabilities 1/4, 1/2, 1/4 -> 2.5/97.5 % percentiles 0 and 1
+    m, lo, hi = ev.bootstrap_ci([0.0, 1.0], n_resamples=4000)
+    assert (m, lo, hi) == (0.5, 0.0, 1.0)
+    x = np.random.default_rng(0).normal(2.0, 3.0, 400)
+    m, lo, hi = ev.bootstrap_ci(x)
+    half = 1.959964 * x.std(ddof=1) / np.sqrt(len(x))  # normal approximation of the mean's interval
+    assert m == pytest.approx(x.mean()) and (hi - lo) / 2 == pytest.approx(half, rel=0.1)
+    assert lo < m < hi
+    assert ev.bootstrap_ci([0.3, 0.3, 0.3]) == (0.3, 0.3, 0.3)
+
+
+# ------------------------------------------------------------------------------------------------ real env CLIs
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sptrain") / "run"
+    summary = train_safepicking.main([f"out={out}", *TINY])
+    return out, summary
+
+
+def test_train_cli_tiny_end_to_end(trained_run):
+    out, s = trained_run
+    assert s["transitions"] >= 1 and s["episodes"] >= 1
+    cfg = dqn.DQNConfig(warmup_transitions=1, batch_size=2, max_episode_steps=1)
+    assert s["updates"] == dqn.updates_due(cfg, s["transitions"], 0)
+    for f in ("params.npz", "curve.png", "summary.json", "metrics.jsonl"):
+        assert (out / f).stat().st_size > 0
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["transitions"] == s["transitions"] and rows[-1]["skipped"] == s["skipped"]
+    assert ocp.CheckpointManager(out / "checkpoints").latest_step() == s["rounds"]
+    # rerun: already done, resumes without collecting anything
+    again = train_safepicking.main([f"out={out}", *TINY])
+    assert again["transitions"] == s["transitions"] and again["resumed_from"] == s["transitions"]
+    with pytest.raises(FileNotFoundError, match="gen_safepicking_piles"):
+        train_safepicking.main([f"out={out.parent / 'x'}", "piles.folder=/nonexistent/piles", *TINY])
+    # user errors through the command line: one paragraph, exit 2
+    r = _cli("train_safepicking", f"out={out}", *TINY[:-2], "variant=openloop_pose_net", "piles.generate=3")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "'conv_net' network but a 'openloop_pose_net' network" in r.stderr
+    r = _cli("train_safepicking", "variant=fusionnet")
+    assert r.returncode == 2 and "fusion_net" in r.stderr and "conv_net" in r.stderr
+
+
+def test_eval_cli_tiny_end_to_end(trained_run, tmp_path):
+    run, _ = trained_run
+    out = tmp_path / "eval"
+    argv = [f"out={out}", f"methods=[naive,conv_net:{run}]", "max_steps=1", f"piles.folder={run / 'piles'}",
+            "n_resamples=200", "gif_frames=3"]
+    res = eval_safepicking.main(argv)
+    recs = [json.loads(p.read_text()) for p in sorted((out / "episodes").glob("0*.json"))]
+    piles = sorted({r["pile"] for r in recs})
+    assert len(recs) == len(piles) * 6  # naive clean + learned in 5 settings, every pile
+    done = [r for r in recs if not r["skipped"]]
+    assert len(res["skipped"]) + len(res["piles"]) == len(piles) and res["piles"]
+    for row in res["rows"]:  # independent recomputation of every reported mean
+        rs = [r for r in done if r["method"] == row["method"] and (r["noise_scale"] == 0) == (row["setting"] == "clean")]
+        per = {}
+        for r in rs:
+            per.setdefault(r["pile"], []).append(r["translation"])
+        assert row["translation"] == pytest.approx(np.mean([np.mean(v) for v in per.values()]))
+        assert row["n"] == len(per)
+    # paired: every method saw the same target on each pile
+    for p in res["piles"]:
+        assert len({r["target"] for r in done if r["pile"] == p}) == 1
+    assert (out / "tables.md").read_text().count("| conv_net |") == 4  # both settings in both tables
+    assert len(res["gifs"]) == 1
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(res["gifs"][0])
+    assert frames[0].shape[:2] == (120, 320)  # two 160 x 120 tiles
+    n_files = len(list((out / "episodes").glob("*.json")))
+    eval_safepicking.main(argv)  # resume: nothing new written
+    assert len(list((out / "episodes").glob("*.json"))) == n_files
+    r = _cli("eval_safepicking", f"out={out}", "methods=[naive,greedy]")
+    assert r.returncode == 2 and "unknown method 'greedy'" in r.stderr and "Traceback" not in r.stderr
