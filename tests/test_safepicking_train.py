@@ -73,13 +73,13 @@ def _restore(run, variant, dcfg):
     return out
 
 
-BANDIT = dqn.DQNConfig(batch_size=16, replay_capacity=256, warmup_transitions=8, replay_ratio=64.0,
-                       epsilon_decay_iterations=60, max_episode_steps=1)
+BANDIT = dqn.DQNConfig(batch_size=8, replay_capacity=256, warmup_transitions=8, replay_ratio=32.0, learning_rate=3e-3,
+                       epsilon_decay_iterations=40, max_episode_steps=1)
 
 
 def test_trained_policy_beats_random_on_bandit(tmp_path):
     actors = BanditActors(n=4)
-    summary = tr.train(tr.TrainConfig(variant="conv_net", n_transitions=48, keep=1, ckpt_every=100), BANDIT,
+    summary = tr.train(tr.TrainConfig(variant="conv_net", n_transitions=32, keep=1, ckpt_every=100), BANDIT,
                        actors, tmp_path / "run", progress=False)
     assert summary["updates"] == dqn.updates_due(BANDIT, summary["transitions"], 0)
     params = tr.load_policy_params(tmp_path / "run", "conv_net")
