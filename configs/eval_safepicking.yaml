@@ -1,16 +1,16 @@
 # python -m experiments.eval_safepicking key=value ...   (see experiments/eval_safepicking.py)
 # The design's run: piles.folder=<10,000 piles> piles.ids=[] (the test range 9000-9999) max_steps=5
 #   methods=[naive,heuristic,rrt_connect,fusion_net:RUN1,openloop_pose_net:RUN2,conv_net:RUN3]
-out: out/eval_safepicking   # episodes/ (one JSON per episode + manifest.json; resumable), tables.md, summary.json, gifs/
-methods: [naive, heuristic, rrt_connect]  # baselines and learned policies as VARIANT:PATH (train_safepicking run folder or params.npz)
+out: out/eval_safepicking   # episodes/ (JSON per episode + manifest; resumable), tables.md, summary.json, gifs/
+methods: [naive, heuristic, rrt_connect]  # baselines; learned: VARIANT:PATH (train_safepicking run or params.npz)
 with_errors: true           # also noise scale 0.3 with miss thresholds 0.2, 0.3, 0.4, 0.5 (learned methods)
 max_steps: 2                # motions per learned episode (as trained; design: 5)
 n_resamples: 2000           # bootstrap resamples of the 95 % intervals
-gif_episodes: 1             # the first this many test episodes (clean) as side-by-side GIFs of every method
+gif_episodes: 1             # GIFs (every method side by side, clean) of the first this many piles that reset
 gif_size: [160, 120]        # px (W, H) per method tile
 gif_frames: 8               # frames per GIF
 piles:
-  folder: null              # pile folder (gen_safepicking_piles output); null = generate `generate` piles into out/piles
+  folder: null              # gen_safepicking_piles output folder; null = generate `generate` piles in out/piles
   ids: []                   # test pile ids; [] = every pile of the folder in 9000-9999 (else all of the folder)
   generate: 3               # piles generated when folder is null
   objects_per_pile: 2       # objects per generated pile

@@ -1,5 +1,5 @@
 # python -m experiments.train_safepicking key=value ...   (see experiments/train_safepicking.py)
-# Tiny CPU defaults; the design's run: piles.folder=<10,000 piles> piles.ids=[] actors=5 n_transitions=700000
+# Tiny CPU defaults; the design's run: piles.folder=<10,000 piles> actors=5 n_transitions=700000
 #   dqn.batch_size=128 dqn.replay_capacity=50000 dqn.warmup_transitions=1000 dqn.max_episode_steps=5 keep=10
 out: out/train_safepicking  # run folder: checkpoints/ (orbax), metrics.jsonl, params.npz, curve.png, summary.json
 variant: fusion_net         # fusion_net (pose + heightmap) | openloop_pose_net (pose only) | conv_net (heightmap only)
@@ -12,7 +12,7 @@ ckpt_every: 1               # rounds between checkpoints (learner + replay buffe
 keep: 10                    # checkpoints kept
 progress: true              # progress bar on stderr
 piles:
-  folder: null              # pile folder (gen_safepicking_piles output); null = generate `generate` piles into out/piles
+  folder: null              # gen_safepicking_piles output folder; null = generate `generate` piles in out/piles
   ids: []                   # pile ids episodes draw from; [] = every pile of the folder below 9000 (the train range)
   generate: 4               # piles generated when folder is null
   objects_per_pile: 2       # objects per generated pile

@@ -80,7 +80,8 @@ def run(cfg) -> dict:
     names = [m.name for m in methods]
     summ = ev.summarize(records, names, cfg.n_resamples)
     learned = [m.name for m in methods if m.kind == "learned"]
-    text = ("## Methods (lower is better; mean [95 % bootstrap interval] over paired piles)\n\n" + _table(summ["rows"], names)
+    text = ("## Methods (lower is better; mean [95 % bootstrap interval] over paired piles)\n\n"
+            + _table(summ["rows"], names)
             + "\n\n## Observation ablation (learned policies)\n\n" + _table(summ["rows"], learned)
             + f"\n\npaired piles: {len(summ['piles'])}; skipped piles (reset failed): {len(summ['skipped'])}\n")
     sio.atomic_write_bytes(out / "tables.md", text.encode())

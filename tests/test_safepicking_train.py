@@ -21,7 +21,7 @@ from skills.safepicking import train as tr
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TINY = ["actors=1", "n_transitions=1", "dqn.max_episode_steps=1", "dqn.warmup_transitions=1", "dqn.batch_size=2",
-        "variant=conv_net", "piles.generate=3", "progress=false"]
+        "variant=conv_net", "noise=true", "piles.generate=3", "progress=false"]
 
 
 def _cli(script, *args):
@@ -170,7 +170,8 @@ def test_eval_cli_tiny_end_to_end(trained_run, tmp_path):
     done = [r for r in recs if not r["skipped"]]
     assert len(res["skipped"]) + len(res["piles"]) == len(piles) and res["piles"]
     for row in res["rows"]:  # independent recomputation of every reported mean
-        rs = [r for r in done if r["method"] == row["method"] and (r["noise_scale"] == 0) == (row["setting"] == "clean")]
+        rs = [r for r in done
+              if r["method"] == row["method"] and (r["noise_scale"] == 0) == (row["setting"] == "clean")]
         per = {}
         for r in rs:
             per.setdefault(r["pile"], []).append(r["translation"])

@@ -13,11 +13,16 @@ Native MuJoCo environment:
   motion       -- movej with per-physics-step object trajectories; extraction metrics
   env          -- PickingEnv: reset (target, wrist capture, heightmap, suction grasp) / step (IK, movej, reward)
   baselines    -- naive, heuristic and RRT-Connect extraction on the same episodes
+
+Training and evaluation (scripts: experiments/train_safepicking.py, experiments/eval_safepicking.py):
+  train        -- DQN training loop: actor rounds, replay, learner; checkpoint + exact resume; training curve
+  evaluate     -- paired evaluation protocol of every method, bootstrap intervals, side-by-side GIFs
 """
 
 import importlib
 
-_MODULES = ("actions", "observation", "heightmap", "qnet", "replay", "dqn", "piles", "motion", "env", "baselines")
+_MODULES = ("actions", "observation", "heightmap", "qnet", "replay", "dqn", "piles", "motion", "env", "baselines",
+            "train", "evaluate")
 __all__ = list(_MODULES)
 
 

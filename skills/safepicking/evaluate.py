@@ -120,7 +120,8 @@ def run_episode(env: PickingEnv, pile, method: Method, noise: float, miss: float
             **{k: v for k, v in out.items() if k != "metrics"}}
 
 
-def bootstrap_ci(values, confidence: float = 0.95, n_resamples: int = 2000, seed: int = 0) -> tuple[float, float, float]:
+def bootstrap_ci(values, confidence: float = 0.95, n_resamples: int = 2000,
+                 seed: int = 0) -> tuple[float, float, float]:
     """(mean, lo, hi): the mean and its percentile-bootstrap interval (``scipy.stats.bootstrap``); NaN interval for
     fewer than 2 values."""
     import scipy.stats
@@ -128,8 +129,10 @@ def bootstrap_ci(values, confidence: float = 0.95, n_resamples: int = 2000, seed
     v = np.asarray(values, np.float64).ravel()
     if len(v) == 0:
         return float("nan"), float("nan"), float("nan")
-    if len(v) < 2 or np.all(v == v[0]):
-        return float(v.mean()), (float(v[0]) if len(v) > 1 else float("nan")), (float(v[0]) if len(v) > 1 else float("nan"))
+    if len(v) < 2:
+        return float(v[0]), float("nan"), float("nan")
+    if np.all(v == v[0]):  # every resample has the same mean (scipy warns on a degenerate distribution)
+        return float(v[0]), float(v[0]), float(v[0])
     r = scipy.stats.bootstrap((v,), np.mean, confidence_level=confidence, n_resamples=n_resamples,
                               method="percentile", random_state=np.random.default_rng(seed))
     return float(v.mean()), float(r.confidence_interval.low), float(r.confidence_interval.high)
