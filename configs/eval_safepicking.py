@@ -3,18 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Literal, Optional
+from typing import Optional
 
+from configs.train_safepicking import Piles  # the same pile keys as training
 from experiments import config
-
-
-@dataclasses.dataclass(frozen=True)
-class Piles(config.Config):
-    folder: Optional[str]
-    ids: list[int]
-    generate: int
-    objects_per_pile: int
-    objects: Literal["primitives", "ycb"]
 
 
 @dataclasses.dataclass(frozen=True)
