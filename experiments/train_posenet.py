@@ -5,7 +5,7 @@ evaluation (experiments.eval_posenet).
 
     python -m experiments.train_posenet                       # tiny CPU run (configs/train_posenet.yaml)
 
-GPU (one H100, one <= 10 min command; dataset generated inside the lease; see the lead's report for numbers):
+GPU (one H100, one <= 10 min command, the dataset generated in the same run; numbers: experiments/README.md):
 
     python -m experiments.train_posenet out=out/posenet_gpu dataset=out/posenet_gpu/dataset gen.scenes=120 \
         gen.frames=5 gen.workers=16 gen.width=640 gen.height=480 model.image_size=128 model.grid_size=32 \
@@ -285,7 +285,7 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
 
 def pack_dir(src: pathlib.Path, dst: pathlib.Path, name: str, max_part_mib: float) -> list[pathlib.Path]:
     """Tar ``src`` (as folder ``src.name``) and split the tar into parts ``name.partNN`` of <= max_part_mib MiB, so
-    that few files carry everything off a lease; ``cat name.part* > name && tar xf name`` restores it."""
+    that a few files of bounded size carry everything off a remote machine; ``cat name.part* > name && tar xf name`` restores it."""
     import io
     import tarfile
 

@@ -233,7 +233,7 @@ def test_end_to_end_dataset_train_eval(tmp_path):
     p2 = tr.load_params(CFG, tmp_path / "unpacked" / "params", prefix="morefusion")
     for a, b in zip(jax.tree_util.tree_leaves(params), jax.tree_util.tree_leaves(p2)):
         np.testing.assert_array_equal(a, b)
-    # a new run started from the exported parameters (train.init_params, e.g. carried back from a device session)
+    # a new run started from the exported parameters (train.init_params, e.g. carried back from a GPU machine)
     # begins exactly at them: after one step at learning rate 0, its export is bit-identical, and its first loss is
     # the trained network's, below the first loss of the random initialisation
     out2 = tmp_path / "run_init"
