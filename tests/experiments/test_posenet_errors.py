@@ -3,7 +3,7 @@ name typo, a dataset of another object set than the one asked for, a missing spl
 
 import json
 
-from tests.test_harness import run_script
+from tests.experiments.test_harness import run_script
 
 
 def _check(r, name, *needles):
