@@ -343,3 +343,19 @@ def constrain_batch(batch, mesh: jax.sharding.Mesh | None):
 def replicate(tree, mesh: jax.sharding.Mesh):
     """Replicate a pytree (train state, model points) on every device of the mesh."""
     return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+
+
+def lecun_normal_host(rng: np.random.Generator, shape, fan_in: int, dtype=jnp.float32) -> jax.Array:
+    """flax's default kernel init (variance scaling 1 / fan_in, normal truncated at 2 std, std corrected for the
+    truncation) drawn on the host with numpy: jitting flax's own init of a network takes minutes on a small CPU,
+    this takes milliseconds. ``rng`` advances (draw order = call order)."""
+    std = np.sqrt(1.0 / fan_in) / 0.87962566103423978  # std of a unit normal truncated at +-2
+    x = rng.standard_normal(shape)
+    while (bad := np.abs(x) > 2.0).any():
+        x[bad] = rng.standard_normal(int(bad.sum()))
+    return jnp.asarray(std * x, dtype)
+
+
+def count_params(params) -> int:
+    """Number of scalars in a parameter pytree."""
+    return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))

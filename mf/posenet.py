@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mf import geometry as geo
-from mf import voxel
+from mf import learning, voxel
 
 VARIANTS = ("morefusion", "morefusion-occ", "densefusion")
 LAMBDA_CONF = 0.015
@@ -484,12 +484,7 @@ def init_params(cfg: PoseNetConfig, key: jax.Array, batch: PoseBatch):
         if name == "kernel":
             if any(n.endswith("_out") for n in names):
                 return jnp.asarray(rng.normal(0.0, 1e-3, shape), leaf.dtype)
-            fan_in = int(np.prod(shape[:-1]))
-            std = math.sqrt(1.0 / fan_in) / 0.87962566103423978  # truncation correction, as flax/jax
-            x = rng.standard_normal(shape)
-            while (bad := np.abs(x) > 2.0).any():
-                x[bad] = rng.standard_normal(int(bad.sum()))
-            return jnp.asarray(std * x, leaf.dtype)
+            return learning.lecun_normal_host(rng, shape, int(np.prod(shape[:-1])), leaf.dtype)
         if name == "scale":
             return jnp.ones(shape, leaf.dtype)
         if name == "bias":
@@ -499,8 +494,7 @@ def init_params(cfg: PoseNetConfig, key: jax.Array, batch: PoseBatch):
     return jax.tree_util.tree_map_with_path(init_leaf, shapes)
 
 
-def count_params(params) -> int:
-    return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))
+count_params = learning.count_params
 
 
 # ----------------------------------------------------------------------------------------------------------------

@@ -43,6 +43,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from mf import learning
+
 CLASS_IDS = (2, 3, 5, 11, 12, 15, 16)  # one-hot order (YCB-Video ids)
 HEIGHTMAP_SIZE = 128
 ENCODER_CHANNELS = (4, 8, 16, 24, 32, 64)
@@ -159,17 +161,12 @@ def init_params(model: nn.Module, key: jax.Array, batch_size: int = 1):
             return jnp.zeros(leaf.shape, leaf.dtype)
         if name != "kernel":
             raise ValueError(f"init_params: unexpected parameter {jax.tree_util.keystr(path)}")
-        std = np.sqrt(1.0 / int(np.prod(leaf.shape[:-1]))) / 0.87962566103423978  # truncation correction, as flax
-        x = rng.standard_normal(leaf.shape)
-        while (bad := np.abs(x) > 2.0).any():
-            x[bad] = rng.standard_normal(int(bad.sum()))
-        return jnp.asarray(std * x, leaf.dtype)
+        return learning.lecun_normal_host(rng, leaf.shape, int(np.prod(leaf.shape[:-1])), leaf.dtype)
 
     return jax.tree_util.tree_map_with_path(init_leaf, shapes)
 
 
-def count_params(params) -> int:
-    return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))
+count_params = learning.count_params
 
 
 # --------------------------------------------------------------------------------------------------------------

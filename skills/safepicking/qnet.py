@@ -42,7 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mf.posenet import count_params
+from mf import learning
+from mf.learning import count_params
 from skills.safepicking import actions as A
 from skills.safepicking import observation as O
 
@@ -241,10 +242,7 @@ def init_params(model: nn.Module, key: jax.Array, obs: O.Observation | None = No
         if name == "kernel":
             # attention q/k/v kernels are (d_in, heads, head_dim): the input axis is the first only
             fan_in = shape[0] if names[-2] in ("query", "key", "value") else int(np.prod(shape[:-1]))
-            x = rng.standard_normal(shape)
-            while (bad := np.abs(x) > 2.0).any():
-                x[bad] = rng.standard_normal(int(bad.sum()))
-            return jnp.asarray(np.sqrt(1.0 / fan_in) / 0.87962566103423978 * x, leaf.dtype)
+            return learning.lecun_normal_host(rng, shape, fan_in, leaf.dtype)
         if name == "scale":
             return jnp.ones(shape, leaf.dtype)
         if name == "bias":
