@@ -359,3 +359,26 @@ def lecun_normal_host(rng: np.random.Generator, shape, fan_in: int, dtype=jnp.fl
 def count_params(params) -> int:
     """Number of scalars in a parameter pytree."""
     return int(sum(np.prod(x.shape) for x in jax.tree_util.tree_leaves(params)))
+
+
+def init_params_on_host(shapes, key: jax.Array, kernel=None):
+    """Parameter values for ``shapes`` (a pytree of ``jax.ShapeDtypeStruct``, e.g. ``jax.eval_shape`` of a flax
+    init) with flax's default distributions, drawn on the host from a numpy generator seeded by ``key``: kernels
+    :func:`lecun_normal_host` with fan_in = all axes but the last, biases 0, norm scales 1; any other leaf name
+    raises. ``kernel(rng, names, shape, dtype)`` may return a kernel of its own (or None for the default); ``names``
+    is the leaf's path. Leaves are drawn in the pytree's order, so a key gives the same parameters every time."""
+    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().astype(np.uint32).tolist())
+
+    def leaf(path, x):
+        names = [str(getattr(p, "key", p)) for p in path]
+        shape, name = tuple(x.shape), names[-1]
+        if name == "kernel":
+            own = kernel(rng, names, shape, x.dtype) if kernel is not None else None
+            return own if own is not None else lecun_normal_host(rng, shape, int(np.prod(shape[:-1])), x.dtype)
+        if name == "scale":
+            return jnp.ones(shape, x.dtype)
+        if name == "bias":
+            return jnp.zeros(shape, x.dtype)
+        raise ValueError(f"init_params: unexpected parameter {'/'.join(names)}")
+
+    return jax.tree_util.tree_map_with_path(leaf, shapes)

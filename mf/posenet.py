@@ -475,23 +475,11 @@ def init_params(cfg: PoseNetConfig, key: jax.Array, batch: PoseBatch):
     """
     check_batch_shapes(cfg, batch)
     shapes = jax.eval_shape(lambda k, b: PoseNet(cfg).init(k, b), key, batch)
-    seed = np.asarray(jax.random.key_data(key)).ravel().astype(np.uint32).tolist()
-    rng = np.random.default_rng(seed)
 
-    def init_leaf(path, leaf):
-        names = [str(getattr(p, "key", p)) for p in path]
-        shape, name = leaf.shape, names[-1]
-        if name == "kernel":
-            if any(n.endswith("_out") for n in names):
-                return jnp.asarray(rng.normal(0.0, 1e-3, shape), leaf.dtype)
-            return learning.lecun_normal_host(rng, shape, int(np.prod(shape[:-1])), leaf.dtype)
-        if name == "scale":
-            return jnp.ones(shape, leaf.dtype)
-        if name == "bias":
-            return jnp.zeros(shape, leaf.dtype)
-        raise ValueError(f"init_params: unexpected parameter {'/'.join(names)}")
+    def output_head(rng, names, shape, dtype):  # the output heads start near zero: normal(1e-3)
+        return jnp.asarray(rng.normal(0.0, 1e-3, shape), dtype) if any(n.endswith("_out") for n in names) else None
 
-    return jax.tree_util.tree_map_with_path(init_leaf, shapes)
+    return learning.init_params_on_host(shapes, key, output_head)
 
 
 count_params = learning.count_params

@@ -153,17 +153,7 @@ def init_params(model: nn.Module, key: jax.Array, batch_size: int = 1):
     z = lambda d: jnp.zeros((batch_size, d), jnp.float32)
     hm = jnp.zeros((batch_size, HEIGHTMAP_SIZE, HEIGHTMAP_SIZE), jnp.float32)
     shapes = jax.eval_shape(model.init, key, hm, z(len(CLASS_IDS)), z(7), z(6), z(7))
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().astype(np.uint32).tolist())
-
-    def init_leaf(path, leaf):
-        name = str(getattr(path[-1], "key", path[-1]))
-        if name == "bias":
-            return jnp.zeros(leaf.shape, leaf.dtype)
-        if name != "kernel":
-            raise ValueError(f"init_params: unexpected parameter {jax.tree_util.keystr(path)}")
-        return learning.lecun_normal_host(rng, leaf.shape, int(np.prod(leaf.shape[:-1])), leaf.dtype)
-
-    return jax.tree_util.tree_map_with_path(init_leaf, shapes)
+    return learning.init_params_on_host(shapes, key)
 
 
 count_params = learning.count_params

@@ -40,7 +40,6 @@ from typing import Callable
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from mf import learning
 from mf.learning import count_params
@@ -234,22 +233,11 @@ def init_params(model: nn.Module, key: jax.Array, obs: O.Observation | None = No
         obs = O.random_observation(jax.random.PRNGKey(0), (1,))
     _check_obs(obs)
     shapes = jax.eval_shape(lambda k, o: model.init(k, o, train=False), key, obs)
-    rng = np.random.default_rng(np.asarray(jax.random.key_data(key)).ravel().astype(np.uint32).tolist())
 
-    def init_leaf(path, leaf):
-        names = [str(getattr(q, "key", q)) for q in path]
-        shape, name = tuple(leaf.shape), names[-1]
-        if name == "kernel":
-            # attention q/k/v kernels are (d_in, heads, head_dim): the input axis is the first only
-            fan_in = shape[0] if names[-2] in ("query", "key", "value") else int(np.prod(shape[:-1]))
-            return learning.lecun_normal_host(rng, shape, fan_in, leaf.dtype)
-        if name == "scale":
-            return jnp.ones(shape, leaf.dtype)
-        if name == "bias":
-            return jnp.zeros(shape, leaf.dtype)
-        raise ValueError(f"init_params: unexpected parameter {'/'.join(names)}")
+    def attention(rng, names, shape, dtype):  # q/k/v kernels are (d_in, heads, head_dim): fan_in is the first axis
+        return learning.lecun_normal_host(rng, shape, shape[0], dtype) if names[-2] in ("query", "key", "value") else None
 
-    return jax.tree_util.tree_map_with_path(init_leaf, shapes)
+    return learning.init_params_on_host(shapes, key, attention)
 
 
 def make_q_fn(model: nn.Module) -> Callable[..., jax.Array]:
