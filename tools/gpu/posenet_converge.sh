@@ -10,10 +10,11 @@
 # val frames of the caches, TRAIN_MIN (6) minutes per variant, VAL_EVERY (500) steps, PATIENCE (6) validations,
 # DECAY_MF / DECAY_DF (6500 / 9500) cosine-decay steps of morefusion(-occ) / densefusion, EVAL_FRAMES (150),
 # N_BOOT (1000), EVAL_ARGS (refine=[none,icp]: ICC did not fit a call before), BATCH (32), MODEL (network keys),
-# W / H (640 / 480) image size, WORKERS (16) generation processes,
+# W / H (640 / 480) image size, SETS ("p y") the sets STEP=1 makes, CACHE_MEM / TRAIN_MEM (0.4 / 0.28) GPU memory
+# fractions of a cache / training process (STEP=1 of one set can run beside STEP=2 with CACHE_MEM=0.12), WORKERS (16) generation processes,
 # YCB (YCB_DIR of setup.sh, else ../shared/ycb/models), R (/tmp/pnc) work folder, NO_SETUP=1 (CPU dry run).
 [ -n "$NO_SETUP" ] || source tools/gpu/setup.sh
-R=${R:-/tmp/pnc}; mkdir -p $R $OUT; T0=$(date +%s); STEP=${STEP:-1}
+R=${R:-/tmp/pnc}; mkdir -p $R $OUT; T0=$(date +%s); STEP=${STEP:-1}; SETS=${SETS:-"p y"}
 YCB=${YCB:-${YCB_DIR:-../shared/ycb/models}}
 SCENES_P=${SCENES_P:-720}; SCENES_Y=${SCENES_Y:-480}; FPS=${FPS:-15}; FRAMES=${FRAMES:-3000}; VAL_FRAMES=${VAL_FRAMES:-300}
 TRAIN_MIN=${TRAIN_MIN:-6}; VAL_EVERY=${VAL_EVERY:-500}; PATIENCE=${PATIENCE:-6}; BATCH=${BATCH:-32}
@@ -26,7 +27,7 @@ echo "STEP=$STEP R=$R"
 case $STEP in
 1)
   trap 'pack step1 "gen_*.log cache_*.log summary_gen_*.json"' EXIT
-  for s in p y; do
+  for s in $SETS; do
     [ -f $R/ds_$s/generate_summary.json ] && continue
     eval O=\$OBJ_$s; [ $s = p ] && N=$SCENES_P || N=$SCENES_Y
     S=$(date +%s); timeout ${GEN_S:-240} python3 -m experiments.gen_dataset out=$R/ds_$s scenes=$N frames=$FPS \
@@ -36,14 +37,14 @@ case $STEP in
   done
   # train + val instance caches of both sets concurrently (train.max_steps=0 trains nothing)
   P=""
-  for s in p y; do
+  for s in $SETS; do
     eval O=\$OBJ_$s
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.4 python3 -m experiments.train_posenet out=$R/cache_$s dataset=$R/ds_$s $O \
+    XLA_PYTHON_CLIENT_MEM_FRACTION=${CACHE_MEM:-0.4} python3 -m experiments.train_posenet out=$R/cache_$s dataset=$R/ds_$s $O \
       gen.enabled=false variants=[densefusion] $M $D data.cache_threads=${CACHE_THREADS:-8} train.max_steps=0 train.val_every=1 \
       eval.enabled=false export.enabled=false progress=false compile_cache=/tmp/jc > $R/cache_$s.log 2>&1 &
     P="$P $!"
   done
-  wait $P; for s in p y; do echo "cache $s:"; grep "\[data\]" $R/cache_$s.log; tail -2 $R/cache_$s.log; done ;;
+  wait $P; for s in $SETS; do echo "cache $s:"; grep "\[data\]" $R/cache_$s.log; tail -2 $R/cache_$s.log; done ;;
 2|3)
   [ $STEP = 2 ] && s=p || s=y; eval O=\$OBJ_$s
   [ -d $R/cache_$s/cache ] || { echo "no cache for $s: run STEP=1 first"; exit 1; }
@@ -52,7 +53,7 @@ case $STEP in
   for v in morefusion morefusion-occ densefusion; do
     [ $v = densefusion ] && DEC=${DECAY_DF:-9500} || DEC=${DECAY_MF:-6500}
     mkdir -p $R/run_${s}_$v; ln -sfn $R/cache_$s/cache $R/run_${s}_$v/cache
-    XLA_PYTHON_CLIENT_MEM_FRACTION=0.28 python3 -m experiments.train_posenet out=$R/run_${s}_$v dataset=$R/ds_$s $O \
+    XLA_PYTHON_CLIENT_MEM_FRACTION=${TRAIN_MEM:-0.28} python3 -m experiments.train_posenet out=$R/run_${s}_$v dataset=$R/ds_$s $O \
       gen.enabled=false variants=[$v] $M $D train.batch_size=$BATCH train.lr=${LR:-0.0003} train.max_steps=${MAX_STEPS:-1000000} \
       train.max_minutes=$TRAIN_MIN train.schedule=warmup_cosine train.warmup_steps=${WARMUP:-200} train.decay_steps=$DEC \
       train.val_every=$VAL_EVERY train.patience=$PATIENCE train.log_every=${LOG_EVERY:-10} train.ckpt_minutes=1 \
