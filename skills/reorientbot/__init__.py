@@ -6,11 +6,15 @@ Modules (imported lazily):
   reorient_poses  -- the 10 x 8 x 512 candidate reorientation poses on the table (batched JAX) with the cube
                      pre-check against the other pile objects
   scorers         -- the learned pose model and waypoint model (Flax): heightmap encoder + MLP, losses, batched scoring
+  grasps          -- suction grasps: pile grasps from the wrist depth image (organised normals, edge removal), goal-side
+                     grasps from a virtual camera at the pre-place pose (ray-cast)
+  labels          -- training labels of the two scorers: pose labels from batched drops + IK, waypoint labels from IK +
+                     OMPL RRT-Connect, per seed (task), in worker processes
 """
 
 import importlib
 
-_MODULES = ("shelf", "reorient_poses", "scorers")
+_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "labels")
 __all__ = list(_MODULES)
 
 
