@@ -33,7 +33,7 @@ Waypoint labels (:func:`waypoint_labels`, one task; run in worker processes by t
 between them within ``rrt_timeout`` (1 s) found (``skills.planning.plan``, densely re-checked); ``length`` (rad) =
 joint-space length of that path plus the final segment to the place configuration (NaN unless reorientable). The
 three flags are cumulative as in the design's sequential planner. Extra fields: ``q_grasp``, ``q_place`` (7) and
-the transport paths ragged as ``path`` (P, 7) with ``path_offset`` (n + 1,).
+the transport paths ragged as ``transport`` (P, 7) with ``path_offset`` (n + 1,).
 
 Where this differs from the design: the design's pose labels check 10 sampled mesh vertices per pose; here each
 sample pairs the pose with one goal-side grasp of the virtual camera (the scorer's inference input), and IK is the
@@ -219,13 +219,13 @@ def pose_labels(tasks, oset, tparams: tk.TaskParams, params: LabelParams, key, b
 
 
 def concat(parts: list[dict]) -> dict:
-    """Concatenate sample dicts (ragged ``path`` / ``path_offset`` re-based)."""
+    """Concatenate sample dicts (ragged ``transport`` / ``path_offset`` re-based)."""
     parts = [p for p in parts if p]
     if not parts:
         return {}
-    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k not in ("path", "path_offset")}
-    if "path" in parts[0]:
-        out["path"] = np.concatenate([p["path"] for p in parts])
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k not in ("transport", "path_offset")}
+    if "transport" in parts[0]:
+        out["transport"] = np.concatenate([p["transport"] for p in parts])
         off, base = [np.zeros(1, np.int64)], 0
         for p in parts:
             off.append(p["path_offset"][1:] + base)
@@ -302,6 +302,6 @@ def waypoint_labels(task: tk.Task, oset, tparams: tk.TaskParams, params: LabelPa
     d.update(graspable=graspable.astype(np.uint8), placable=placable.astype(np.uint8),
              reorientable=reorientable.astype(np.uint8), length=length.astype(np.float32),
              planning_time=plan_time.astype(np.float32), q_grasp=q_grasp.astype(np.float32),
-             q_place=q_place.astype(np.float32), path=np.concatenate(paths).astype(np.float32),
+             q_place=q_place.astype(np.float32), transport=np.concatenate(paths).astype(np.float32),
              path_offset=np.concatenate([[0], np.cumsum([len(p) for p in paths])]).astype(np.int64))
     return d, 0

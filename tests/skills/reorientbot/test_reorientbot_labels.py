@@ -147,7 +147,7 @@ def test_waypoint_labels_recomputed(setup):
     assert np.all(p <= g) and np.all(r <= p) and r.sum() > 0
     assert np.isfinite(wp["length"]).tolist() == r.astype(bool).tolist()
     off = wp["path_offset"]
-    assert off[0] == 0 and off[-1] == len(wp["path"]) and len(off) == n + 1
+    assert off[0] == 0 and off[-1] == len(wp["transport"]) and len(off) == n + 1
     T_init = gr.pose_matrix(t.init_pose)
     for s in range(n):
         qg = wp["q_grasp"][s].astype(np.float64)
@@ -160,7 +160,7 @@ def test_waypoint_labels_recomputed(setup):
         if not r[s]:
             assert off[s + 1] == off[s]
             continue
-        path = wp["path"][off[s] : off[s + 1]].astype(np.float64)
+        path = wp["transport"][off[s] : off[s + 1]].astype(np.float64)
         # the object held at the grasp lands on the reorientation pose at the place configuration
         T_obj = _fk_tip(sc, path[-1]) @ np.linalg.inv(Tg) @ T_init
         want = gr.pose_matrix(wp["reorient_pose"][s].astype(np.float64))
