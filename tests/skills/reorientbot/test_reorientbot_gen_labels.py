@@ -1,0 +1,127 @@
+"""experiments.gen_reorient_labels end to end at tiny size: both label kinds, resume (a second run adds nothing, a
+killed run loses nothing), and user mistakes as one paragraph (unknown tool / face, empty pile folder, no label)."""
+
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from experiments import gen_reorient_labels as gen
+from skills.safepicking import piles as sp
+from tests.experiments.test_harness import ROOT, run_script
+
+TINY = ["seeds=[0,3]", "samples_per_seed=3", "seeds_per_shard=1", "workers=1", "backend=mujoco"]
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    d = tmp_path_factory.mktemp("reorient_labels")
+    sp.generate_to_folder(d / "piles", 2, batch=2)
+    return d
+
+
+def _items(out):
+    return json.loads((pathlib.Path(out) / "manifest.json").read_text())["items"]
+
+
+def test_end_to_end_and_second_run_adds_nothing(work):
+    out = work / "a"
+    args = [f"out={out}", f"piles={work / 'piles'}", f"compile_cache={work / 'cc'}", *TINY]
+    r = run_script("gen_reorient_labels", *args, cwd=work, timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    items = _items(out)
+    assert sorted(items) == [f"{k}_{i:05d}.npz" for k in ("pose", "waypoint") for i in range(3)]
+    for kind in ("pose", "waypoint"):
+        lab = gen.read_labels(out, kind)
+        n = len(lab["seed"])
+        assert n == sum(v["samples"] for k, v in items.items() if k.startswith(kind))
+        assert set(lab["task_seed"].tolist()) == {0, 1, 2} and lab["task_pile_poses"].shape[1:] == (8, 7)
+        ok = lab["task_status"] == 0
+        assert n == 3 * ok.sum() and set(lab["seed"].tolist()) == set(lab["task_seed"][ok].tolist())
+        assert lab["grasp"].shape == (n, 6) and lab["reorient_pose"].shape == (n, 7)
+        assert f"{kind}: {n} samples" in r.stdout
+    pose, wp = gen.read_labels(out, "pose"), gen.read_labels(out, "waypoint")
+    np.testing.assert_array_equal(pose["label"], pose["settled"] & pose["ik_ok"] & pose["collision_free"])
+    assert np.all(wp["reorientable"] <= wp["placable"]) and np.all(wp["placable"] <= wp["graspable"])
+    assert wp["path_offset"][-1] == len(wp["transport"]) and len(wp["path_offset"]) == len(wp["seed"]) + 1
+    # the same command again: nothing to do, no shard rewritten
+    mtimes = {k: (out / k).stat().st_mtime_ns for k in items}
+    r2 = run_script("gen_reorient_labels", *args, cwd=work, timeout=400)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    assert _items(out) == items and {k: (out / k).stat().st_mtime_ns for k in items} == mtimes
+
+
+def test_killed_run_loses_nothing(work):
+    """Killed (SIGKILL) after its first shard: the rerun finishes the job; its shards equal an uninterrupted run's."""
+    ref = work / "a"
+    if not (ref / "manifest.json").exists():
+        pytest.skip("needs the end-to-end run's output")
+    out = work / "b"
+    args = [f"out={out}", f"piles={work / 'piles'}", f"compile_cache={work / 'cc'}", "kinds=[pose]", *TINY]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    p = subprocess.Popen([sys.executable, "-m", "experiments.gen_reorient_labels", *args], cwd=work, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    t0, n_at_kill = time.time(), None
+    try:
+        while time.time() - t0 < 300 and p.poll() is None:
+            if (out / "manifest.json").exists() and _items(out):
+                n_at_kill = len(_items(out))
+                p.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.05)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+    assert n_at_kill is not None and n_at_kill < 3, n_at_kill
+    r = run_script("gen_reorient_labels", *args, cwd=work, timeout=400)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert sorted(_items(out)) == [f"pose_{i:05d}.npz" for i in range(3)]
+    assert not list(out.glob(".*.tmp"))
+    for i in range(3):
+        a, b = np.load(ref / f"pose_{i:05d}.npz"), np.load(out / f"pose_{i:05d}.npz")
+        assert sorted(a.files) == sorted(b.files)
+        for f in a.files:
+            if a[f].dtype.kind == "f":
+                np.testing.assert_allclose(a[f], b[f], atol=1e-4, err_msg=f)
+            else:
+                np.testing.assert_array_equal(a[f], b[f], err_msg=f)
+
+
+def _one_paragraph(r, *needles):
+    assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
+    assert "Traceback" not in r.stderr
+    err = r.stderr[r.stderr.index("gen_reorient_labels: error:"):]
+    assert len(err.strip().splitlines()) <= 8, err
+    for n in needles:
+        assert n in err, (n, err)
+
+
+def test_user_errors_are_one_paragraph(work, tmp_path):
+    piles = f"piles={work / 'piles'}"
+    r = run_script("gen_reorient_labels", f"out={tmp_path / 'o'}", piles, "tool=x", cwd=tmp_path)
+    _one_paragraph(r, "unknown suction tool 'x'")
+    assert not (tmp_path / "o").exists()  # nothing written for a rejected job
+    # the same checks in-process (a list argv raises the error the command line prints as one paragraph)
+    with pytest.raises(ValueError, match="unknown shelf goal face 'top'; valid faces: front, right, left"):
+        gen.main([f"out={tmp_path / 'o'}", piles, "faces=[front,top]"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="no pile shards .* missing or empty"):
+        gen.main([f"out={tmp_path / 'o'}", f"piles={tmp_path / 'empty'}"])
+    assert not (tmp_path / "o").exists()
+    # piles without any visible target: every task is counted as no_target and the job says there is no label
+    z = dict(np.load(work / "piles" / "piles_00000.npz"))
+    z["visibility"] = np.full_like(z["visibility"], 0.5)
+    (tmp_path / "hidden").mkdir()
+    np.savez(tmp_path / "hidden" / "piles_00000.npz", **z)
+    with pytest.raises(ValueError, match="no pose labels.*'no_target': 3.*visibility > 0.95"):
+        gen.main([f"out={tmp_path / 'h'}", f"piles={tmp_path / 'hidden'}", *TINY])
+    assert _items(tmp_path / "h")  # the (empty) shards are recorded: the count of rejected tasks is kept
+    with pytest.raises(FileNotFoundError, match="no waypoint label shards"):
+        gen.read_labels(tmp_path / "empty", "waypoint")
