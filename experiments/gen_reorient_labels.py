@@ -16,8 +16,9 @@ Output folder ``out``:
   ``tasks.STATUS``: ok, no_target, no_goal_grasp, no_pile_grasp, no_reorient_pose), ``task_pile_id, task_target,
   task_face, task_class_id, task_pile_class_ids (T, N), task_pile_poses (T, N, 7)`` world, for the heightmaps).
 * ``manifest.json`` (``sim.io.ShardedOutput``): the job's config + finished shards with a summary each (samples,
-  positives, tasks by status, seconds, labels/s). Shards are written atomically and recorded when complete, so a
-  rerun with the same arguments continues with the missing ones; a larger ``seeds`` range extends the job.
+  positives, tasks by status, compute seconds (summed over worker processes), wall seconds, labels/s per process).
+  Shards are written atomically and recorded when complete, so a rerun with the same arguments continues with the
+  missing ones; a larger ``seeds`` range extends the job.
 * Several processes (``distributed.*``): process p of P makes the shards k with k % P == p (as gen_piles).
 
 Read the labels with :func:`read_labels` (folder, kind) -> one dict of arrays.
@@ -116,9 +117,10 @@ def _waypoint_seed(seed: int):
     from skills.reorientbot import tasks as tk
 
     cfg, (tp, lp), (piles, oset) = _W["cfg"], _W["params"], _W["data"]
+    ts = time.perf_counter()
     task = tk.make_task(seed, piles, oset, tp)
     d, status = lb.waypoint_labels(task, oset, tp, lp, jax.random.fold_in(jax.random.PRNGKey(seed), 2))
-    return task, d, status
+    return task, d, status, time.perf_counter() - ts
 
 
 # ---------------------------------------------------------------------------------------------- shards
@@ -139,7 +141,9 @@ def _task_arrays(tasks, status) -> dict:
             "task_pile_class_ids": cls, "task_pile_poses": poses}
 
 
-def _record(kind: str, k: int, seeds, samples: dict, status, seconds: float) -> dict:
+def _record(kind: str, k: int, seeds, samples: dict, status, seconds: float, wall: float) -> dict:
+    """Manifest entry of a shard: seeds, samples, positives, tasks by status; seconds = compute time of its seeds
+    (summed over worker processes for waypoint shards), labels_per_s = samples / seconds (per process)."""
     from skills.reorientbot import tasks as tk
 
     n = len(samples.get("seed", ()))
@@ -147,7 +151,7 @@ def _record(kind: str, k: int, seeds, samples: dict, status, seconds: float) -> 
         int(samples["reorientable"].sum()) if n else 0)
     return {"start": int(seeds[0]), "count": len(seeds), "samples": n, "positives": pos,
             "status": {s: int(np.sum(np.asarray(status) == i)) for i, s in enumerate(tk.STATUS)},
-            "seconds": round(seconds, 3), "labels_per_s": round(n / max(seconds, 1e-9), 3)}
+            "seconds": round(seconds, 3), "wall_seconds": round(wall, 3), "labels_per_s": round(n / max(seconds, 1e-9), 3)}
 
 
 def run(cfg) -> dict:
@@ -179,10 +183,11 @@ def run(cfg) -> dict:
     if topo.num_processes > 1:
         print(f"process {topo.process_id} of {topo.num_processes}", flush=True)
 
-    def write(kind, k, tasks, samples, status, ts):
+    def write(kind, k, tasks, samples, status, ts, seconds=None):
         key = f"{kind}_{k:05d}.npz"
         sio.atomic_save_npz(out / key, **samples, **_task_arrays(tasks, status))
-        shards.add(key, _record(kind, k, seeds_of(k), samples, status, time.perf_counter() - ts))
+        wall = time.perf_counter() - ts
+        shards.add(key, _record(kind, k, seeds_of(k), samples, status, wall if seconds is None else seconds, wall))
 
     with sio.progress(total=n_todo, desc="seeds", unit="seed") as bar:
         if todo.get("pose"):
@@ -220,7 +225,7 @@ def run(cfg) -> dict:
         summary[kind] = {"samples": n, "positives": sum(r["positives"] for r in recs), "tasks": status,
                          "labels_per_s": round(n / max(secs, 1e-9), 3)}
         print(f"{kind}: {n} samples ({summary[kind]['positives']} positive) from {sum(status.values())} seeds "
-              f"{status}; {summary[kind]['labels_per_s']} labels/s")
+              f"{status}; {summary[kind]['labels_per_s']} labels/s per process")
         if recs and n == 0 and len(recs) == nshard:
             raise ValueError(f"no {kind} labels: none of the {n_seeds} seeds gave a sample (tasks by status: {status}); "
                              f"the piles in {cfg.piles!r} need a ReorientBot target (thesis classes 2, 3, 5, 11, 12, 15) "
@@ -252,7 +257,8 @@ def _waypoints(cfg, ks, seeds_of, write, bar) -> None:
             for _ in seeds_of(k):
                 got.append(next(it))
                 bar.update(1)
-            write("waypoint", k, [g[0] for g in got], lb.concat([g[1] for g in got]), [g[2] for g in got], ts)
+            write("waypoint", k, [g[0] for g in got], lb.concat([g[1] for g in got]), [g[2] for g in got], ts,
+                  seconds=sum(g[3] for g in got))
     finally:
         if pool is not None:
             pool.shutdown(cancel_futures=True)

@@ -10,10 +10,10 @@ Pile grasps (:func:`pile_grasps`, pure numpy, batched over leading image dims wh
    oriented toward the camera (``n . p < 0`` in the camera frame); NaN where fewer than two consecutive
    neighbours are valid;
 3. edge removal (:func:`edge_mask`): a pixel is an edge where the Laplacian of the normal map (OpenCV's 3 x 3
-   aperture, ``ksize=3``, in any channel; a 90 deg crease reads 1.0, a 45 deg one 0.4) exceeds ``laplacian_threshold`` (0.5, the design's normal-angle test), where the depth jumps by more than
-   ``depth_jump`` (m) to a neighbour ``offset`` px away (depth discontinuity) or where the normal is undefined;
-   edges are dilated by a ``dilate`` x ``dilate`` square (5; the design uses 15 for the cracker box,
-   :data:`DILATE_BY_CLASS`);
+   aperture, ``ksize=3``, in any channel; a 90 deg crease reads 1.0, a 45 deg one 0.4) exceeds
+   ``laplacian_threshold`` (0.5, the design's normal-angle test), where the depth jumps by more than ``depth_jump``
+   (m) to a neighbour ``offset`` px away (depth discontinuity) or where the normal is undefined; edges are dilated
+   by a ``dilate`` x ``dilate`` square (5; the design uses 15 for the cracker box, :data:`DILATE_BY_CLASS`);
 4. kept: target-mask pixels that are not edges; shuffled with ``rng``; the first ``n_max`` (100) are returned in
    the world frame (``T_world_cam``) with outward normals (toward the camera).
 

@@ -38,7 +38,11 @@ the transport paths ragged as ``transport`` (P, 7) with ``path_offset`` (n + 1,)
 Where this differs from the design: the design's pose labels check 10 sampled mesh vertices per pose; here each
 sample pairs the pose with one goal-side grasp of the virtual camera (the scorer's inference input), and IK is the
 project's damped least squares with random restarts (1 mm / 1 deg) instead of scikit-robot's; collision checks
-use MuJoCo contacts with zero clearance instead of PyBullet's per-pair distance thresholds.
+use MuJoCo contacts with zero clearance instead of PyBullet's per-pair distance thresholds (contacts the design
+tolerates are allowed by body pair: cup-target at contact, held object-table at the place pose). Grasp IKs leave
+the yaw about the cup axis free instead of trying 8 random yaws. ``reorientable`` covers the design's transport
+segment (post-grasp to pre-place, then the place configuration); its free motion to the pre-grasp and the retreat
+are not planned (the arm starts from home in an open workspace).
 """
 
 from __future__ import annotations

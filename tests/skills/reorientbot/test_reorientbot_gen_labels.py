@@ -16,7 +16,7 @@ from experiments import gen_reorient_labels as gen
 from skills.safepicking import piles as sp
 from tests.experiments.test_harness import ROOT, run_script
 
-TINY = ["seeds=[0,3]", "samples_per_seed=3", "seeds_per_shard=1", "workers=1", "backend=mujoco"]
+TINY = ["seeds=[0,3]", "samples_per_seed=3", "seeds_per_shard=1", "workers=1", "backend=mujoco", "simplify_time=0.1"]
 
 
 @pytest.fixture(scope="module")
@@ -50,10 +50,10 @@ def test_end_to_end_and_second_run_adds_nothing(work):
     np.testing.assert_array_equal(pose["label"], pose["settled"] & pose["ik_ok"] & pose["collision_free"])
     assert np.all(wp["reorientable"] <= wp["placable"]) and np.all(wp["placable"] <= wp["graspable"])
     assert wp["path_offset"][-1] == len(wp["transport"]) and len(wp["path_offset"]) == len(wp["seed"]) + 1
-    # the same command again: nothing to do, no shard rewritten
+    # the same job again (in-process: nothing to compute): nothing to do, no shard rewritten
     mtimes = {k: (out / k).stat().st_mtime_ns for k in items}
-    r2 = run_script("gen_reorient_labels", *args, cwd=work, timeout=400)
-    assert r2.returncode == 0, r2.stderr[-3000:]
+    again = gen.main([a for a in args if not a.startswith("compile_cache=")] + [f"compile_cache={work / 'cc'}"])
+    assert again["new_shards"] == 0 and again["pose"]["samples"] == len(pose["seed"])
     assert _items(out) == items and {k: (out / k).stat().st_mtime_ns for k in items} == mtimes
 
 
@@ -80,8 +80,8 @@ def test_killed_run_loses_nothing(work):
             p.kill()
         p.wait()
     assert n_at_kill is not None and n_at_kill < 3, n_at_kill
-    r = run_script("gen_reorient_labels", *args, cwd=work, timeout=400)
-    assert r.returncode == 0, r.stderr[-3000:]
+    done = gen.main(args)  # the rerun, in-process (same code path as the command line, no second start-up)
+    assert done["new_shards"] == 3 - n_at_kill
     assert sorted(_items(out)) == [f"pose_{i:05d}.npz" for i in range(3)]
     assert not list(out.glob(".*.tmp"))
     for i in range(3):
