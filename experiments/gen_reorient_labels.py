@@ -201,7 +201,8 @@ def run(cfg) -> dict:
                 ts = time.perf_counter()
                 tasks = [tk.make_task(s, piles, oset, tp) for s in seeds_of(k)]
                 samples, status = lb.pose_labels(tasks, oset, tp, lp, jax.random.fold_in(jax.random.PRNGKey(k), 1),
-                                                 backend=cfg.backend, drop_scene=scene)
+                                                 backend=cfg.backend, drop_scene=scene,
+                                                 pad_to=cfg.seeds_per_shard * cfg.samples_per_seed)
                 write("pose", k, tasks, samples, status, ts)
                 bar.update(len(tasks))
         if todo.get("waypoint"):

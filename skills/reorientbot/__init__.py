@@ -8,13 +8,14 @@ Modules (imported lazily):
   scorers         -- the learned pose model and waypoint model (Flax): heightmap encoder + MLP, losses, batched scoring
   grasps          -- suction grasps: pile grasps from the wrist depth image (organised normals, edge removal), goal-side
                      grasps from a virtual camera at the pre-place pose (ray-cast)
+  tasks           -- label-generation tasks: seed -> pile, visible target, goal face; the task's MuJoCo scene
   labels          -- training labels of the two scorers: pose labels from batched drops + IK, waypoint labels from IK +
                      OMPL RRT-Connect, per seed (task), in worker processes
 """
 
 import importlib
 
-_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "labels")
+_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "tasks", "labels")
 __all__ = list(_MODULES)
 
 

@@ -162,11 +162,12 @@ def _drop_scene(oset, tparams: tk.TaskParams, params: LabelParams, backend: str)
 
 
 def pose_labels(tasks, oset, tparams: tk.TaskParams, params: LabelParams, key, backend: str = "auto",
-                drop_scene=None) -> tuple[dict, np.ndarray]:
+                drop_scene=None, pad_to: int | None = None) -> tuple[dict, np.ndarray]:
     """Pose labels of every task in ``tasks`` (module doc), the drops of all of them batched in one call.
 
     Returns (samples: dict of arrays over all samples, status (T,) per task: ``tasks.STATUS`` index; a task with
-    nonzero status adds no sample). ``drop_scene``: a ``sim.drops`` scene of ``oset`` (built if None)."""
+    nonzero status adds no sample). ``drop_scene``: a ``sim.drops`` scene of ``oset`` (built if None); ``pad_to``:
+    MJX pads the drop batch to this size (one compile for every shard; ignored by native MuJoCo)."""
     kp = kin.make_params(tparams.tool, range_fraction=pl.PLANNING_RANGE_FRACTION)
     status = np.array([t.status for t in tasks], np.int32)
     per = []  # (task, reorient poses, goal grasp points / normals in the object frame)
@@ -191,7 +192,8 @@ def pose_labels(tasks, oset, tparams: tk.TaskParams, params: LabelParams, key, b
     cid = np.concatenate([np.full(len(p[1]), p[0].class_id) for p in per])
     low = sdrops.min_vertex_height(scene, scene.class_index(cid), reo[:, 3:], reo[:, :3])
     rel = reo[:, :3] + np.stack([np.zeros_like(low), np.zeros_like(low), tparams.table_z - low + params.release_gap], 1)
-    res = sdrops.drop(scene, cid, reo[:, 3:], rel, backend=backend)
+    res = sdrops.drop(scene, cid, reo[:, 3:], rel, backend=backend,
+                      pad_to=None if pad_to is None else max(int(pad_to), len(cid)))
     settled_pose = np.concatenate([res.pos, res.quat], 1)
     ok_drop = np.asarray(res.settled) & np.isfinite(settled_pose).all(1)
     # goal grasp on the settled object -> contact tip poses

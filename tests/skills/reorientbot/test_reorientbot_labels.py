@@ -176,3 +176,22 @@ def test_waypoint_labels_recomputed(setup):
         ok, _ = fresh.motion_valid(path[-2:], att, allowed=[(sc.target_body, 0)], resolution=0.005)
         assert ok
         np.testing.assert_allclose(wp["length"][s], np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)), rtol=1e-5)
+
+
+def test_pose_labels_on_mjx_rest_on_the_table(setup):
+    """The same pose labels with the drops on MJX (JAX, the GPU path; padded batch): settled poses rest on the table,
+    the label keeps its definition, and resting poses agree with native MuJoCo for most drops (drops are chaotic)."""
+    oset, _, tasks, pose, *_ = setup
+    lp = lb.LabelParams(samples=4)
+    d, st = lb.pose_labels(tasks[:1], oset, TP, lp, jax.random.PRNGKey(0), backend="mjx", pad_to=8)
+    assert (st == 0).all() and len(d["label"]) == 4 and d["settled"].all()
+    np.testing.assert_array_equal(d["label"], d["settled"] & d["ik_ok"] & d["collision_free"])
+    for s in range(4):
+        got = d["settled_pose"][s].astype(np.float64)
+        R = gr.pose_matrix(got)[:3, :3]
+        low = np.min((shelf.object_vertices(oset.by_id(int(d["class_id"][s]))) @ R.T)[:, 2]) + got[2]
+        assert abs(low - TP.table_z) < 3e-3
+    n, _ = lb.pose_labels(tasks[:1], oset, TP, lp, jax.random.PRNGKey(0), backend="mujoco")
+    np.testing.assert_allclose(n["reorient_pose"], d["reorient_pose"])  # same candidates
+    close = np.linalg.norm(n["settled_pose"][:, :3] - d["settled_pose"][:, :3], axis=1) < 5e-3
+    assert close.sum() >= 2
