@@ -51,6 +51,7 @@ class Config(PileSettings):
     backend: Literal["auto", "mujoco", "mjx"]
     mjx_collision: Literal["auto", "grouped", "mjx", "warp"]
     warp_contacts: int
+    mjx_devices: int
     seed: int
     objects_per_pile: int
     composition: Literal["per_pile", "per_batch"]

@@ -8,6 +8,8 @@ classes: []               # restrict to these class names or ids (empty = the wh
 backend: auto             # auto (measured faster here: mjx on MuJoCo Warp with a GPU + warp-lang, else mujoco) |
                           # mujoco (native, all CPU cores) | mjx (jit + vmap, GPU)
 mjx_collision: auto       # mjx: auto (warp if warp-lang imports, else grouped) | grouped | mjx | warp
+mjx_devices: 0            # mjx (MJX-JAX collision grouped / mjx): local devices the batch is split over (0: all of this
+                          # process's; Warp runs on one: one process per GPU with python -m sim.distributed launch)
 warp_contacts: 0          # warp: contacts per world in Warp's buffers (0: 12 per object slot, parked ones included); an overflow raises
 seed: 0
 objects_per_pile: 5

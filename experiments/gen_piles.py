@@ -50,7 +50,7 @@ from sim.backends.warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
 _NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "compile_cache", "slots", "workers",
-                "distributed")  # do not change piles
+                "distributed", "mjx_devices")  # do not change piles
 
 
 STREAM_MAX_PILES = 1 << 18  # piles of one streamed group of shards (host memory: specs and final states, ~1 GB)
@@ -113,14 +113,15 @@ def mjx_impl(mjx_collision: str) -> str:
 
 
 def backend_options(cfg) -> backends.Options:
-    """The backend-only CLI keys (nthread, mjx_collision, mjx_pad, mjx_donate, warp_contacts, warp_graph_mode; a key
-    the script does not have keeps its default) as :class:`sim.backends.Options`."""
+    """The backend-only CLI keys (nthread, mjx_collision, mjx_pad, mjx_donate, mjx_devices, warp_contacts,
+    warp_graph_mode; a key the script does not have keeps its default) as :class:`sim.backends.Options`."""
     mjx, warp = backends.MjxOptions(), backends.WarpOptions()
     coll = cfg.get("mjx_collision", "auto")
     return backends.Options(
         native=backends.NativeOptions(nthread=int(cfg.get("nthread", 0) or 0)),
         mjx=backends.MjxOptions(collision=coll if coll in backends.MJX_COLLISIONS else mjx.collision,
-                                pad=cfg.get("mjx_pad", mjx.pad), donate=bool(cfg.get("mjx_donate", mjx.donate))),
+                                pad=cfg.get("mjx_pad", mjx.pad), donate=bool(cfg.get("mjx_donate", mjx.donate)),
+                                devices=int(cfg.get("mjx_devices", mjx.devices))),
         warp=backends.WarpOptions(contacts=int(cfg.get("warp_contacts", warp.contacts)),
                                   graph_mode=cfg.get("warp_graph_mode", warp.graph_mode),
                                   donate=bool(cfg.get("mjx_donate", warp.donate))),

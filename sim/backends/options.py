@@ -70,13 +70,18 @@ class MjxOptions(_XlaOptions):
     """MJX-JAX. collision: "grouped" (``sim.backends.grouped_collision``: pairs grouped by padded mesh shape, few
     collision functions) | "mjx" (MJX's driver: one function per distinct mesh pair). pad (grouped only): "exact"
     shapes | "ebucket" (edge-count buckets 12/24/48/..) | "bucket" (vertex-count buckets 8/16/32/..) | "max" (one
-    shape for all meshes)."""
+    shape for all meshes). devices: local devices the batch is split over (``jax.sharding.NamedSharding`` on the
+    world axis: XLA runs one slice of the worlds per device; the batch is padded with idle worlds to a multiple of
+    the count); 0: all of this process's devices, N: the first N."""
 
     collision: str = "grouped"
     pad: str = "bucket"
+    devices: int = 0
 
     def __post_init__(self):
         super().__post_init__()
+        if self.devices < 0:
+            raise ValueError(f"mjx_devices must be >= 0 (0: all local devices, N: the first N), got {self.devices}")
         if self.collision not in MJX_COLLISIONS:
             raise ValueError(f"mjx_collision={self.collision!r} unknown for MJX-JAX; valid: {', '.join(MJX_COLLISIONS)}")
         if self.pad not in PAD_MODES:

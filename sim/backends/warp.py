@@ -146,6 +146,11 @@ class WarpSim(MjxSim):
         self.contacts = options.contacts_per_world(n_free_bodies(model))
         super().__init__(model, batch, options)
 
+    def _devices(self) -> list:
+        """One device: Warp's batch-global buffers (shared contact rows, counters) cannot be split by XLA; several
+        GPUs run one process each (``python -m sim.distributed launch N --one-gpu-each``)."""
+        return self.jax.local_devices()[:1]
+
     def _variant(self) -> tuple:
         o = self.options
         return ("warp", self.batch * self.contacts, o.rows_per_contact, o.graph_mode, self.donate)

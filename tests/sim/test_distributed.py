@@ -169,6 +169,49 @@ def test_resume_after_a_process_was_killed(tmp_path, one_process):
     _assert_same_piles(ref, one_process)  # piles 0..7 as in the 8-pile job (pile i depends on (seed, i) only)
 
 
+def test_mjx_batch_sharded_over_local_devices_equals_one_device():
+    """MJX-JAX piles with the world axis split over 8 fake CPU devices (3 piles padded to 8 worlds) = one device.
+
+    The same per-world computation in another layout differs by float rounding (~1e-6 after a chunk), which a
+    bouncing drop grows to ~0.3 mm; the discrete outcome (settle step, stable, class slots) must be the same and the
+    poses within the 2 mm / 2 degrees of tests/sim/test_piles.py's backend agreement."""
+    _python("""
+import numpy as np, jax
+from sim import backends, objects, piles, scene
+from sim.backends import mjx_jax
+assert jax.local_device_count() == 8
+prims = objects.load_object_set("primitives")
+one = objects.ObjectSet("one", (prims.classes[1],))  # a box: few collision functions (compile time)
+p = piles.PileParams(objects_per_pile=1, collision="convex", bin=scene.BinSpec(half_size=(0.15, 0.15), height=0.2),
+                     drop_steps=300, settle_steps=300, rest_seconds=0.4)
+spec = piles.sample_pile_specs(one, 3, seed=11, params=p)
+fast = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+res = {}
+for dev in (1, 0):  # one device | all 8
+    gen = piles.PileGenerator(one, p, backends.Options(mjx=backends.MjxOptions(devices=dev, pad="max")))
+    sim = gen.make_sim("jax", 3, compiler_options=fast)
+    assert (len(sim.devices), sim.rows) == ((1, 3) if dev == 1 else (8, 8))
+    assert len(sim.d.qpos.sharding.device_set) == len(sim.devices)
+    res[dev] = gen.run(spec, backend="jax", render=False, sim=sim)
+    assert gen.stats["devices"] == len(sim.devices) and sim.get()[0].shape[0] == 3
+a, b = res[1], res[0]
+assert a.stable.all() and np.all(a.steps > p.chunk_steps), (a.stable, a.steps)
+np.testing.assert_array_equal(a.steps, b.steps)
+np.testing.assert_array_equal(a.stable, b.stable)
+np.testing.assert_array_equal(a.class_ids, b.class_ids)
+np.testing.assert_allclose(a.pos, b.pos, atol=2e-3)
+dots = np.abs(np.sum(a.quat * b.quat, axis=-1))
+assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(2.0)), dots
+try:
+    mjx_jax.local_devices(9)
+except ValueError as e:
+    assert "mjx_devices=9: this process has 8 JAX device(s)" in str(e), e
+else:
+    raise AssertionError("9 of 8 devices must fail")
+print("ok")
+""", devices=8)
+
+
 def test_dataset_split_equals_one_process(tmp_path):
     """gen_dataset as 2 processes (scenes s % 2 == p; without the runtime, one after the other) = one process."""
     from experiments import gen_dataset as gd
