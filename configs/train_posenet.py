@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Literal, Optional
 
+from configs.gen_piles import Distributed
 from experiments import config
 
 
@@ -107,3 +108,4 @@ class Config(config.Config):
     export: Export
     eval: Eval
     compile_cache: Optional[str]
+    distributed: Distributed

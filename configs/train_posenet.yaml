@@ -67,3 +67,10 @@ eval:
   enabled: true                  # run experiments.eval_posenet on the val split afterwards
   args: []                       # eval_posenet overrides, e.g. [refine=[none,icp]]
 compile_cache: null                # folder for JAX's persistent compilation cache (reruns on a warm machine skip compiles)
+distributed:                     # data-parallel training over the GPUs of several processes / hosts (sim.distributed)
+  enabled: false                 # start jax.distributed: the global batch train.batch_size is split over every device of
+                                 # the job (python -m sim.distributed launch N -- python -m experiments.train_posenet ...)
+  coordinator: null              # HOST:PORT of process 0 (null: $JAX_COORDINATOR_ADDRESS)
+  num_processes: 0               # processes of the job (0: $JAX_NUM_PROCESSES, else 1)
+  process_id: -1                 # this process (-1: $JAX_PROCESS_ID, else 0)
+  timeout_s: 86400.0             # s a process waits for the others (the instance cache is built by process 0)

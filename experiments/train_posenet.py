@@ -16,6 +16,16 @@ Outputs (under ``out``): ``<variant>/metrics.jsonl`` (one line per logged step),
 ``params/<variant>.json`` + ``params/<variant>_NN.bin`` (bf16 parameters, parts <= export.max_part_mib),
 ``train_summary.json`` + ``train_summary.md`` (steps, time per step, images/s, losses), ``eval/`` (eval_posenet).
 A rerun with the same ``out`` resumes every variant from its latest checkpoint (``train.max_steps`` is the total).
+
+Several GPUs / hosts (``distributed.*``, :mod:`sim.distributed`): every device of the job is one slot of a data
+mesh (``mf.learning.make_mesh``); the global batch ``train.batch_size`` is split over them, each process loading only
+its own rows (``mf.data.Loader(part=...)``, ``jax.make_array_from_process_local_data``), and XLA all-reduces the
+gradients, so a step equals the one-device step of the same global batch. The processes share ``out`` and
+``dataset``: the dataset's scenes are split over them (experiments.gen_dataset), process 0 builds the instance cache
+and alone writes metrics, checkpoints, exports, summaries and the evaluation; stop decisions (time budget,
+validation plateau) are process 0's, broadcast to the others. One process per host with all its GPUs:
+
+    python -m sim.distributed launch 2 -- python -m experiments.train_posenet out=... train.batch_size=64
 """
 
 from __future__ import annotations
@@ -35,11 +45,22 @@ from mf import instances as inst
 from mf import learning
 from mf import posenet as pn
 from mf import train as tr
+from sim import distributed
 from sim import io as sio
 
 
+def dist_args(cfg) -> list[str]:
+    """The ``distributed.*`` overrides that hand this job's settings to experiments.gen_dataset (the same topology:
+    jax.distributed starts once per process)."""
+    d = cfg.distributed
+    args = [f"distributed.enabled={str(d.enabled).lower()}", f"distributed.num_processes={d.num_processes}",
+            f"distributed.process_id={d.process_id}", f"distributed.timeout_s={d.timeout_s}"]
+    return args + ([f"distributed.coordinator={d.coordinator}"] if d.coordinator else [])
+
+
 def ensure_dataset(cfg) -> pathlib.Path:
-    """Generate (or resume) the dataset with experiments.gen_dataset when ``gen.enabled``."""
+    """Generate (or resume) the dataset with experiments.gen_dataset when ``gen.enabled`` (its scenes split over the
+    job's processes)."""
     root = pathlib.Path(cfg.dataset)
     if cfg.gen.enabled:
         from experiments import gen_dataset
@@ -47,7 +68,7 @@ def ensure_dataset(cfg) -> pathlib.Path:
         args = [f"out={root}", f"scenes={cfg.gen.scenes}", f"frames={cfg.gen.frames}", f"workers={cfg.gen.workers}",
                 f"width={cfg.gen.width}", f"height={cfg.gen.height}", f"objects={cfg.objects}",
                 f"objects_per_pile=[{cfg.gen.objects_per_pile[0]},{cfg.gen.objects_per_pile[1]}]",
-                f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}", *cfg.gen.args]
+                f"seed={cfg.seed}", f"progress={str(cfg.progress).lower()}", *dist_args(cfg), *cfg.gen.args]
         if cfg.objects_dir is not None:
             args.append(f"objects_dir={cfg.objects_dir}")
         gen_dataset.main(args)
@@ -110,9 +131,10 @@ def _read_log(path: pathlib.Path, upto_step: int | None = None) -> list[dict]:
 
 
 def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s: float | None, out: pathlib.Path,
-                  val_arrays=None):
+                  val_arrays=None, topo: distributed.Topology = distributed.Topology(0, 1, False)):
     """Train (or resume) one variant; returns its summary dict. ``val_arrays``: val instance rows, validated every
-    ``train.val_every`` steps (val loss, val ADD(-S) AUC in metrics.jsonl; plateau stop; curves.png)."""
+    ``train.val_every`` steps (val loss, val ADD(-S) AUC in metrics.jsonl; plateau stop; curves.png). ``topo``: this
+    process's place in the job (several: data parallel over every device of the job, process 0 writes)."""
     from mf import monitor as mon
     from mf import data as mdata
 
@@ -129,10 +151,13 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     N = len(arrays["rgb"])
     if N < B:
         raise ValueError(f"{N} training instances < batch_size {B}; generate more scenes (gen.scenes)")
-    mesh = learning.make_mesh()
+    mesh = learning.make_mesh()  # every device of the job
     n_dev = mesh.devices.size
+    multi = topo.num_processes > 1
+    main = topo.process_id == 0
     if B % n_dev:
-        raise ValueError(f"train.batch_size {B} is not divisible by the {n_dev} local devices")
+        raise ValueError(f"train.batch_size {B} is not divisible by the {n_dev} devices of the job "
+                         f"({topo.num_processes} process(es)); use a multiple of {n_dev}")
     level = cfg.data.occupancy
 
     example = jax.tree_util.tree_map(jnp.asarray, inst.batch_from_arrays(arrays, np.arange(B), level))
@@ -146,6 +171,8 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     if restored is not None:
         state = restored[0]
         print(f"[{variant}] resumed from step {int(state.step)}", flush=True)
+    if not main:  # only process 0 saves (the checkpointer of a multi-process job is its process's alone)
+        ck.close()
     if n_dev > 1:
         state = learning.replicate(state, mesh)
     mp = learning.replicate(jnp.asarray(model_points), mesh) if n_dev > 1 else jnp.asarray(model_points)
@@ -157,7 +184,8 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
                "n_params": pn.count_params(state.params), "steps_per_epoch": steps_per_epoch}
     if step0 >= max_steps:
         print(f"[{variant}] already at step {step0} >= max_steps {max_steps}", flush=True)
-        ck.close()
+        if main:
+            ck.close()
         return {**summary, "end_step": step0, "skipped": True}
 
     def to_device(b):
@@ -169,9 +197,11 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
                                             f"grid_{level}")}
 
     # batch k of the run is the same on a resumed run (start_batch) as on an uninterrupted one
+    # every process runs the same batch sequence and loads its own rows of each batch
     loader = mdata.Loader(N, get, B, seed=cfg.seed, epochs=None, num_threads=cfg.data.threads,
-                          prefetch=8, transform=to_device, start_batch=step0)
-    history = _read_log(run / "metrics.jsonl", upto_step=step0)
+                          prefetch=8, transform=to_device, start_batch=step0,
+                          part=(topo.process_id, topo.num_processes))
+    history = _read_log(run / "metrics.jsonl", upto_step=step0) if main else []
     plateau = mon.Plateau(cfg.train.patience, cfg.train.min_delta)
     for r in history:
         if "val_auc" in r:
@@ -179,10 +209,12 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     val_every = cfg.train.val_every if val_arrays is not None else 0
     stop_reason = None
     lr_at = learning.make_lr(opt_cfg)
-    logger = learning.JsonlLogger(run / "metrics.jsonl", flush_every=10)
+    logger = learning.JsonlLogger(run / "metrics.jsonl", flush_every=10) if main else None
     base_key = jax.random.key(cfg.seed + 1)
     t_start = time.time()
     deadline = None if budget_s is None else t_start + budget_s
+    # decisions that depend on time or validation are process 0's, broadcast (the others must step along)
+    agree = multi and (deadline is not None or val_every > 0)
     last_ck = t_start
     step = step0
     t_compile = None
@@ -205,7 +237,7 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
                                      model_cfg=model_cfg, opt_cfg=opt_cfg, aug_cfg=aug_cfg, loss_cfg=loss_cfg)
             step += 1
             if step == step0 + 1 or step % cfg.train.log_every == 0:
-                m = {k: float(v) for k, v in jax.device_get(m).items()}
+                m = {k: float(v) for k, v in learning.host_copy(m).items()}
                 if not m["grads_finite"] or not np.isfinite(m["loss"]):
                     raise FloatingPointError(f"[{variant}] non-finite loss/gradients at step {step}: {m}")
                 now = time.time()
@@ -220,42 +252,53 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
                 rate["stall_ms"] = 1e3 * stall / max(n_int, 1)  # mean input wait per step since the last record
                 stall, n_int, t_val = 0.0, 0, 0.0
                 t_prev = now
-                logger.log(step=step, epoch=step / steps_per_epoch, adds=bool(step - 1 >= warmup),
-                           lr=float(lr_at(step - 1) if callable(lr_at) else lr_at), **m, **rate)
+                if main:
+                    logger.log(step=step, epoch=step / steps_per_epoch, adds=bool(step - 1 >= warmup),
+                               lr=float(lr_at(step - 1) if callable(lr_at) else lr_at), **m, **rate)
                 losses.append(m["loss"])
                 bar.set_postfix(loss=f"{m['loss']:.4f}", dist=f"{m['dist_selected']:.3f}")
             bar.update(1)
             if step >= max_steps:
                 stop_reason = f"max_steps {max_steps} reached"
-            elif deadline is not None and time.time() >= deadline:
+            elif main and deadline is not None and time.time() >= deadline:
                 stop_reason = f"time budget {budget_s:.0f} s spent"
-            if val_every and (step % val_every == 0 or stop_reason is not None):  # and a last one at the end
+            if main and val_every and (step % val_every == 0 or stop_reason is not None):  # and a last one at the end
                 tv = time.time()
-                v = mon.validate(state.params, model_cfg, val_arrays, mp, B, level)
+                params = learning.host_copy(state.params) if multi else state.params
+                v = mon.validate(params, model_cfg, val_arrays, model_points if multi else mp, B, level)
                 t_val += time.time() - tv
                 logger.log(step=step, epoch=step / steps_per_epoch, **v)
                 if plateau.update(v["val_auc"], step) and stop_reason is None:
                     stop_reason = plateau.reason
+            if agree:
+                from jax.experimental import multihost_utils
+
+                code = multihost_utils.broadcast_one_to_all(np.int32(0 if stop_reason is None else 1))
+                if int(code) and stop_reason is None:
+                    stop_reason = "stopped by process 0"
             if stop_reason is not None:
                 break
             now = time.time()
-            if now - last_ck >= 60.0 * cfg.train.ckpt_minutes:
+            if main and now - last_ck >= 60.0 * cfg.train.ckpt_minutes:
                 ck.save(state, extra={"epoch": step / steps_per_epoch})
                 last_ck = now
         bar.close()
     finally:
         loader.close()
-        logger.close()
+        if logger is not None:
+            logger.close()
     if stop_reason is None:
         stop_reason = "input exhausted"
+    jax.block_until_ready(state.params)
+    wall = time.time() - t_start
+    if not main:
+        return {**summary, "end_step": step, "steps": step - step0, "wall_s": round(wall, 2), "stop_reason": stop_reason}
     recs = _read_log(run / "metrics.jsonl")
     tr_recs = [r for r in recs if "loss" in r]
     va_recs = [r for r in recs if "val_auc" in r]
     mon.plot_training([r["step"] for r in tr_recs], [r["loss"] for r in tr_recs], [r["step"] for r in va_recs],
                       [r["val_loss"] for r in va_recs], [r["val_auc"] for r in va_recs], run / "curves.png",
                       title=variant)
-    jax.block_until_ready(state.params)
-    wall = time.time() - t_start
     ck.save(state, extra={"epoch": step / steps_per_epoch})
     ck.close()
     step_s = t_steady / n_steady if n_steady else None
@@ -276,7 +319,7 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
         "stall_ms_mean": float(np.mean([r["stall_ms"] for r in tr_recs if "stall_ms" in r])) if tr_recs else None,
     })
     if cfg.export.enabled:
-        paths = tr.export_params(state.params, model_cfg, out / "params", prefix=variant,
+        paths = tr.export_params(learning.host_copy(state.params), model_cfg, out / "params", prefix=variant,
                                  max_part_mib=cfg.export.max_part_mib, extra={"step": step})
         summary["params_files"] = [str(p) for p in paths]
         summary["params_mib"] = round(sum(p.stat().st_size for p in paths) / 2**20, 2)
@@ -319,6 +362,16 @@ def main(argv=None):
 def run(cfg):
     from sim.objects import load_object_set
 
+    dist = distributed.DistSettings.from_config(cfg.distributed)
+    topo = distributed.initialize(dist)  # before JAX's first device use
+    if topo.num_processes > 1 and not topo.runtime:
+        raise ValueError(f"train_posenet with {topo.num_processes} processes trains one network together and needs "
+                         "JAX's distributed runtime: set distributed.enabled=true (or start the processes with python "
+                         "-m sim.distributed launch N -- python -m experiments.train_posenet ...)")
+    if topo.num_processes > 1:
+        print(f"process {topo.process_id} of {topo.num_processes}: {jax.local_device_count()} of the job's "
+              f"{jax.device_count()} devices", flush=True)
+    main = topo.process_id == 0
     for v in cfg.variants:
         if v not in pn.VARIANTS:
             raise ValueError(f"unknown variant {v!r}; expected some of {pn.VARIANTS}")
@@ -345,12 +398,21 @@ def run(cfg):
     ref_cfg = inst.network_config_for(oset, cfg.variants[0], **model_kwargs(cfg))
     model_points, diagonals = inst.class_tables(ref_cfg, oset, cfg.data.n_model_points, seed=cfg.seed)
     t1 = time.time()
-    arrays = instance_arrays(cfg, root, "train", ref_cfg, diagonals, (cfg.data.occupancy,), out,
-                             max_frames=cfg.data.max_frames, progress=cfg.progress)
-    val_arrays = None
-    if cfg.train.val_every > 0:
-        val_arrays = instance_arrays(cfg, root, "val", ref_cfg, diagonals, (cfg.data.occupancy,), out,
-                                     max_frames=cfg.train.val_frames, progress=cfg.progress)
+
+    def load_instances():
+        arrays = instance_arrays(cfg, root, "train", ref_cfg, diagonals, (cfg.data.occupancy,), out,
+                                 max_frames=cfg.data.max_frames, progress=cfg.progress)
+        val_arrays = None
+        if cfg.train.val_every > 0:
+            val_arrays = instance_arrays(cfg, root, "val", ref_cfg, diagonals, (cfg.data.occupancy,), out,
+                                         max_frames=cfg.train.val_frames, progress=cfg.progress)
+        return arrays, val_arrays
+
+    if main:  # process 0 builds the instance cache, the others read it
+        arrays, val_arrays = load_instances()
+    distributed.barrier("train_posenet:instance_cache", topo, dist.timeout_s)
+    if not main:
+        arrays, val_arrays = load_instances()
     t_data = time.time() - t1
     budget = None
     if cfg.train.max_minutes > 0:
@@ -360,13 +422,16 @@ def run(cfg):
         if cfg.train.max_minutes > 0:
             spent = sum(r.get("wall_s", 0.0) for r in rows)
             budget = max(10.0, (60.0 * cfg.train.max_minutes - spent) / (len(cfg.variants) - i))
-        rows.append(train_variant(cfg, v, arrays, model_points, oset, budget, out, val_arrays))
+        rows.append(train_variant(cfg, v, arrays, model_points, oset, budget, out, val_arrays, topo))
+    if not main:  # process 0 writes the summaries and evaluates
+        return {"process_id": topo.process_id, "num_processes": topo.num_processes, "variants": rows}
     if cfg.export.enabled and cfg.export.pack:
         parts = pack_dir(out / "params", out / "carry", "params.tar", cfg.export.max_part_mib)
         print(f"[export] params of all variants packed into {len(parts)} part(s) under {out / 'carry'} "
               f"(restore: cat {out}/carry/params.tar.part* > params.tar && tar xf params.tar)", flush=True)
     summary = {"dataset": str(root), "gen_s": round(t_gen, 2), "data_s": round(t_data, 2),
-               "device": str(jax.devices()[0].device_kind), "n_devices": jax.device_count(), "hardware": harness.hardware(), "variants": rows,
+               "device": str(jax.devices()[0].device_kind), "n_devices": jax.device_count(),
+               "num_processes": topo.num_processes, "hardware": harness.hardware(), "variants": rows,
                "config": cfg.to_dict()}
     sio.atomic_write_json(out / "train_summary.json", summary)
     table = format_summary(rows)

@@ -427,7 +427,8 @@ class Loader:
     ``order(epoch) -> permutation`` replaces the uniform shuffle (e.g. ``lambda e:
     ds.grouped_order(np.random.default_rng([seed, e]))`` for frame-cache-friendly orders).
     ``start_batch`` skips that many batches of the sequence (a resumed training run continues with the batches it
-    would have seen).
+    would have seen). ``part=(p, P)``: load only rows ``p*b .. (p+1)*b - 1`` (``b = batch_size / P``) of each batch,
+    process ``p``'s slice of the global batch in a job of ``P`` processes (every process runs the same sequence).
 
     Iterate with ``for batch in loader``; call :meth:`close` (or use ``with``) to stop the threads early.
     """
@@ -435,7 +436,8 @@ class Loader:
     def __init__(self, n_items: int, get: Callable[[int, np.random.Generator], dict], batch_size: int, *,
                  shuffle: bool = True, seed: int = 0, drop_last: bool = True, epochs: int | None = 1,
                  num_threads: int = 4, prefetch: int = 4, transform: Callable[[dict], Any] | None = None,
-                 order: Callable[[int], np.ndarray] | None = None, start_batch: int = 0):
+                 order: Callable[[int], np.ndarray] | None = None, start_batch: int = 0,
+                 part: tuple[int, int] = (0, 1)):
         if n_items < 1:
             raise ValueError(f"dataset is empty (n_items={n_items}); check the split and the sample filters")
         if batch_size < 1:
@@ -451,6 +453,10 @@ class Loader:
         if start_batch < 0:
             raise ValueError(f"start_batch must be >= 0, got {start_batch}")
         self.start_batch = int(start_batch)
+        p, n_parts = (int(v) for v in part)
+        if n_parts < 1 or not 0 <= p < n_parts or batch_size % n_parts:
+            raise ValueError(f"part={tuple(part)}: need 0 <= p < P and batch_size {batch_size} divisible by P")
+        self.part = (p, n_parts)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._queue: queue.Queue | None = None
@@ -473,6 +479,10 @@ class Loader:
         return [order[b * self.batch_size : (b + 1) * self.batch_size] for b in range(nb)]
 
     def _make_batch(self, epoch: int, idx: np.ndarray):
+        p, n_parts = self.part
+        if n_parts > 1:
+            b = len(idx) // n_parts
+            idx = idx[p * b : (p + 1) * b]
         batch = collate([self.get(int(i), np.random.default_rng([self.seed, epoch, int(i)])) for i in idx])
         return self.transform(batch) if self.transform is not None else batch
 

@@ -4,7 +4,9 @@
 * :class:`TrainState` (frozen pytree): step, params, optax state and ``extra`` (any pytree a learner carries along,
   e.g. target-network parameters); :func:`make_train_state` builds one on the default device.
 * :class:`Checkpointer`: orbax ``CheckpointManager`` storing a model-meta dict (any JSON dict) next to the state;
-  restoring a checkpoint whose meta differs from the requested one raises ValueError naming the differences.
+  restoring a checkpoint whose meta differs from the requested one raises ValueError naming the differences. In a
+  job of several processes it is local to its process (host copies of replicated states; one process saves, each
+  may restore).
 * :func:`export_params_bf16` / :func:`load_params_bf16`: parameters as bfloat16 parts of bounded size plus a JSON
   header (large networks); :func:`save_params_npz` / :func:`load_params_npz`: float32 ``.npz`` (small networks).
 * :class:`JsonlLogger`: one JSON object per line (metrics log).
@@ -12,6 +14,8 @@
 * :func:`make_mesh` / :func:`shard_batch` / :func:`constrain_batch` / :func:`replicate`: data parallelism over all
   devices of the job with ``jax.sharding`` (batch split along axis 0, parameters replicated; XLA inserts the
   gradient all-reduce); a step on N devices equals the step on one device for the same global batch.
+  :func:`host_copy`: numpy copies of replicated or local arrays (metrics, checkpoints, exports of a multi-process
+  job, whose arrays span devices of other processes).
 """
 
 from __future__ import annotations
@@ -74,10 +78,11 @@ class TrainState:
 
 
 def make_train_state(params, optimizer: optax.GradientTransformation, extra=None) -> TrainState:
-    """Step 0 state of ``params`` with a fresh ``optimizer`` state, committed to the default device (jit outputs and
-    orbax restores are committed; a jitted step called with uncommitted arrays would compile a second time)."""
+    """Step 0 state of ``params`` with a fresh ``optimizer`` state, committed to this process's first device (jit
+    outputs and orbax restores are committed; a jitted step called with uncommitted arrays would compile a second
+    time)."""
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=optimizer.init(params), extra=extra)
-    return jax.device_put(state, jax.devices()[0])
+    return jax.device_put(state, jax.local_devices()[0])
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -106,6 +111,12 @@ class Checkpointer:
     ``save(state, extra)`` writes asynchronously (call ``wait()`` / ``close()`` before exiting);
     ``restore(template_state)`` returns ``(state, extra)`` of the latest step or ``None`` when there is none, and
     raises ValueError when the directory holds a checkpoint with other meta (another model).
+
+    With ``jax.process_count() > 1`` (``jax.distributed``) the manager is this process's alone (orbax
+    ``MultiprocessingOptions`` with only it active, no cross-process barrier): ``save`` stores :func:`host_copy` of a
+    replicated state and must be called by one process only (the trainers: process 0); ``restore`` returns host
+    values on this process's default device, to be replicated onto the job's mesh by the caller. The folder must be
+    shared by the processes (the job's output folder).
     """
 
     def __init__(self, directory: str | os.PathLike, meta: dict, max_to_keep: int = 2,
@@ -115,14 +126,22 @@ class Checkpointer:
         self.directory = pathlib.Path(directory).resolve()
         self.meta = json.loads(json.dumps(meta))
         self.identity_key = identity_key
+        self.local = jax.process_count() > 1
+        mp = {}
+        if self.local:
+            p = jax.process_index()
+            mp["multiprocessing_options"] = ocp.options.MultiprocessingOptions(
+                primary_host=p, active_processes={p}, barrier_sync_key_prefix=f"process{p}")
         self.manager = ocp.CheckpointManager(
-            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+            self.directory, options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True, **mp)
         )
 
     def latest_step(self) -> int | None:
         return self.manager.latest_step()
 
     def save(self, state, extra: dict | None = None, force: bool = True) -> None:
+        if self.local:
+            state = host_copy(state)
         step = int(jax.device_get(state.step))
         meta = {"model": self.meta, "step": step, "extra": extra or {}}
         self.manager.save(
@@ -137,6 +156,8 @@ class Checkpointer:
             return None
         meta = self.manager.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
         check_meta(meta["model"], self.meta, f"checkpoint {self.directory}/{step}", self.identity_key)
+        if self.local:  # host values on this process's device (the template may span other processes' devices)
+            template = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), template)
         abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, template)
         restored = self.manager.restore(
             step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
@@ -341,8 +362,27 @@ def constrain_batch(batch, mesh: jax.sharding.Mesh | None):
 
 
 def replicate(tree, mesh: jax.sharding.Mesh):
-    """Replicate a pytree (train state, model points) on every device of the mesh."""
+    """Replicate a pytree (train state, model points) on every device of the mesh. A mesh over several processes
+    takes this process's values from the host (every process passes the same; devices of one process cannot copy
+    to another's)."""
+    if len({d.process_index for d in mesh.devices.flat}) > 1:
+        tree = host_copy(tree)
     return jax.device_put(tree, jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+
+
+def host_copy(tree):
+    """numpy copies of a pytree's arrays: fully addressable ones whole, replicated ones spanning other processes'
+    devices from this process's replica (ValueError for an array split across processes)."""
+
+    def get(x):
+        if isinstance(x, jax.Array) and not x.is_fully_addressable:
+            if not x.sharding.is_fully_replicated:
+                raise ValueError(f"host_copy: an array of shape {x.shape} is split across processes; gather it first "
+                                 "(jax.experimental.multihost_utils.process_allgather)")
+            return np.asarray(x.addressable_data(0))
+        return np.asarray(jax.device_get(x))
+
+    return jax.tree_util.tree_map(get, tree)
 
 
 def lecun_normal_host(rng: np.random.Generator, shape, fan_in: int, dtype=jnp.float32) -> jax.Array:
