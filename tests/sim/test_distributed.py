@@ -331,6 +331,51 @@ print("ok")
 """, devices=8)
 
 
+def test_two_process_train_posenet_equals_one_process(tmp_path):
+    """train_posenet as two jax.distributed processes (one CPU device each, 2 rows of the global batch of 4 each):
+    the losses of its first two steps (the second after an all-reduced gradient step) are those of a one-process
+    run of the same global batches; only process 0 writes metrics, checkpoints and exports."""
+    import jax
+
+    from experiments import gen_dataset as gd
+    from experiments.config import load_config
+    from mf import instances as inst
+    from mf import train as tr
+    from sim.objects import load_object_set
+
+    data = tmp_path / "data"
+    gd.generate(load_config("gen_dataset", [f"out={data}", "scenes=2", "frames=2", "objects_per_pile=3,4", "seed=0",
+                                            "progress=false", "width=160", "height=120"]).to_dict())
+    args = [f"dataset={data}", "variants=[densefusion]", "progress=false", "gen.enabled=false", "model.image_size=32",
+            "model.grid_size=8", "model.width_mult=0.125", "model.trunk_blocks=[1,1,1,1]", "data.n_points=32",
+            "data.n_model_points=48", "data.min_visible_pixels=20", "data.threads=1", "data.cache_threads=1",
+            "train.batch_size=4", "train.lr=0.002", "train.max_steps=2", "augment.enabled=false", "eval.enabled=false",
+            "export.pack=false"]
+    env = _env(1)  # CPU compile time / 2 (the same options for both runs)
+    env["XLA_FLAGS"] += " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    cmd = [sys.executable, "-m", "experiments.train_posenet"]
+    one, two = tmp_path / "one", tmp_path / "two"
+    ref = subprocess.Popen(cmd + [f"out={one}", *args], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    procs = distributed.launch(2, cmd + [f"out={two}", *args], env=env)
+    assert [p.wait(timeout=400) for p in procs] == [0, 0]
+    out, _ = ref.communicate(timeout=400)
+    assert ref.returncode == 0, out
+    recs = {d: [json.loads(l) for l in (d / "densefusion" / "metrics.jsonl").read_text().splitlines()] for d in (one, two)}
+    assert [r["step"] for r in recs[two]] == [1, 2]  # one writer
+    for k in ("loss", "grad_norm", "dist_mean", "conf_mean"):
+        np.testing.assert_allclose([r[k] for r in recs[two]], [r[k] for r in recs[one]], rtol=1e-4, err_msg=k)
+    assert recs[one][1]["loss"] != recs[one][0]["loss"]  # the first step changed the network
+    s = json.loads((two / "train_summary.json").read_text())
+    assert (s["num_processes"], s["n_devices"], s["variants"][0]["devices"], s["variants"][0]["end_step"]) == (2, 2, 2, 2)
+    assert sorted(p.name for p in (two / "densefusion" / "ckpt").iterdir() if p.name.isdigit()) == ["2"]
+    mcfg = inst.network_config_for(load_object_set("primitives"), "densefusion", image_size=32, grid_size=8,
+                                   width_mult=0.125, trunk_blocks=(1, 1, 1, 1))
+    pa, pb = (tr.load_params(mcfg, d / "params", prefix="densefusion") for d in (one, two))
+    for x, y in zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(pb)):  # bf16: equal up to a bf16 step
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-2, atol=1e-6)
+
+
 # ------------------------------------------------------------------------------------------------ benchmark
 
 
