@@ -52,6 +52,7 @@ class Config(config.Config):
     seed: int
     ckpt_every: int
     keep: int
+    devices: int
     progress: bool
     piles: Piles
     dqn: DQN

@@ -10,6 +10,8 @@ actors: 2                   # native PickingEnv instances, one episode each per 
 seed: 0                     # episode e depends only on (seed, e)
 ckpt_every: 1               # rounds between checkpoints (learner + replay buffer + counters together)
 keep: 10                    # checkpoints kept
+devices: 0                  # local devices of the data-parallel learner step (N: the first N, dqn.batch_size divisible
+                            # by N; 0: the most of this process's devices that divide the batch)
 progress: true              # progress bar on stderr
 piles:
   folder: null              # gen_safepicking_piles output folder; null = generate `generate` piles in out/piles

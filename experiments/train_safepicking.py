@@ -52,7 +52,8 @@ def run(cfg) -> dict:
 
     dqn_cfg = dqn.DQNConfig(**cfg.dqn.to_dict())
     tcfg = train.TrainConfig(variant=cfg.variant, noise=cfg.noise, n_transitions=cfg.n_transitions,
-                             max_rounds=cfg.max_rounds, seed=cfg.seed, ckpt_every=cfg.ckpt_every, keep=cfg.keep)
+                             max_rounds=cfg.max_rounds, seed=cfg.seed, ckpt_every=cfg.ckpt_every, keep=cfg.keep,
+                             devices=cfg.devices)
     if cfg.actors < 1:
         raise ValueError(f"actors must be >= 1, got {cfg.actors}")
     t0 = time.perf_counter()

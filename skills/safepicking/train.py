@@ -20,6 +20,10 @@ Actor interface (small, so the batched GPU environment can replace :class:`Nativ
                                                         #     infos: list of dicts, skipped: int)
     policy(key, obs, valid (M,) bool, last_step bool, eps) -> (motion int, terminate int)
 
+Several local devices (``TrainConfig.devices``): the learner step is data parallel over a mesh of this process's
+devices (``mf.learning.make_mesh``; learner state and replay buffer replicated, the sampled batch split over the
+devices, gradients all-reduced by XLA: ``dqn.learner_step(mesh=...)``); actors and the replay writes are unchanged.
+
 Noise training (design section 2): each episode draws one uniform u: noise scale ``1 + 4u``, miss threshold
 ``0.2 + 0.8u`` (``observation.sample_noise_params``). A pile whose reset fails (``env.ResetError``) is skipped and
 counted; the episode then tries another pile (up to ``RESET_TRIES``).
@@ -59,7 +63,9 @@ def check_variant(variant: str) -> str:
 class TrainConfig:
     """variant: Q network; noise: noise training; n_transitions: stop after this many env transitions (rounds are
     whole, so a few more may be collected); max_rounds: stop after this many rounds (0 = no limit); seed;
-    ckpt_every: rounds between checkpoints; keep: checkpoints kept."""
+    ckpt_every: rounds between checkpoints; keep: checkpoints kept; devices: local devices of the data-parallel
+    learner step (N: the first N, the DQN batch divisible by N; 0: the most of this process's devices that divide
+    the batch)."""
 
     variant: str = "fusion_net"
     noise: bool = False
@@ -68,11 +74,25 @@ class TrainConfig:
     seed: int = 0
     ckpt_every: int = 1
     keep: int = 10
+    devices: int = 0
 
     def __post_init__(self):
         check_variant(self.variant)
-        if self.n_transitions < 1 or self.ckpt_every < 1 or self.keep < 1 or self.max_rounds < 0:
-            raise ValueError("n_transitions, ckpt_every and keep must be >= 1 and max_rounds >= 0")
+        if self.n_transitions < 1 or self.ckpt_every < 1 or self.keep < 1 or self.max_rounds < 0 or self.devices < 0:
+            raise ValueError("n_transitions, ckpt_every and keep must be >= 1, max_rounds and devices >= 0")
+
+
+def learner_devices(count: int, batch_size: int) -> int:
+    """Devices of the learner step: ``count`` (checked against this process's devices and the batch) or, for 0, the
+    most local devices that divide ``batch_size``."""
+    n_local = jax.local_device_count()
+    if count == 0:
+        return max(k for k in range(1, n_local + 1) if batch_size % k == 0)
+    if count > n_local or batch_size % count:
+        raise ValueError(f"devices={count}: the learner needs at most the {n_local} device(s) of this process and a "
+                         f"DQN batch divisible by them (dqn.batch_size={batch_size}); set devices=0 (automatic) or "
+                         "a divisor of the batch")
+    return count
 
 
 @flax.struct.dataclass
@@ -98,23 +118,33 @@ def example_transition() -> dqn.Transition:
 
 
 @functools.lru_cache(maxsize=None)
-def compiled(variant: str, dqn_cfg: dqn.DQNConfig) -> tuple[Any, Callable, Callable, Callable]:
+def _mesh(devices: int):
+    return L.make_mesh(jax.local_devices()[:devices]) if devices > 1 else None
+
+
+@functools.lru_cache(maxsize=None)
+def compiled(variant: str, dqn_cfg: dqn.DQNConfig, devices: int = 1) -> tuple[Any, Callable, Callable, Callable]:
     """(model, q_fn, policy_for, jitted learner step) of ``variant``, built once per process (reruns and resumes
-    in one process reuse the compiled functions)."""
+    in one process reuse the compiled functions); ``devices`` > 1: the step data parallel over the first that many
+    local devices."""
     model = qnet.make_qnet(check_variant(variant))
     q_fn = qnet.make_q_fn(model)
-    step = jax.jit(lambda s, b, k: dqn.learner_step(s, b, k, q_fn, dqn_cfg))
+    mesh = _mesh(devices)
+    step = jax.jit(lambda s, b, k: dqn.learner_step(s, b, k, q_fn, dqn_cfg, mesh=mesh))
     return model, q_fn, make_policy(q_fn, dqn_cfg), step
 
 
-def init_carry(variant: str, dqn_cfg: dqn.DQNConfig, seed: int) -> tuple[Carry, Callable]:
-    """Fresh :class:`Carry` and the Q function of ``variant``."""
-    model, q_fn = compiled(variant, dqn_cfg)[:2]
+def init_carry(variant: str, dqn_cfg: dqn.DQNConfig, seed: int, devices: int = 1) -> tuple[Carry, Callable]:
+    """Fresh :class:`Carry` and the Q function of ``variant``; on this process's first device, or replicated on
+    the first ``devices`` (> 1) local devices."""
+    model, q_fn = compiled(variant, dqn_cfg, devices)[:2]
     params = qnet.init_params(model, jax.random.PRNGKey(seed))
     carry = Carry(step=jnp.zeros((), jnp.int32), learner=dqn.init_state(params, dqn_cfg),
                   buffer=replay.init(example_transition(), dqn_cfg.replay_capacity),
                   counters=jnp.zeros((len(COUNTERS),), jnp.int32))
-    return jax.device_put(carry, jax.devices()[0]), q_fn
+    if devices > 1:
+        return L.replicate(carry, _mesh(devices)), q_fn
+    return jax.device_put(carry, jax.local_devices()[0]), q_fn
 
 
 def make_policy(q_fn: Callable, dqn_cfg: dqn.DQNConfig) -> Callable:
@@ -221,14 +251,15 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
     out = pathlib.Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     meta = {"variant": cfg.variant, "noise": bool(cfg.noise), **(meta_extra or {})}
-    carry, q_fn = init_carry(cfg.variant, dqn_cfg, cfg.seed)
+    n_dev = learner_devices(cfg.devices, dqn_cfg.batch_size)
+    carry, q_fn = init_carry(cfg.variant, dqn_cfg, cfg.seed, n_dev)
     ckpt = L.Checkpointer(out / "checkpoints", meta, max_to_keep=cfg.keep)
     restored = ckpt.restore(carry)
     if restored is not None:
         carry = restored[0]
     log_path = out / "metrics.jsonl"
     _trim_log(log_path, int(carry.step))
-    policy_for, step_fn = compiled(cfg.variant, dqn_cfg)[2:]
+    policy_for, step_fn = compiled(cfg.variant, dqn_cfg, n_dev)[2:]
     learn_key = jax.random.PRNGKey(cfg.seed + 2)
     add = jax.jit(replay.add_batch)
     bar = sio.progress(total=cfg.n_transitions, initial=min(carry.count("transitions"), cfg.n_transitions),
@@ -255,7 +286,7 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
                     mets.append(m)
                 counters = np.asarray(carry.counters) + np.array([n_new, due, len(episodes), skipped])
                 carry = Carry(step=carry.step + 1, learner=learner, buffer=buffer,
-                              counters=jnp.asarray(counters, jnp.int32))
+                              counters=jax.device_put(np.asarray(counters, np.int32), carry.counters.sharding))
                 last_metrics = {k: float(np.mean([float(m[k]) for m in mets])) for k in mets[0]} if mets else {}
                 rets = [i["return"] for i in infos]
                 log.log(round=r, epsilon=eps, **dict(zip(COUNTERS, counters.tolist())),
@@ -270,7 +301,7 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
         bar.close()
         ckpt.close()
     L.save_params_npz(out / "params.npz", carry.learner.params, meta)
-    return {"rounds": int(carry.step), **{k: carry.count(k) for k in COUNTERS}, "metrics": last_metrics,
+    return {"rounds": int(carry.step), **{k: carry.count(k) for k in COUNTERS}, "devices": n_dev, "metrics": last_metrics,
             "checkpoints": str(out / "checkpoints"), "params": str(out / "params.npz"), "log": str(log_path),
             "resumed_from": None if restored is None else int(restored[1].get("transitions", 0))}
 

@@ -376,6 +376,44 @@ def test_two_process_train_posenet_equals_one_process(tmp_path):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-2, atol=1e-6)
 
 
+def test_safepicking_training_loop_on_8_devices_equals_one_device():
+    """skills.safepicking.train with the learner step over 8 fake CPU devices (TrainConfig.devices): the same
+    transitions, updates and trained parameters as on one device (3 rounds of 4 bandit episodes, 16 updates)."""
+    _python("""
+import pathlib, tempfile
+import jax, numpy as np
+from skills.safepicking import train as tr
+from tests.skills.safepicking.test_safepicking_train import BANDIT, BanditActors
+assert jax.local_device_count() == 8
+d = pathlib.Path(tempfile.mkdtemp())
+runs = {}
+for n in (1, 8):
+    s = tr.train(tr.TrainConfig(variant="conv_net", n_transitions=10_000, max_rounds=3, keep=1, devices=n), BANDIT,
+                 BanditActors(n=4), d / str(n), progress=False)
+    runs[n] = s, tr.load_policy_params(d / str(n), "conv_net")
+(a, pa), (b, pb) = runs[1], runs[8]
+assert (a["devices"], b["devices"]) == (1, 8) and a["updates"] == b["updates"] == 16
+assert a["transitions"] == b["transitions"] == 12
+for k in a["metrics"]:
+    np.testing.assert_allclose(b["metrics"][k], a["metrics"][k], rtol=1e-4, atol=1e-7, err_msg=k)
+moved = 0.0
+p0 = tr.qnet.init_params(tr.qnet.make_qnet("conv_net"), jax.random.PRNGKey(0))
+for x, y, z in zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(pb), jax.tree_util.tree_leaves(p0)):
+    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6)
+    moved = max(moved, float(np.abs(np.asarray(x) - np.asarray(z)).max()))
+assert moved > 1e-4, moved  # the updates changed the network
+assert tr.learner_devices(0, 12) == 6  # automatic: the most devices that divide the batch
+for bad in ((3, 8), (16, 16)):
+    try:
+        tr.learner_devices(*bad)
+    except ValueError as e:
+        assert "devices=" in str(e) and "dqn.batch_size" in str(e), e
+    else:
+        raise AssertionError(bad)
+print("ok")
+""", devices=8)
+
+
 # ------------------------------------------------------------------------------------------------ benchmark
 
 
