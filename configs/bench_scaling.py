@@ -14,6 +14,7 @@ class Piles(config.Config):
     backend: str
     objects_per_pile: int
     extra: list[str]
+    sharded_extra: list[str]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -25,10 +26,12 @@ class Train(config.Config):
 
 @dataclasses.dataclass(frozen=True)
 class PoseNet(config.Config):
+    variant: str
     classes: int
     image_size: int
     grid_size: int
     width_mult: float
+    trunk_blocks: list[int]
     n_points: int
 
 

@@ -1,14 +1,18 @@
 """Scaling benchmark: piles/s and training steps/s on 1, 2, 4, 8 devices (whatever ``jax.devices()`` offers).
 
     python -m experiments.bench_scaling                                  # CPU, tiny (defaults; 8 fake CPU devices)
-    python -m experiments.bench_scaling piles.per_device=6144 piles.backend=mjx train.batch_per_device=32 \\
-        train.steps=50 posenet.image_size=256 posenet.width_mult=1.0 out=out/bench_scaling_h100x8
+    python -m experiments.bench_scaling piles.per_device=6144 piles.backend=mjx piles.sharded_extra=[] \\
+        train.batch_per_device=32 train.steps=50 posenet.image_size=256 posenet.width_mult=1.0 \\
+        posenet.trunk_blocks=[2,2,2,2] out=out/bench_scaling_h100x8
 
 Weak scaling (the work per device fixed), for every ``k`` of ``devices`` not above the devices JAX sees:
 
 * ``piles``: ``k`` gen_piles processes on this host as one ``jax.distributed`` job (``sim.distributed.launch``; on
   GPUs one GPU each) settle ``k x piles.per_device`` piles into a fresh folder; piles/s = piles / wall seconds of
   the job (process start, compile and writes included: use jobs of minutes for steady rates).
+* ``piles_sharded``: ONE gen_piles process on MJX-JAX (``backend=mjx mjx_collision=grouped mjx_devices=k``, plus
+  ``piles.sharded_extra``) whose batch of ``k x piles.batch`` worlds is split over its first ``k`` devices
+  (``sim.backends.mjx_jax``: a NamedSharding on the world axis); ``k x piles.per_device`` piles, piles/s as above.
 * ``train_posenet`` / ``train_dqn``: data-parallel steps (``mf.train.train_step``, ``skills.safepicking.dqn.
   learner_step`` with the fusion_net Q network) on a mesh of the first ``k`` devices, global batch
   ``k x train.batch_per_device``; steps/s over ``train.steps`` steps after ``train.warmup`` (compile) steps.
@@ -29,6 +33,9 @@ import time
 import numpy as np
 
 from experiments import harness
+
+
+TASKS = ("piles", "piles_sharded", "train_posenet", "train_dqn")
 
 
 def main(argv=None) -> dict:
@@ -59,33 +66,44 @@ def efficiency(rows: list[dict]) -> list[dict]:
 # ------------------------------------------------------------------------------------------------ generation
 
 
-def bench_piles(cfg, k: int, gpu: bool, work: pathlib.Path) -> dict:
+def bench_piles(cfg, k: int, gpu: bool, work: pathlib.Path, sharded: bool = False) -> dict:
+    """``k`` gen_piles processes (one device each), or with ``sharded`` one process whose MJX-JAX batch is split
+    over ``k`` local devices; the row of the task."""
+    import subprocess
+
     from sim import distributed
 
-    out = work / f"piles_{k}"
+    task = "piles_sharded" if sharded else "piles"
+    out = work / f"{task}_{k}"
     shutil.rmtree(out, ignore_errors=True)
     p = cfg.piles
     n = k * p.per_device
-    cmd = [sys.executable, "-m", "experiments.gen_piles", f"out={out}", f"n={n}", f"batch={p.batch}",
-           f"backend={p.backend}", f"objects_per_pile={p.objects_per_pile}", "contact_sheet=0", "render=false",
-           *p.extra]
+    cmd = [sys.executable, "-m", "experiments.gen_piles", f"out={out}", f"n={n}",
+           f"objects_per_pile={p.objects_per_pile}", "contact_sheet=0", "render=false", *p.extra]
+    if sharded:
+        cmd += [f"batch={k * p.batch}", "backend=mjx", "mjx_collision=grouped", f"mjx_devices={k}", *p.sharded_extra]
+    else:
+        cmd += [f"batch={p.batch}", f"backend={p.backend}"]
     env = {} if gpu else {"JAX_PLATFORMS": "cpu"}
     t = time.perf_counter()
-    procs = distributed.launch(k, cmd, one_gpu_each=gpu, env=env)
+    if sharded:
+        procs = [subprocess.Popen(cmd, env={**os.environ, **env})]
+    else:
+        procs = distributed.launch(k, cmd, one_gpu_each=gpu, env=env)
     rcs = [q.wait() for q in procs]
     wall = time.perf_counter() - t
     if any(rcs):
-        raise RuntimeError(f"bench_scaling: gen_piles on {k} processes failed (exit codes {rcs}); run {' '.join(cmd)} "
-                           "alone to see why")
+        raise RuntimeError(f"bench_scaling: gen_piles ({task}, {k} devices) failed (exit codes {rcs}); run "
+                           f"{' '.join(cmd)} alone to see why")
     import json
 
     items = json.loads((out / "manifest.json").read_text())["items"]
     got = sum(v["count"] for v in items.values())
     if got != n:
-        raise RuntimeError(f"bench_scaling: {k} processes wrote {got} piles, expected {n}")
+        raise RuntimeError(f"bench_scaling: {task} on {k} devices wrote {got} piles, expected {n}")
     sim_s = sum(v["sim_seconds"] for v in items.values())
-    return {"task": "piles", "devices": k, "work": n, "seconds": wall, "rate": n / wall, "unit": "piles/s",
-            "sim_seconds_summed": sim_s}
+    return {"task": task, "devices": k, "work": n, "seconds": wall, "rate": n / wall, "unit": "piles/s",
+            "sim_seconds_summed": sim_s, "backend": sorted({v["backend"] for v in items.values()})[0]}
 
 
 # ------------------------------------------------------------------------------------------------ training
@@ -113,8 +131,9 @@ def bench_posenet(cfg, k: int) -> dict:
     from mf import train as tr
 
     c = cfg.posenet
-    mcfg = pn.PoseNetConfig(class_ids=tuple(range(1, c.classes + 1)), symmetric=(False,) * c.classes,
-                            image_size=c.image_size, grid_size=c.grid_size, width_mult=c.width_mult)
+    mcfg = pn.PoseNetConfig(variant=c.variant, class_ids=tuple(range(1, c.classes + 1)), symmetric=(False,) * c.classes,
+                            image_size=c.image_size, grid_size=c.grid_size, width_mult=c.width_mult,
+                            trunk_blocks=tuple(c.trunk_blocks))
     opt = learning.OptimConfig()
     B, P, S, D = k * cfg.train.batch_per_device, c.n_points, c.image_size, c.grid_size
     rng = np.random.default_rng(0)
@@ -175,17 +194,17 @@ def run(cfg) -> dict:
     os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")  # the gen_piles processes need the GPUs too
     import jax
 
-    unknown = sorted(set(cfg.tasks) - {"piles", "train_posenet", "train_dqn"})
+    unknown = sorted(set(cfg.tasks) - set(TASKS))
     if unknown:
-        raise ValueError(f"tasks: unknown {unknown}; valid: piles, train_posenet, train_dqn")
+        raise ValueError(f"tasks: unknown {unknown}; valid: {', '.join(TASKS)}")
     ks = device_counts(cfg.devices, jax.device_count())
     gpu = jax.default_backend() == "gpu"
     out = pathlib.Path(cfg.out)
     rows = []
     for task in cfg.tasks:
         for k in ks:
-            if task == "piles":
-                row = bench_piles(cfg, k, gpu, out / "work")
+            if task in ("piles", "piles_sharded"):
+                row = bench_piles(cfg, k, gpu, out / "work", sharded=task == "piles_sharded")
             else:
                 row = (bench_posenet if task == "train_posenet" else bench_dqn)(cfg, k)
             print(f"{task} on {k} device(s): {row['rate']:.4g} {row['unit']}", flush=True)
