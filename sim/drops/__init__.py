@@ -98,15 +98,20 @@ def drop(scene: DropScene, class_ids, quat, pos, backend: str = "auto", **kw) ->
     release pose of the object frame in the world (must not penetrate the table). backend: "auto" (the
     measured faster one here, :func:`backend_for`) | "mjx" | "mujoco". ``slots=S`` (mjx): stream the
     drops through S refilled environments (:func:`drop_mjx_stream`; the fastest measured, experiments/README.md); ignored by
+    native. ``devices=N`` (mjx, batched): the batch split over N local devices (0: all; :func:`drop_mjx`); ignored by
     native. ``nthread`` (native): threads. Returns a :class:`DropResult`. Raises ValueError on bad shapes,
     NaN poses, unknown ids.
     """
     slots, nthread = kw.pop("slots", None), kw.pop("nthread", None)  # one backend's options, ignored by the other
     if backend_for(scene, backend).impl is backends.Impl.NATIVE:
-        for k in ("pad_to", "carry"):  # MJX options
+        for k in ("pad_to", "carry", "devices"):  # MJX options
             kw.pop(k, None)
         return drop_native(scene, class_ids, quat, pos, nthread=nthread, **kw)
     if slots is not None:
+        if kw.get("devices", 1) != 1:
+            raise ValueError("devices= splits the batched MJX drop loop over devices; the streaming loop (slots=) runs "
+                             "on one device: leave out one of them")
+        kw.pop("devices", None)
         return drop_mjx_stream(scene, class_ids, quat, pos, slots=slots, **kw)
     return drop_mjx(scene, class_ids, quat, pos, **kw)
 

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from sim.backends.mjx_jax import select_rows
+from sim.backends.mjx_jax import local_devices, select_rows
 from sim.drops.common import _check_inputs, _result
 from sim.drops.config import DropConfig, DropResult, chunk_motion
 from sim.drops.model import DropScene, mjx_batched_model
@@ -92,10 +92,13 @@ def build_mjx_fn(scene: DropScene):
     return jax.jit(run)
 
 
-def drop_mjx(scene: DropScene, class_ids, quat, pos, pad_to: int | None = None) -> DropResult:
+def drop_mjx(scene: DropScene, class_ids, quat, pos, pad_to: int | None = None, devices: int = 1) -> DropResult:
     """Settle B drops with MJX (see :func:`drop` for arguments). ``pad_to``: pad the batch to this size
     with copies of the first drop (results stripped) so varying batch sizes share one compile.
-    impl="warp" (:func:`sim.drops.warp_loops.drop_warp`): one batch per class; ``pad_to`` pads every class group to that size."""
+    impl="warp" (:func:`sim.drops.warp_loops.drop_warp`): one batch per class; ``pad_to`` pads every class group to that size.
+    ``devices`` (MJX-JAX): split the batch over the first that many local devices (0: all), a NamedSharding on the
+    drop axis (the batch padded as by ``pad_to`` to a multiple of them; the class tables replicated), so XLA runs a
+    slice per device in the same settle loop; Warp runs on one device."""
     cidx, quat, pos = _check_inputs(scene, class_ids, quat, pos)
     b = len(cidx)
     if pad_to is not None and pad_to < b:
@@ -104,13 +107,22 @@ def drop_mjx(scene: DropScene, class_ids, quat, pos, pad_to: int | None = None) 
         from sim.drops.warp_loops import drop_warp
 
         return drop_warp(scene, cidx, quat, pos, pad_to)
-    if pad_to is not None:
-        extra = pad_to - b
+    devs = local_devices(devices)
+    size = -(-(pad_to or b) // len(devs)) * len(devs)
+    if size > b:
+        extra = size - b
         cidx = np.concatenate([cidx, np.repeat(cidx[:1], extra)])
         quat = np.concatenate([quat, np.repeat(quat[:1], extra, axis=0)])
         pos = np.concatenate([pos, np.repeat(pos[:1], extra, axis=0)])
-    out = scene._mjx_fn(scene.mjx_tables, jnp.asarray(cidx), jnp.asarray(quat, jnp.float32),
-                        jnp.asarray(pos, jnp.float32))
+    tables, args = scene.mjx_tables, (jnp.asarray(cidx), jnp.asarray(quat, jnp.float32), jnp.asarray(pos, jnp.float32))
+    if len(devs) > 1:
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+        mesh = Mesh(np.asarray(devs), ("drops",))
+        rows = NamedSharding(mesh, PartitionSpec("drops"))
+        tables = jax.device_put(tables, NamedSharding(mesh, PartitionSpec()))
+        args = tuple(jax.device_put(a, rows) for a in args)
+    out = scene._mjx_fn(tables, *args)
     qpos, settled, t_settle, lin, ang, finite, sim_time = (np.asarray(x) for x in jax.block_until_ready(out))
     qpos = qpos[:b].astype(np.float64)
     return _result(scene, cidx[:b], qpos, settled[:b], t_settle[:b], lin[:b], ang[:b], finite[:b], sim_time)

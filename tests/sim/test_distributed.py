@@ -212,6 +212,38 @@ print("ok")
 """, devices=8)
 
 
+def test_mjx_drops_sharded_over_local_devices_equal_one_device():
+    """Batched MJX-JAX drops (sim.drops.drop(devices=8): 5 drops padded to 8, one per fake CPU device) = one device:
+    the same settled flags and settle times (chunk ends), poses within float rounding grown over a tumble."""
+    _python("""
+import numpy as np, jax
+from scipy.spatial.transform import Rotation
+from sim import drops, objects
+assert jax.local_device_count() == 8
+oset = objects.load_object_set("primitives")
+scene = drops.make_drop_scene([oset.by_id(i) for i in (2, 1)], drops.DropConfig(max_time=1.0, chunk_steps=20))
+cid = np.array([2, 2, 1, 1, 2])
+q = Rotation.random(5, random_state=3).as_quat(scalar_first=True)
+low = drops.min_vertex_height(scene, scene.class_index(cid), q, np.zeros((5, 3)))
+pos = np.c_[np.arange(5) * 0.3, np.zeros(5), 0.03 - low]
+a = drops.drop(scene, cid, q, pos, backend="mjx")
+b = drops.drop(scene, cid, q, pos, backend="mjx", devices=8)
+assert len(b) == 5 and a.settled.all(), a.settled
+np.testing.assert_array_equal(a.settled, b.settled)
+np.testing.assert_array_equal(a.settle_time, b.settle_time)
+np.testing.assert_allclose(a.pos, b.pos, atol=1e-3)
+dots = np.abs(np.sum(a.quat * b.quat, axis=1))
+assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(1.0)), dots
+try:
+    drops.drop(scene, cid, q, pos, backend="mjx", devices=8, slots=2)
+except ValueError as e:
+    assert "streaming loop (slots=) runs on one device" in str(e)
+else:
+    raise AssertionError("devices with slots must fail")
+print("ok")
+""", devices=8)
+
+
 def test_dataset_split_equals_one_process(tmp_path):
     """gen_dataset as 2 processes (scenes s % 2 == p; without the runtime, one after the other) = one process."""
     from experiments import gen_dataset as gd
