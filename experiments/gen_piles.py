@@ -25,7 +25,10 @@ Output folder ``out``:
   a larger ``n`` extends the job (pile i depends only on (seed, i)).
 * Several processes (``distributed.*``, :mod:`sim.distributed`; one per GPU, hosts sharing the folder): process p
   of P simulates the shards k with k % P == p into the same folder; the output equals a one-process run pile for
-  pile, and a resumed job (any P) skips the shards any process finished.
+  pile, and a resumed job (any P) skips the shards any process finished. Within one process, MJX-JAX
+  (``mjx_collision=grouped`` / ``mjx``) splits each batch over ``mjx_devices`` local devices (0: all;
+  ``sim.backends.MjxOptions.devices``); Warp runs on one device, so one process per GPU
+  (``python -m sim.distributed launch N --one-gpu-each -- ...``) uses them all.
 * ``contact_sheet.png``: top-down RGB renders of the first ``contact_sheet`` piles, labelled
   ``#index classes`` and ``stable`` / ``UNSTABLE``.
 """

@@ -16,6 +16,13 @@ One process per GPU: ``python -m sim.distributed launch N [--one-gpu-each] -- py
 starts N processes on this host with the environment variables set (coordinator 127.0.0.1 on a free port,
 ``distributed.enabled=true`` appended to the command); ``--one-gpu-each`` gives process ``d`` only GPU ``d``
 (``CUDA_VISIBLE_DEVICES``), so each runs its own stream of worlds on its own device.
+
+Every local device of ONE process (no runtime needed): the MJX-JAX pile batch (``sim.backends.MjxOptions.devices``,
+gen_piles ``mjx_devices``; default all) and batched MJX-JAX drops (``sim.drops.drop(devices=)``) are split over the
+process's devices by a ``NamedSharding`` on the world axis; MuJoCo Warp runs on one device (one process per GPU).
+Training: ``experiments/train_posenet.py`` (``distributed.*``: data parallel over every device of every process,
+each process loading its rows of the global batch) and ``skills.safepicking.train`` (``TrainConfig.devices``: the
+learner step over this process's devices) on ``mf.learning.make_mesh``.
 """
 
 from __future__ import annotations

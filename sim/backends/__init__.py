@@ -12,7 +12,8 @@ Implementations (:class:`Impl`):
   active worlds are stepped.
 * ``jax`` (:mod:`sim.backends.mjx_jax`): MJX-JAX, ``jit(vmap(lax.scan(mjx.step)))`` over the whole batch; inactive
   worlds are frozen with ``where`` (fixed shapes), so a world's result does not depend on its batch mates. Collision
-  by default through :mod:`sim.backends.grouped_collision`.
+  by default through :mod:`sim.backends.grouped_collision`. The worlds are split over the process's local devices
+  (``MjxOptions.devices``; all by default).
 * ``warp`` (:mod:`sim.backends.warp`): MuJoCo Warp through MJX (``impl="warp"``: MuJoCo's own algorithms with a
   dynamic broadphase, fixed contact buffers; needs warp-lang, runs on a CPU too), same chunk program as ``jax``.
 
