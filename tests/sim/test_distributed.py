@@ -170,7 +170,8 @@ def test_resume_after_a_process_was_killed(tmp_path, one_process):
 
 
 def test_mjx_batch_sharded_over_local_devices_equals_one_device():
-    """MJX-JAX piles with the world axis split over 8 fake CPU devices (3 piles padded to 8 worlds) = one device.
+    """MJX-JAX piles with the world axis split over 8 fake CPU devices (3 piles padded to 8 worlds, in batch mode
+    and streamed through 2 refilled worlds) = one device.
 
     The same per-world computation in another layout differs by float rounding (~1e-6 after a chunk), which a
     bouncing drop grows to ~0.3 mm; the discrete outcome (settle step, stable, class slots) must be the same and the
@@ -194,7 +195,12 @@ for dev in (1, 0):  # one device | all 8
     assert len(sim.d.qpos.sharding.device_set) == len(sim.devices)
     res[dev] = gen.run(spec, backend="jax", render=False, sim=sim)
     assert gen.stats["devices"] == len(sim.devices) and sim.get()[0].shape[0] == 3
+# streamed through 2 worlds (padded to 8: the compiled program of the batch above), refilled world by world
+s = gen.run(spec, backend="jax", render=False, slots=2, compiler_options=fast)
+assert gen.stats["devices"] == 8 and gen.stats["compile_s"] == 0.0
 a, b = res[1], res[0]
+np.testing.assert_array_equal(s.steps, b.steps)
+np.testing.assert_allclose(s.pos, b.pos, atol=2e-3)
 assert a.stable.all() and np.all(a.steps > p.chunk_steps), (a.stable, a.steps)
 np.testing.assert_array_equal(a.steps, b.steps)
 np.testing.assert_array_equal(a.stable, b.stable)
