@@ -25,7 +25,10 @@ Output folder ``out``:
   a larger ``n`` extends the job (pile i depends only on (seed, i)).
 * Several processes (``distributed.*``, :mod:`sim.distributed`; one per GPU, hosts sharing the folder): process p
   of P simulates the shards k with k % P == p into the same folder; the output equals a one-process run pile for
-  pile, and a resumed job (any P) skips the shards any process finished.
+  pile, and a resumed job (any P) skips the shards any process finished. Within one process, MJX-JAX
+  (``mjx_collision=grouped`` / ``mjx``) splits each batch over ``mjx_devices`` local devices (0: all;
+  ``sim.backends.MjxOptions.devices``); Warp runs on one device, so one process per GPU
+  (``python -m sim.distributed launch N --one-gpu-each -- ...``) uses them all.
 * ``contact_sheet.png``: top-down RGB renders of the first ``contact_sheet`` piles, labelled
   ``#index classes`` and ``stable`` / ``UNSTABLE``.
 """
@@ -50,7 +53,7 @@ from sim.backends.warp import leave_gpu_memory_for_warp
 
 # config keys that do not change the piles (left out of the manifest's job identity)
 _NOT_IN_META = ("out", "n", "nthread", "contact_sheet", "sheet_tile", "compile_cache", "slots", "workers",
-                "distributed")  # do not change piles
+                "distributed", "mjx_devices")  # do not change piles
 
 
 STREAM_MAX_PILES = 1 << 18  # piles of one streamed group of shards (host memory: specs and final states, ~1 GB)
@@ -113,14 +116,15 @@ def mjx_impl(mjx_collision: str) -> str:
 
 
 def backend_options(cfg) -> backends.Options:
-    """The backend-only CLI keys (nthread, mjx_collision, mjx_pad, mjx_donate, warp_contacts, warp_graph_mode; a key
-    the script does not have keeps its default) as :class:`sim.backends.Options`."""
+    """The backend-only CLI keys (nthread, mjx_collision, mjx_pad, mjx_donate, mjx_devices, warp_contacts,
+    warp_graph_mode; a key the script does not have keeps its default) as :class:`sim.backends.Options`."""
     mjx, warp = backends.MjxOptions(), backends.WarpOptions()
     coll = cfg.get("mjx_collision", "auto")
     return backends.Options(
         native=backends.NativeOptions(nthread=int(cfg.get("nthread", 0) or 0)),
         mjx=backends.MjxOptions(collision=coll if coll in backends.MJX_COLLISIONS else mjx.collision,
-                                pad=cfg.get("mjx_pad", mjx.pad), donate=bool(cfg.get("mjx_donate", mjx.donate))),
+                                pad=cfg.get("mjx_pad", mjx.pad), donate=bool(cfg.get("mjx_donate", mjx.donate)),
+                                devices=int(cfg.get("mjx_devices", mjx.devices))),
         warp=backends.WarpOptions(contacts=int(cfg.get("warp_contacts", warp.contacts)),
                                   graph_mode=cfg.get("warp_graph_mode", warp.graph_mode),
                                   donate=bool(cfg.get("mjx_donate", warp.donate))),

@@ -169,6 +169,87 @@ def test_resume_after_a_process_was_killed(tmp_path, one_process):
     _assert_same_piles(ref, one_process)  # piles 0..7 as in the 8-pile job (pile i depends on (seed, i) only)
 
 
+def test_mjx_batch_sharded_over_local_devices_equals_one_device():
+    """MJX-JAX piles with the world axis split over 8 fake CPU devices (3 piles padded to 8 worlds, in batch mode
+    and streamed through 2 refilled worlds) = one device.
+
+    The same per-world computation in another layout differs by float rounding (~1e-6 after a chunk), which a
+    bouncing drop grows to ~0.3 mm; the discrete outcome (settle step, stable, class slots) must be the same and the
+    poses within the 2 mm / 2 degrees of tests/sim/test_piles.py's backend agreement."""
+    _python("""
+import numpy as np, jax
+from sim import backends, objects, piles, scene
+from sim.backends import mjx_jax
+assert jax.local_device_count() == 8
+prims = objects.load_object_set("primitives")
+one = objects.ObjectSet("one", (prims.classes[1],))  # a box: few collision functions (compile time)
+p = piles.PileParams(objects_per_pile=1, collision="convex", bin=scene.BinSpec(half_size=(0.15, 0.15), height=0.2),
+                     drop_steps=300, settle_steps=300, rest_seconds=0.4)
+spec = piles.sample_pile_specs(one, 3, seed=11, params=p)
+fast = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+res = {}
+for dev in (1, 0):  # one device | all 8
+    gen = piles.PileGenerator(one, p, backends.Options(mjx=backends.MjxOptions(devices=dev, pad="max")))
+    sim = gen.make_sim("jax", 3, compiler_options=fast)
+    assert (len(sim.devices), sim.rows) == ((1, 3) if dev == 1 else (8, 8))
+    assert len(sim.d.qpos.sharding.device_set) == len(sim.devices)
+    res[dev] = gen.run(spec, backend="jax", render=False, sim=sim)
+    assert gen.stats["devices"] == len(sim.devices) and sim.get()[0].shape[0] == 3
+# streamed through 2 worlds (padded to 8: the compiled program of the batch above), refilled world by world
+s = gen.run(spec, backend="jax", render=False, slots=2, compiler_options=fast)
+assert gen.stats["devices"] == 8 and gen.stats["compile_s"] == 0.0
+a, b = res[1], res[0]
+np.testing.assert_array_equal(s.steps, b.steps)
+np.testing.assert_allclose(s.pos, b.pos, atol=2e-3)
+assert a.stable.all() and np.all(a.steps > p.chunk_steps), (a.stable, a.steps)
+np.testing.assert_array_equal(a.steps, b.steps)
+np.testing.assert_array_equal(a.stable, b.stable)
+np.testing.assert_array_equal(a.class_ids, b.class_ids)
+np.testing.assert_allclose(a.pos, b.pos, atol=2e-3)
+dots = np.abs(np.sum(a.quat * b.quat, axis=-1))
+assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(2.0)), dots
+try:
+    mjx_jax.local_devices(9)
+except ValueError as e:
+    assert "mjx_devices=9: this process has 8 JAX device(s)" in str(e), e
+else:
+    raise AssertionError("9 of 8 devices must fail")
+print("ok")
+""", devices=8)
+
+
+def test_mjx_drops_sharded_over_local_devices_equal_one_device():
+    """Batched MJX-JAX drops (sim.drops.drop(devices=8): 5 drops padded to 8, one per fake CPU device) = one device:
+    the same settled flags and settle times (chunk ends), poses within float rounding grown over a tumble."""
+    _python("""
+import numpy as np, jax
+from scipy.spatial.transform import Rotation
+from sim import drops, objects
+assert jax.local_device_count() == 8
+oset = objects.load_object_set("primitives")
+scene = drops.make_drop_scene([oset.by_id(i) for i in (2, 1)], drops.DropConfig(max_time=1.0, chunk_steps=20))
+cid = np.array([2, 2, 1, 1, 2])
+q = Rotation.random(5, random_state=3).as_quat(scalar_first=True)
+low = drops.min_vertex_height(scene, scene.class_index(cid), q, np.zeros((5, 3)))
+pos = np.c_[np.arange(5) * 0.3, np.zeros(5), 0.03 - low]
+a = drops.drop(scene, cid, q, pos, backend="mjx")
+b = drops.drop(scene, cid, q, pos, backend="mjx", devices=8)
+assert len(b) == 5 and a.settled.all(), a.settled
+np.testing.assert_array_equal(a.settled, b.settled)
+np.testing.assert_array_equal(a.settle_time, b.settle_time)
+np.testing.assert_allclose(a.pos, b.pos, atol=1e-3)
+dots = np.abs(np.sum(a.quat * b.quat, axis=1))
+assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(1.0)), dots
+try:
+    drops.drop(scene, cid, q, pos, backend="mjx", devices=8, slots=2)
+except ValueError as e:
+    assert "streaming loop (slots=) runs on one device" in str(e)
+else:
+    raise AssertionError("devices with slots must fail")
+print("ok")
+""", devices=8)
+
+
 def test_dataset_split_equals_one_process(tmp_path):
     """gen_dataset as 2 processes (scenes s % 2 == p; without the runtime, one after the other) = one process."""
     from experiments import gen_dataset as gd
@@ -284,6 +365,89 @@ except ValueError as e:
     assert "not divisible by the 8 devices" in str(e), e
 else:
     raise AssertionError("batch 12 on 8 devices must fail")
+print("ok")
+""", devices=8)
+
+
+def test_two_process_train_posenet_equals_one_process(tmp_path):
+    """train_posenet as two jax.distributed processes (one CPU device each, 2 rows of the global batch of 4 each):
+    the losses of its first two steps (the second after an all-reduced gradient step) are those of a one-process
+    run of the same global batches; only process 0 writes metrics, checkpoints and exports."""
+    import jax
+
+    from experiments import gen_dataset as gd
+    from experiments.config import load_config
+    from mf import instances as inst
+    from mf import train as tr
+    from sim.objects import load_object_set
+
+    data = tmp_path / "data"
+    gd.generate(load_config("gen_dataset", [f"out={data}", "scenes=2", "frames=2", "objects_per_pile=3,4", "seed=0",
+                                            "progress=false", "width=160", "height=120"]).to_dict())
+    args = [f"dataset={data}", "variants=[densefusion]", "progress=false", "gen.enabled=false", "model.image_size=32",
+            "model.grid_size=8", "model.width_mult=0.125", "model.trunk_blocks=[1,1,1,1]", "data.n_points=32",
+            "data.n_model_points=48", "data.min_visible_pixels=20", "data.threads=1", "data.cache_threads=1",
+            "train.batch_size=4", "train.lr=0.002", "train.max_steps=2", "augment.enabled=false", "eval.enabled=false",
+            "export.pack=false"]
+    env = _env(1)  # CPU compile time / 2 (the same options for both runs)
+    env["XLA_FLAGS"] += " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    cmd = [sys.executable, "-m", "experiments.train_posenet"]
+    one, two = tmp_path / "one", tmp_path / "two"
+    ref = subprocess.Popen(cmd + [f"out={one}", *args], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    procs = distributed.launch(2, cmd + [f"out={two}", *args], env=env)
+    assert [p.wait(timeout=400) for p in procs] == [0, 0]
+    out, _ = ref.communicate(timeout=400)
+    assert ref.returncode == 0, out
+    recs = {d: [json.loads(l) for l in (d / "densefusion" / "metrics.jsonl").read_text().splitlines()] for d in (one, two)}
+    assert [r["step"] for r in recs[two]] == [1, 2]  # one writer
+    for k in ("loss", "grad_norm", "dist_mean", "conf_mean"):
+        np.testing.assert_allclose([r[k] for r in recs[two]], [r[k] for r in recs[one]], rtol=1e-4, err_msg=k)
+    assert recs[one][1]["loss"] != recs[one][0]["loss"]  # the first step changed the network
+    s = json.loads((two / "train_summary.json").read_text())
+    assert (s["num_processes"], s["n_devices"], s["variants"][0]["devices"], s["variants"][0]["end_step"]) == (2, 2, 2, 2)
+    assert sorted(p.name for p in (two / "densefusion" / "ckpt").iterdir() if p.name.isdigit()) == ["2"]
+    mcfg = inst.network_config_for(load_object_set("primitives"), "densefusion", image_size=32, grid_size=8,
+                                   width_mult=0.125, trunk_blocks=(1, 1, 1, 1))
+    pa, pb = (tr.load_params(mcfg, d / "params", prefix="densefusion") for d in (one, two))
+    for x, y in zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(pb)):  # bf16: equal up to a bf16 step
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-2, atol=1e-6)
+
+
+def test_safepicking_training_loop_on_8_devices_equals_one_device():
+    """skills.safepicking.train with the learner step over 8 fake CPU devices (TrainConfig.devices): the same
+    transitions, updates and trained parameters as on one device (3 rounds of 4 bandit episodes, 16 updates)."""
+    _python("""
+import pathlib, tempfile
+import jax, numpy as np
+from skills.safepicking import train as tr
+from tests.skills.safepicking.test_safepicking_train import BANDIT, BanditActors
+assert jax.local_device_count() == 8
+d = pathlib.Path(tempfile.mkdtemp())
+runs = {}
+for n in (1, 8):
+    s = tr.train(tr.TrainConfig(variant="conv_net", n_transitions=10_000, max_rounds=3, keep=1, devices=n), BANDIT,
+                 BanditActors(n=4), d / str(n), progress=False)
+    runs[n] = s, tr.load_policy_params(d / str(n), "conv_net")
+(a, pa), (b, pb) = runs[1], runs[8]
+assert (a["devices"], b["devices"]) == (1, 8) and a["updates"] == b["updates"] == 16
+assert a["transitions"] == b["transitions"] == 12
+for k in a["metrics"]:
+    np.testing.assert_allclose(b["metrics"][k], a["metrics"][k], rtol=1e-4, atol=1e-7, err_msg=k)
+moved = 0.0
+p0 = tr.qnet.init_params(tr.qnet.make_qnet("conv_net"), jax.random.PRNGKey(0))
+for x, y, z in zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(pb), jax.tree_util.tree_leaves(p0)):
+    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6)
+    moved = max(moved, float(np.abs(np.asarray(x) - np.asarray(z)).max()))
+assert moved > 1e-4, moved  # the updates changed the network
+assert tr.learner_devices(0, 12) == 6  # automatic: the most devices that divide the batch
+for bad in ((3, 8), (16, 16)):
+    try:
+        tr.learner_devices(*bad)
+    except ValueError as e:
+        assert "devices=" in str(e) and "dqn.batch_size" in str(e), e
+    else:
+        raise AssertionError(bad)
 print("ok")
 """, devices=8)
 
