@@ -97,24 +97,7 @@ class DQNConfig:
         return cls(**d)
 
 
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
-class Transition:
-    """One step (or a batch: leading axes on every field).
-
-    obs / next_obs: observations (any pytree the Q function takes, e.g. ``observation.Observation``);
-    motion: () int32 motion index; terminate: () int32 flag 0/1; reward: () f32; done: () bool (no bootstrap:
-    terminated, last step, or invalid step); next_valid: (M,) bool IK-valid motions at ``next_obs`` (used only
-    with ``mask_target``).
-    """
-
-    obs: Any
-    motion: jax.Array
-    terminate: jax.Array
-    reward: jax.Array
-    done: jax.Array
-    next_obs: Any
-    next_valid: jax.Array
+Transition = replay.Transition  # one step (fields documented there)
 
 
 @jax.tree_util.register_dataclass

@@ -69,6 +69,7 @@ __all__ = [
     "detect",
     "make_observation",
     "update_observation",
+    "STEP_FIELDS",
     "random_observation",
 ]
 
@@ -241,6 +242,9 @@ def make_observation(key: jax.Array, class_ids: jax.Array, positions: jax.Array,
     obs = Observation(labels, poses, flags, valid, l0, p0, f0, v0, ee, jnp.asarray(heightmap, jnp.float32),
                       jnp.asarray(maskmap), origin)
     return obs.check()
+
+
+STEP_FIELDS = ("object_poses", "ee_poses")  # the only fields update_observation changes; the rest are per episode
 
 
 def update_observation(obs: Observation, positions: jax.Array, quats: jax.Array, tip_pos: jax.Array,

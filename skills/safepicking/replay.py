@@ -14,6 +14,16 @@ Everything is a pure function of ``ReplayState`` (jit-safe; ``capacity`` and bat
 Sampling an empty buffer is not meaningful (the learner waits for the warm-up, see ``dqn.updates_due``).
 When a batch holds the same slot twice, :func:`update_priorities` keeps one of the two values.
 
+Storage layout (the authors' scale: 50,000 transitions of 128 x 128 heightmaps). A buffer initialised from a
+:class:`Transition` of ``observation.Observation`` s stores it compactly (:class:`StoredTransition`): the heightmap
+once per transition at float16 (|error| <= 2^-11 |h|, i.e. <= 0.25 mm below 0.55 m), the target mask bit-packed
+(uint8, 8 cells a byte), and of ``next_obs`` only the fields a step changes (``observation.STEP_FIELDS``: current
+object poses and the ee history) -- heightmap, mask, labels, flags, ``*_init`` and origin are static per episode,
+so ``next_obs`` shares them with ``obs`` (:func:`check_static` verifies this on concrete inputs). :func:`add_batch`
+packs incoming transitions and :func:`sample` returns unpacked ones (float32 heightmap, bool mask), so callers see
+plain :class:`Transition` s either way. Other pytrees (toy observations) are stored as given.
+:func:`bytes_per_transition` gives the footprint of either layout.
+
 Why hand-written: the sum tree of Dopamine/YARR is a host-side structure; on an accelerator a cumulative sum over
 50,000 priorities per batch (``jax.random.choice`` with ``p``) is a single cheap kernel and keeps the buffer a
 plain pytree that jit, donation and checkpointing handle.
@@ -27,9 +37,117 @@ from typing import Any
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["ReplayState", "init", "add", "add_batch", "sample", "update_priorities", "priority_from_loss",
-           "importance_weights"]
+from skills.safepicking import observation as ob
+
+__all__ = ["Transition", "StoredTransition", "ReplayState", "init", "add", "add_batch", "sample",
+           "update_priorities", "priority_from_loss", "importance_weights", "pack", "unpack", "check_static",
+           "bytes_per_transition"]
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Transition:
+    """One step (or a batch: leading axes on every field).
+
+    obs / next_obs: observations (any pytree the Q function takes, e.g. ``observation.Observation``);
+    motion: () int32 motion index; terminate: () int32 flag 0/1; reward: () f32; done: () bool (no bootstrap:
+    terminated, last step, or invalid step); next_valid: (M,) bool IK-valid motions at ``next_obs`` (used only
+    with ``mask_target``).
+    """
+
+    obs: Any
+    motion: jax.Array
+    terminate: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    next_obs: Any
+    next_valid: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StoredTransition:
+    """The compact layout of a :class:`Transition` of Observations (leading axes ``...`` on every field).
+
+    obs: the ``Observation`` with ``heightmap`` and ``maskmap`` set to None (its small fields, float32);
+    heightmap (..., 128, 128) float16; mask_bits (..., 128, 16) uint8 (``jnp.packbits`` of the bool mask along
+    columns); next_object_poses (..., 8, 7) and next_ee_poses (..., 5, 7) f32 (``observation.STEP_FIELDS`` of
+    ``next_obs``); motion, terminate, reward, done, next_valid as in :class:`Transition`.
+    """
+
+    obs: Any
+    heightmap: jax.Array
+    mask_bits: jax.Array
+    next_object_poses: jax.Array
+    next_ee_poses: jax.Array
+    motion: jax.Array
+    terminate: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    next_valid: jax.Array
+
+
+def _packable(t: Any) -> bool:
+    return isinstance(t, Transition) and isinstance(t.obs, ob.Observation) and isinstance(t.next_obs, ob.Observation)
+
+
+def check_static(t: Any) -> None:
+    """Raise ValueError if a field of ``t.next_obs`` outside ``observation.STEP_FIELDS`` differs from ``t.obs``
+    (the compact layout stores those fields once). Tracers (inside jit) and pytrees that are not a
+    :class:`Transition` of Observations are not checked."""
+    if not _packable(t):
+        return
+    for f in dataclasses.fields(ob.Observation):
+        if f.name in ob.STEP_FIELDS:
+            continue
+        a, b = getattr(t.obs, f.name), getattr(t.next_obs, f.name)
+        if isinstance(a, jax.core.Tracer) or isinstance(b, jax.core.Tracer):
+            continue
+        if np.shape(a) != np.shape(b) or not np.array_equal(np.asarray(a), np.asarray(b), equal_nan=True):
+            raise ValueError(
+                f"next_obs.{f.name} differs from obs.{f.name}, but the replay buffer stores it once per transition "
+                f"(only {', '.join(ob.STEP_FIELDS)} may change in a step, see observation.update_observation); "
+                "build next_obs with update_observation, or store plain transitions with replay.init(..., "
+                "compact=False)")
+
+
+def pack(t: Transition) -> StoredTransition:
+    """:class:`StoredTransition` of ``t`` (Observations, any leading axes); checks :func:`check_static`."""
+    if not _packable(t):
+        raise TypeError("replay.pack needs a Transition whose obs and next_obs are observation.Observation")
+    check_static(t)
+    mask = jnp.asarray(t.obs.maskmap) != 0
+    return StoredTransition(
+        obs=dataclasses.replace(t.obs, heightmap=None, maskmap=None),
+        heightmap=jnp.asarray(t.obs.heightmap).astype(jnp.float16), mask_bits=jnp.packbits(mask, axis=-1),
+        next_object_poses=jnp.asarray(t.next_obs.object_poses), next_ee_poses=jnp.asarray(t.next_obs.ee_poses),
+        motion=t.motion, terminate=t.terminate, reward=t.reward, done=t.done, next_valid=t.next_valid)
+
+
+def unpack(s: Any) -> Any:
+    """The :class:`Transition` of a :class:`StoredTransition` (float32 heightmap, bool mask; ``next_obs`` = ``obs``
+    with the stored step fields); any other pytree is returned as is."""
+    if not isinstance(s, StoredTransition):
+        return s
+    obs = dataclasses.replace(s.obs, heightmap=s.heightmap.astype(jnp.float32),
+                              maskmap=jnp.unpackbits(s.mask_bits, axis=-1, count=ob.HEIGHTMAP_SIZE).astype(bool))
+    nxt = dataclasses.replace(obs, object_poses=s.next_object_poses, ee_poses=s.next_ee_poses)
+    return Transition(obs=obs, motion=s.motion, terminate=s.terminate, reward=s.reward, done=s.done, next_obs=nxt,
+                      next_valid=s.next_valid)
+
+
+def _stored(example: Any, compact: bool) -> Any:
+    return pack(example) if compact and _packable(example) else example
+
+
+def bytes_per_transition(example: Any, compact: bool = True) -> int:
+    """Bytes one transition shaped like ``example`` takes in a buffer (data + its float32 priority), without
+    allocating one (``jax.eval_shape``)."""
+    shapes = jax.eval_shape(lambda e: _stored(e, compact), example)
+    return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize
+                   for x in jax.tree_util.tree_leaves(shapes))) + 4
 
 
 @jax.tree_util.register_dataclass
@@ -49,21 +167,26 @@ class ReplayState:
         return int(self.priority.shape[0])
 
 
-def init(example: Any, capacity: int = 50_000) -> ReplayState:
+def init(example: Any, capacity: int = 50_000, compact: bool = True) -> ReplayState:
     """Empty buffer for transitions shaped like ``example`` (a pytree of arrays without the capacity axis; its
-    values are ignored, its dtypes kept -- e.g. a bool or float16 heightmap halves the memory)."""
+    values are ignored, its dtypes kept). A :class:`Transition` of Observations is stored in the compact layout
+    (module doc) unless ``compact=False``."""
     if int(capacity) < 1:
         raise ValueError(f"replay capacity must be >= 1, got {capacity}")
     capacity = int(capacity)
-    data = jax.tree_util.tree_map(lambda x: jnp.zeros((capacity, *jnp.shape(x)), jnp.asarray(x).dtype), example)
+    example = jax.eval_shape(lambda e: _stored(e, compact), example)
+    data = jax.tree_util.tree_map(lambda x: jnp.zeros((capacity, *x.shape), x.dtype), example)
     return ReplayState(data=data, priority=jnp.zeros((capacity,), jnp.float32),
                        max_priority=jnp.ones((), jnp.float32), insert=jnp.zeros((), jnp.int32),
                        size=jnp.zeros((), jnp.int32))
 
 
 def add_batch(state: ReplayState, items: Any) -> ReplayState:
-    """Append ``n`` transitions (leaves with a leading axis n <= capacity) at ``max_priority``."""
+    """Append ``n`` transitions (leaves with a leading axis n <= capacity) at ``max_priority``; a compact buffer
+    packs :class:`Transition` s (:func:`pack`, which checks :func:`check_static` outside jit)."""
     C = state.capacity
+    if isinstance(state.data, StoredTransition) and not isinstance(items, StoredTransition):
+        items = pack(items)
     leaves = jax.tree_util.tree_leaves(items)
     n = int(leaves[0].shape[0])
     if n > C:
@@ -85,12 +208,13 @@ def add(state: ReplayState, item: Any) -> ReplayState:
 def sample(state: ReplayState, key: jax.Array, batch_size: int) -> tuple[jax.Array, Any, jax.Array]:
     """Draw ``batch_size`` slots with replacement, ``P(i) = p_i / sum p``.
 
-    Returns ``(indices (B,) int32, items (pytree, leaves (B, ...)), priorities (B,) of the drawn slots)``.
+    Returns ``(indices (B,) int32, items (pytree, leaves (B, ...)), priorities (B,) of the drawn slots)``; items
+    of a compact buffer are unpacked (:func:`unpack`) to :class:`Transition` s.
     """
     idx = jax.random.choice(key, state.capacity, (int(batch_size),), replace=True, p=state.priority)
     idx = idx.astype(jnp.int32)
     items = jax.tree_util.tree_map(lambda buf: buf[idx], state.data)
-    return idx, items, state.priority[idx]
+    return idx, unpack(items), state.priority[idx]
 
 
 def update_priorities(state: ReplayState, indices: jax.Array, priorities: jax.Array) -> ReplayState:

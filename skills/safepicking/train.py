@@ -245,7 +245,9 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
                 buffer = carry.buffer
                 for steps in episodes:
                     for i in range(0, len(steps), buffer.capacity):
-                        buffer = add(buffer, _stack(steps[i:i + buffer.capacity]))
+                        items = _stack(steps[i:i + buffer.capacity])
+                        replay.check_static(items)  # on the host: the jitted add cannot check
+                        buffer = add(buffer, items)
                 n_new = sum(len(s) for s in episodes)
                 n_tr = carry.count("transitions") + n_new
                 due = min(dqn.updates_due(dqn_cfg, n_tr, n_up), dqn_cfg.max_iterations - n_up)

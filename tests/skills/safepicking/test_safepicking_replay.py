@@ -74,3 +74,91 @@ def test_update_priorities_jit_matches_eager():
     np.testing.assert_array_equal(a.priority, b.priority)
     np.testing.assert_allclose(a.priority, [7.0, 1.0, 0.3, 1.0, 0, 0], rtol=1e-6)
     assert float(a.max_priority) == 7.0
+
+
+# ------------------------------------------------------------------------------------------------------------
+# compact storage of SafePicking transitions (float16 heightmap, bit-packed mask, next_obs = step fields only)
+
+
+def _transitions(n, seed=0):
+    """n transitions of random observations whose next_obs comes from update_observation (as in the env)."""
+    from skills.safepicking import observation as O
+
+    ks = jax.random.split(jax.random.PRNGKey(seed), 5)
+    obs = O.random_observation(ks[0], (n,))
+    pos = jax.random.uniform(ks[1], (n, 8, 3), minval=0.3, maxval=0.7)
+    quat = jax.random.normal(ks[2], (n, 8, 4))
+    quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
+    tip = jax.random.uniform(ks[3], (n, 3), minval=0.3, maxval=0.7)
+    nxt = O.update_observation(obs, pos, quat, tip, jnp.tile(jnp.asarray([0.0, 1.0, 0.0, 0.0]), (n, 1)))
+    return R.Transition(obs=obs, motion=jnp.arange(n, dtype=jnp.int32) * 7 % 486,
+                        terminate=jnp.arange(n, dtype=jnp.int32) % 2, reward=jnp.linspace(-1.0, 1.0, n),
+                        done=jnp.arange(n) % 3 == 0, next_obs=nxt,
+                        next_valid=jax.random.uniform(ks[4], (n, 486)) < 0.7)
+
+
+def _assert_round_trip(got, want):
+    h, h0 = np.asarray(got.obs.heightmap), np.asarray(want.obs.heightmap)
+    assert h.dtype == np.float32 and h.shape == h0.shape
+    assert np.all(np.abs(h - h0) <= 2.0 ** -11 * np.abs(h0)), np.abs(h - h0).max()  # float16 rounding
+    assert np.abs(h - h0).max() > 0  # really stored at half precision
+    for o, o0 in ((got.obs, want.obs), (got.next_obs, want.next_obs)):
+        np.testing.assert_array_equal(o.maskmap, o0.maskmap)
+        assert np.asarray(o.maskmap).dtype == bool
+        for f in ("object_labels", "object_poses", "grasp_flags", "object_valid", "object_labels_init",
+                  "object_poses_init", "grasp_flags_init", "object_valid_init", "ee_poses", "origin_xy"):
+            np.testing.assert_array_equal(getattr(o, f), getattr(o0, f), err_msg=f)
+    np.testing.assert_array_equal(got.next_obs.heightmap, got.obs.heightmap)
+    for f in ("motion", "terminate", "reward", "done", "next_valid"):
+        np.testing.assert_array_equal(getattr(got, f), getattr(want, f), err_msg=f)
+
+
+def test_compact_round_trip_and_footprint():
+    t = _transitions(6)
+    _assert_round_trip(R.unpack(R.pack(t)), t)
+    _assert_round_trip(jax.jit(lambda x: R.unpack(R.pack(x)))(t), t)  # jit vs no-jit
+    buf = R.init(jax.tree_util.tree_map(lambda x: x[0], t), capacity=8)
+    assert isinstance(buf.data, R.StoredTransition)
+    assert buf.data.heightmap.dtype == jnp.float16 and buf.data.mask_bits.shape == (8, 128, 16)
+    buf = jax.jit(R.add_batch)(buf, t)
+    idx, items, _ = R.sample(buf, jax.random.PRNGKey(3), 64)
+    _assert_round_trip(items, jax.tree_util.tree_map(lambda x: x[np.asarray(idx)], t))
+    assert set(np.asarray(idx).tolist()) <= set(range(6))
+    # bytes per transition, recomputed from the layout: small observation fields (f32, bool valid masks),
+    # heightmap 128^2 x 2 B, mask 128^2 / 8 B, next poses (8 + 5) x 7 x 4 B, scalars, valid motions, priority
+    small = 2 * (8 * 7 * 4 + 8 * 7 * 4 + 8 * 4 + 8) + 5 * 7 * 4 + 2 * 4
+    one = jax.tree_util.tree_map(lambda x: x[0], t)
+    assert R.bytes_per_transition(one) == small + 128 * 128 * 2 + 128 * 16 + 13 * 7 * 4 + 4 + 4 + 4 + 1 + 486 + 4
+    assert R.bytes_per_transition(one, compact=False) == 2 * (small + 128 * 128 * 4 + 128 * 128) + 13 + 486 + 4
+    assert not isinstance(R.init(one, 4, compact=False).data, R.StoredTransition)
+
+
+def test_compact_rejects_next_obs_with_a_changed_static_field():
+    import dataclasses
+
+    t = _transitions(2)
+    bad = dataclasses.replace(t, next_obs=dataclasses.replace(t.next_obs, heightmap=t.next_obs.heightmap + 0.01))
+    with pytest.raises(ValueError, match="next_obs.heightmap differs"):
+        R.pack(bad)
+    buf = R.init(jax.tree_util.tree_map(lambda x: x[0], t), capacity=4)
+    with pytest.raises(ValueError, match="update_observation"):
+        R.add_batch(buf, bad)
+    R.check_static({"x": 1})  # not a transition of Observations: nothing to check
+
+
+def test_compact_sampling_draws_the_same_indices_as_plain_storage():
+    t = _transitions(10, seed=1)
+    one = jax.tree_util.tree_map(lambda x: x[0], t)
+    p = jnp.asarray([1.0, 2.0, 0.1, 4.0, 0.5, 3.0, 0.25, 5.0, 1.5, 8.0])
+    bufs = []
+    for compact in (True, False):
+        b = R.add_batch(R.init(one, capacity=12, compact=compact), t)
+        bufs.append(R.update_priorities(b, jnp.arange(10), p))
+    np.testing.assert_array_equal(bufs[0].priority, bufs[1].priority)
+    for key in (jax.random.PRNGKey(0), jax.random.PRNGKey(11)):
+        (i0, x0, p0), (i1, x1, p1) = (jax.jit(R.sample, static_argnums=2)(b, key, 300) for b in bufs)
+        np.testing.assert_array_equal(i0, i1)  # the layout does not touch the draw
+        np.testing.assert_array_equal(p0, p1)
+        _assert_round_trip(x0, x1)
+    # same draws => same distribution; the proportional law itself: test_sampling_proportional_to_priority
+    assert set(np.asarray(i0).tolist()) <= set(range(10)) and len(set(np.asarray(i0).tolist())) == 10

@@ -19,7 +19,7 @@ from skills.safepicking import evaluate as ev
 from skills.safepicking import observation as ob
 from skills.safepicking import train as tr
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[3]
 TINY = ["actors=1", "n_transitions=1", "dqn.max_episode_steps=1", "dqn.warmup_transitions=1", "dqn.batch_size=2",
         "variant=conv_net", "noise=true", "piles.generate=3", "progress=false"]
 
