@@ -141,11 +141,9 @@ def bench_dqn(cfg, k: int) -> dict:
     import functools
 
     import jax
-    import jax.numpy as jnp
 
     from mf import learning
     from skills.safepicking import dqn as D
-    from skills.safepicking import observation as O
     from skills.safepicking import qnet as Q
     from skills.safepicking import replay as R
 
@@ -155,11 +153,7 @@ def bench_dqn(cfg, k: int) -> dict:
     q_fn = Q.make_q_fn(model)
     ks = jax.random.split(jax.random.key(0), 6)
     n = dcfg.replay_capacity
-    obs, nxt = O.random_observation(ks[0], (n,)), O.random_observation(ks[1], (n,))
-    M = 486
-    data = D.Transition(obs=obs, motion=jax.random.randint(ks[2], (n,), 0, M), terminate=jnp.zeros(n, jnp.int32),
-                        reward=jax.random.normal(ks[3], (n,)), done=jnp.arange(n) % 2 == 0, next_obs=nxt,
-                        next_valid=jnp.ones((n, M), bool))
+    data = R.random_transitions(ks[0], n)
     buf = R.add_batch(R.init(jax.tree.map(lambda x: x[0], data), n), data)
     mesh = learning.make_mesh(jax.devices()[:k])
     state = learning.replicate(D.init_state(Q.init_params(model, ks[4]), dcfg), mesh)

@@ -43,7 +43,7 @@ from skills.safepicking import observation as ob
 
 __all__ = ["Transition", "StoredTransition", "ReplayState", "init", "add", "add_batch", "sample",
            "update_priorities", "priority_from_loss", "importance_weights", "pack", "unpack", "check_static",
-           "bytes_per_transition"]
+           "bytes_per_transition", "random_transitions"]
 
 
 @jax.tree_util.register_dataclass
@@ -136,6 +136,23 @@ def unpack(s: Any) -> Any:
     nxt = dataclasses.replace(obs, object_poses=s.next_object_poses, ee_poses=s.next_ee_poses)
     return Transition(obs=obs, motion=s.motion, terminate=s.terminate, reward=s.reward, done=s.done, next_obs=nxt,
                       next_valid=s.next_valid)
+
+
+def random_transitions(key: jax.Array, n: int, n_motions: int = 486) -> Transition:
+    """``n`` well-formed random transitions (leaves (n, ...)) for tests and benchmarks: random observations
+    (``observation.random_observation``), ``next_obs`` from ``observation.update_observation`` with random object
+    and tip poses (so its static fields are those of ``obs``, as in the environments)."""
+    ks = jax.random.split(key, 7)
+    obs = ob.random_observation(ks[0], (n,))
+    pos = jax.random.uniform(ks[1], (n * ob.N_OBJECTS * 3,), minval=0.3, maxval=0.7).reshape(n, ob.N_OBJECTS, 3)
+    quat = jax.random.normal(ks[2], (n * ob.N_OBJECTS * 4,)).reshape(n, ob.N_OBJECTS, 4)
+    quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
+    tip = jax.random.uniform(ks[3], (n * 3,), minval=0.3, maxval=0.7).reshape(n, 3)
+    nxt = ob.update_observation(obs, pos, quat, tip, jnp.tile(jnp.asarray([0.0, 1.0, 0.0, 0.0]), (n, 1)))
+    return Transition(obs=obs, motion=jax.random.randint(ks[4], (n,), 0, n_motions),
+                      terminate=jnp.arange(n, dtype=jnp.int32) % 2, reward=jax.random.normal(ks[5], (n,)),
+                      done=jnp.arange(n) % 3 == 0, next_obs=nxt,
+                      next_valid=(jax.random.uniform(ks[6], (n * n_motions,)) < 0.7).reshape(n, n_motions))
 
 
 def _stored(example: Any, compact: bool) -> Any:

@@ -82,19 +82,7 @@ def test_update_priorities_jit_matches_eager():
 
 def _transitions(n, seed=0):
     """n transitions of random observations whose next_obs comes from update_observation (as in the env)."""
-    from skills.safepicking import observation as O
-
-    ks = jax.random.split(jax.random.PRNGKey(seed), 5)
-    obs = O.random_observation(ks[0], (n,))
-    pos = jax.random.uniform(ks[1], (n, 8, 3), minval=0.3, maxval=0.7)
-    quat = jax.random.normal(ks[2], (n, 8, 4))
-    quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
-    tip = jax.random.uniform(ks[3], (n, 3), minval=0.3, maxval=0.7)
-    nxt = O.update_observation(obs, pos, quat, tip, jnp.tile(jnp.asarray([0.0, 1.0, 0.0, 0.0]), (n, 1)))
-    return R.Transition(obs=obs, motion=jnp.arange(n, dtype=jnp.int32) * 7 % 486,
-                        terminate=jnp.arange(n, dtype=jnp.int32) % 2, reward=jnp.linspace(-1.0, 1.0, n),
-                        done=jnp.arange(n) % 3 == 0, next_obs=nxt,
-                        next_valid=jax.random.uniform(ks[4], (n, 486)) < 0.7)
+    return R.random_transitions(jax.random.PRNGKey(seed), n)
 
 
 def _assert_round_trip(got, want):
