@@ -52,7 +52,7 @@ def run(cfg) -> dict:
     dcfg = DQNConfig(max_episode_steps=cfg.max_steps)
     policies = {m.name: tr.compiled(m.variant, dcfg)[2](m.params) for m in methods if m.kind == "learned"}
     sets = ev.settings(cfg.with_errors)
-    jobs = [(p, [(m, st) for m in methods for st in sets if m.kind == "learned" or st[0] == "clean"]) for p in ids]
+    jobs = [(p, [(m, st) for m in methods for st in sets if ev.runs_in(m, st[0])]) for p in ids]
     gifs = sorted((out / "gifs").glob("pile_*.gif"))
     n_gifs = len(gifs)
     try:

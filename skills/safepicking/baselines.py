@@ -5,11 +5,14 @@
 * :func:`heuristic`: 5 IK waypoints of +0.05 m world z (orientation held, IK seeded from the current q, failures
   skipped), each a movej, then home.
 * :func:`rrt_connect`: OMPL RRT-Connect (``skills.planning.plan``) in joint space from the current q to home, 96 %
-  joint ranges, 1 s solve + simplification; obstacles = the floor and the non-target objects at their poses in the
-  state (ground truth: the noise-free setting), the grasped target attached at its pose in the tip frame and
-  allowed to penetrate robot / obstacles by up to d, tried as d = 0, 0.01 .. 0.05 m (the grasped object starts in
-  contact; :class:`TolerantChecker`); the first d that plans wins, all fail -> straight home. The waypoints run as
-  movej in the real physics.
+  joint ranges, 1 s solve + simplification. The planner's world (:func:`planning_checker`) holds what the robot
+  *estimates*: the floor and the non-target objects at the observation's ``*_init`` poses (pose noise and
+  misdetection applied at reset, ``observation.detect``; the true poses up to float32 rounding at noise 0);
+  misdetected objects are left out of its collision world; the grasped target is attached at its estimated pose
+  in the tip frame (the tip pose itself is known), or not at all when the target was misdetected. The attached
+  object may penetrate robot / obstacles by up to d, tried as d = 0, 0.01 .. 0.05 m (the grasped object starts in
+  contact; :class:`TolerantChecker`); robot contacts count at distance 0; the first d that plans wins, all fail
+  -> straight home. The waypoints run as movej in the real physics (true poses).
 
 Each returns a dict: ``metrics`` {translation (m), max_speed (m/s)} of the non-target objects over the whole
 motion (``motion.extraction_metrics``), ``trajectory`` (T, N, 3), ``reached`` (home reached), ``extracted``
@@ -19,10 +22,12 @@ motion (``motion.extraction_metrics``), ``trajectory`` (T, N, 3), ``reached`` (h
 from __future__ import annotations
 
 import jax
+import mujoco
 import numpy as np
 
 from skills import planning as pl
 from skills.safepicking import motion as mo
+from skills.safepicking import observation as ob
 from skills.safepicking.env import Q_HOME, PickingEnv, State
 
 NAIVE_TIMEOUT = 5.0  # s
@@ -80,25 +85,57 @@ class TolerantChecker(pl.CollisionChecker):
         return cols[:1] if first_only else cols
 
 
+def estimated_poses(state: State) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(positions (N, 3) m, quats (N, 4) unit (w, x, y, z), detected (N,) bool)`` of the pile's N objects in the
+    world as observed at reset (the ``*_init`` rows of ``state.obs``, ``observation.decode_poses``)."""
+    o, N = state.obs, len(state.class_ids)
+    pos, quat = ob.decode_poses(o.object_poses_init, o.origin_xy)
+    return (np.asarray(pos, np.float64)[:N], np.asarray(quat, np.float64)[:N],
+            np.asarray(o.object_valid_init, bool)[:N])
+
+
+def planning_checker(env: PickingEnv, state: State, tolerance: float) -> tuple[TolerantChecker, pl.Attachment | None]:
+    """The planner's collision world for the live state (``env.restore`` done): a :class:`TolerantChecker` whose
+    objects sit at :func:`estimated_poses` (misdetected ones have collisions switched off) and the grasped target
+    as an ``Attachment`` at its estimated pose in the tip frame (None when the target was misdetected)."""
+    chk = TolerantChecker(env.model, env.data, tolerance)
+    pos, quat, seen = estimated_poses(state)
+    for s, a in enumerate(env.info.qpos_adr[: len(seen)]):
+        if seen[s]:
+            chk.data.qpos[a : a + 3], chk.data.qpos[a + 3 : a + 7] = pos[s], quat[s]
+        else:
+            g = chk.body_geoms(int(env.info.body_ids[s]))
+            chk.model.geom_contype[g], chk.model.geom_conaffinity[g] = 0, 0
+    mujoco.mj_kinematics(chk.model, chk.data)
+    if not seen[state.target]:
+        return chk, None
+    body = int(env.info.body_ids[state.target])  # a free body: its frame is its qpos pose, set above
+    T_tip_obj = np.linalg.inv(chk.robot.T_world_tip(chk.data)) @ pl.body_pose(chk.data, body)
+    return chk, pl.Attachment(body, T_tip_obj)
+
+
 def rrt_connect(env: PickingEnv, state: State, timeout: float = 1.0, seed: int = 1) -> dict:
-    """RRT-Connect to home with growing penetration tolerance for the held object; straight home if all fail."""
+    """RRT-Connect to home in the estimated world (:func:`planning_checker`) with growing penetration tolerance for
+    the held object; straight home if all fail. Extra keys: planned, tolerance, attached (the target was
+    detected), missed (objects left out of the planner's world)."""
     env.restore(state)
     env.monitor.reset()
-    att = env.suction.attachment(env.data)
     q0 = env.robot.arm_q(env.data)
-    res, tol_used = None, None
+    missed = int((~estimated_poses(state)[2]).sum())
+    res, tol_used, att = None, None, None
     for tol in RRT_TOLERANCES:
-        chk = TolerantChecker(env.model, env.data, tol)
+        chk, att = planning_checker(env, state, tol)
         res = pl.plan(chk, q0, Q_HOME, attached=att, timeout=timeout, seed=seed)
         if res.success:
             tol_used = tol
             break
+    info = {"attached": att is not None, "missed": missed}
     if res is None or not res.success:
         moves = [env.movej(Q_HOME, NAIVE_TIMEOUT)]
-        return _finish(env, state, moves, planned=False, tolerance=None, message=res.message if res else "")
+        return _finish(env, state, moves, planned=False, tolerance=None, message=res.message if res else "", **info)
     moves = [env.movej(q, env.cfg.lift_timeout) for q in res.path[1:]]
     return _finish(env, state, moves, planned=True, tolerance=tol_used, waypoints=int(len(res.path)),
-                   planning_time=res.planning_time)
+                   planning_time=res.planning_time, **info)
 
 
 METHODS = {"naive": naive, "heuristic": heuristic, "rrt_connect": rrt_connect}

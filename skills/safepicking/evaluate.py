@@ -7,9 +7,9 @@ Settings: ``clean`` (noise 0) and, for the pose-error table, noise scale 0.3 wit
 
 Methods: ``naive`` / ``heuristic`` / ``rrt_connect`` (``skills.safepicking.baselines``, run from the reset state)
 and learned policies ``variant:path`` (a ``train_safepicking`` run folder or its ``params.npz``; greedy over the
-IK-valid motions, epsilon 0, flag forced at the last step). The baselines here plan and move with the true poses
-(the observation noise does not reach them), so they run in the ``clean`` setting only; learned policies run in
-every setting.
+IK-valid motions, epsilon 0, flag forced at the last step). Learned policies and ``rrt_connect`` (which plans
+against the observation's estimated poses) run in every setting; ``naive`` and ``heuristic`` do not read the
+observation, so they run in the ``clean`` setting only (:func:`runs_in`).
 
 Metrics per episode (over the whole extraction, non-target objects): ``translation`` (m, summed path length of
 their positions) and ``max_speed`` (m/s, summed per-object peak speed). Summaries keep the piles every method
@@ -33,6 +33,7 @@ NOISE_SCALE = 0.3
 MISS_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
 METRICS = ("translation", "max_speed")
 BASELINES = tuple(bl.METHODS)
+OBSERVING_BASELINES = ("rrt_connect",)  # baselines that use the (noisy) observation
 
 
 def settings(with_errors: bool = True) -> list[tuple[str, float, float]]:
@@ -69,6 +70,11 @@ def parse_methods(specs: Sequence[str]) -> list[Method]:
     if len({m.name for m in out}) != len(out):
         raise ValueError(f"methods must be distinct, got {list(specs)}")
     return out
+
+
+def runs_in(method: Method, setting: str) -> bool:
+    """Whether ``method`` is evaluated in ``setting`` (a name from :func:`settings`)."""
+    return setting == "clean" or method.kind == "learned" or method.kind in OBSERVING_BASELINES
 
 
 class FrameRecorder:

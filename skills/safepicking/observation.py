@@ -63,6 +63,7 @@ __all__ = [
     "Observation",
     "class_one_hot",
     "encode_poses",
+    "decode_poses",
     "init_ee_history",
     "push_ee_history",
     "sample_noise_params",
@@ -167,6 +168,20 @@ def encode_poses(positions: jax.Array, quats: jax.Array, origin_xy: jax.Array) -
     q = geo.quat_canonical(q)
     shift = jnp.concatenate([o, jnp.zeros_like(o[..., :1])], -1)
     return jnp.concatenate([p - shift, q], -1).astype(jnp.float32)
+
+
+def decode_poses(poses: jax.Array, origin_xy: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Inverse of :func:`encode_poses`: world ``positions[..., 3]`` (m) and unit quaternions ``[..., 4]`` (w, x, y,
+    z) of pose rows ``poses[..., 7]`` and ``origin_xy[..., 2]`` (broadcast). Quaternions are normalised (the noise
+    model leaves them unnormalised); an all-zero row (misdetected) gives the identity."""
+    p, o = geo._f(poses, "poses"), geo._f(origin_xy, "origin_xy")
+    geo._check_last(p, (POSE_DIM,), "poses")
+    geo._check_last(o, (2,), "origin_xy")
+    pos = p[..., :3] + jnp.concatenate([o, jnp.zeros_like(o[..., :1])], -1)
+    q = p[..., 3:]
+    n = jnp.linalg.norm(q, axis=-1, keepdims=True)
+    ident = jnp.asarray([1.0, 0.0, 0.0, 0.0], q.dtype)
+    return pos, jnp.where(n > 1e-12, q / jnp.maximum(n, 1e-12), ident)
 
 
 def init_ee_history(ee_pose: jax.Array) -> jax.Array:

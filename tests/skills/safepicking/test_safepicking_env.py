@@ -212,3 +212,68 @@ def test_heightmap_from_points_and_normals_analytic():
     expect = np.array([0.3, 0.0, -1.0]) / np.linalg.norm([0.3, 0.0, -1.0])
     np.testing.assert_allclose(n[5, 5], expect, atol=1e-6)
     assert np.isnan(n[0, 0]).all()
+
+
+def _planner_world(env, state):
+    """(positions, quats, collidable) of the pile's objects in the RRT planner's world, and its attachment."""
+    env.restore(state)
+    chk, att = bl.planning_checker(env, state, 0.0)
+    bodies = [int(b) for b in env.info.body_ids[: len(state.class_ids)]]
+    on = [bool(chk.model.geom_contype[chk.body_geoms(b)].any() or chk.model.geom_conaffinity[chk.body_geoms(b)].any())
+          for b in bodies]
+    return chk.data.xpos[bodies].copy(), chk.data.xquat[bodies].copy(), np.array(on), att, chk
+
+
+def _same_rotation(q1, q2, atol):
+    np.testing.assert_allclose(np.abs((q1 * q2).sum(-1)), 1.0, atol=atol)
+
+
+def test_rrt_connect_plans_against_estimated_poses(env, episode):
+    pile, key, state, obs = episode
+    bodies = env.info.body_ids[: len(state.class_ids)]
+    # no noise: the planner sees the true poses and the true grasp
+    pos, quat, on, att, chk = _planner_world(env, state)
+    np.testing.assert_allclose(pos, env.data.xpos[bodies], atol=1e-6)
+    _same_rotation(quat, env.data.xquat[bodies], 1e-6)
+    assert on.all() and att is not None
+    np.testing.assert_allclose(att.T_cup_obj, env.suction.attachment(env.data).T_cup_obj, atol=1e-5)
+    vis = np.asarray(pile.visibility)
+    others = [i for i in range(len(vis)) if i != state.target]
+    cfg0 = env.cfg
+    try:
+        # pose errors (scale 0.3) and a miss threshold in the issue's range that misses an object where one is
+        # less visible than 0.5 (else 0.2); the same key gives the same target and grasp
+        miss = 0.5 if (vis[others] < 0.5).any() and vis[state.target] >= 0.5 else 0.2
+        env.cfg = dataclasses.replace(cfg0, noise_scale=0.3, miss_threshold=miss)
+        s2, o2 = env.reset(pile, key)
+        assert s2.target == state.target
+        pos, quat, on, att, chk = _planner_world(env, s2)
+        seen = vis >= miss
+        np.testing.assert_array_equal(on, seen)
+        rows = np.asarray(o2.object_poses_init)[: len(vis)]  # recomputed from the observation's rows
+        est_pos = rows[:, :3] + np.r_[np.asarray(o2.origin_xy), 0.0]
+        est_q = rows[:, 3:] / np.linalg.norm(rows[:, 3:], axis=-1, keepdims=True)
+        np.testing.assert_allclose(pos[seen], est_pos[seen], atol=1e-6)
+        _same_rotation(quat[seen], est_q[seen], 1e-6)
+        assert np.abs(pos[seen] - env.data.xpos[bodies][seen]).max() > 1e-4  # not the true poses
+        T_est = np.eye(4)
+        T_est[:3, :3] = np.asarray(geo.quat_to_mat(est_q[state.target]))
+        T_est[:3, 3] = est_pos[state.target]
+        np.testing.assert_allclose(att.T_cup_obj, np.linalg.inv(env.robot.T_world_tip(env.data)) @ T_est, atol=1e-5)
+        out = bl.rrt_connect(env, s2)
+        assert out["attached"] and out["missed"] == int((~seen).sum())
+        assert np.isfinite(out["metrics"]["translation"]) and out["reached"]
+        # a misdetected non-target object (its row zeroed and invalid, as observation.detect does): left out
+        j = others[0]
+        o4 = dataclasses.replace(o2, object_valid_init=o2.object_valid_init.at[j].set(False),
+                                 object_poses_init=o2.object_poses_init.at[j].set(0.0))
+        pos4, _, on4, att4, _ = _planner_world(env, dataclasses.replace(s2, obs=o4))
+        assert not on4[j] and on4[state.target] and att4 is not None
+        np.testing.assert_allclose(np.delete(pos4, j, 0), np.delete(pos, j, 0), atol=1e-9)
+        # a misdetected target: nothing attached, and the planner does not see it at all
+        env.cfg = dataclasses.replace(cfg0, noise_scale=0.3, miss_threshold=float(vis[state.target]) + 1e-3)
+        s3, _ = env.reset(pile, key)
+        _, _, on, att, _ = _planner_world(env, s3)
+        assert att is None and not on[state.target]
+    finally:
+        env.cfg = cfg0

@@ -149,3 +149,19 @@ def test_key_determinism():
     args = (k2, a.object_labels, a.object_poses, a.grasp_flags, a.object_valid, jnp.linspace(0, 1, 8), 2.0, 0.5)
     for x, y in zip(O.detect(*args), jax.jit(O.detect)(*args)):
         np.testing.assert_allclose(x, y, atol=1e-6)
+
+
+def test_decode_poses_inverts_encode_and_normalises():
+    k1, k2 = jax.random.split(jax.random.PRNGKey(4))
+    pos = jax.random.uniform(k1, (3, 8, 3), minval=0.2, maxval=0.8)
+    q = jax.random.normal(k2, (3, 8, 4))
+    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    origin = jnp.asarray([[0.5, -0.1], [0.4, 0.0], [0.6, 0.1]])
+    rows = O.encode_poses(pos, q, origin[:, None, :])
+    p2, q2 = jax.jit(O.decode_poses)(rows, origin[:, None, :])
+    np.testing.assert_allclose(p2, pos, atol=1e-6)
+    np.testing.assert_allclose(np.abs((np.asarray(q2) * np.asarray(q)).sum(-1)), 1.0, atol=1e-6)  # same rotation
+    _, q3 = O.decode_poses(rows.at[..., 3:].multiply(1.3), origin[:, None, :])  # unnormalised (noise) -> unit
+    np.testing.assert_allclose(np.linalg.norm(q3, axis=-1), 1.0, atol=1e-6)
+    _, q0 = O.decode_poses(jnp.zeros((7,)), jnp.zeros((2,)))  # a misdetected (zero) row
+    np.testing.assert_array_equal(q0, [1.0, 0.0, 0.0, 0.0])
