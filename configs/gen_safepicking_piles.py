@@ -21,3 +21,5 @@ class Config(config.Config):
     bin_height: float
     speed_threshold: float
     nthread: int
+    backend: Literal["auto", "mujoco", "mjx"]
+    mjx_collision: Literal["auto", "grouped", "mjx", "warp"]

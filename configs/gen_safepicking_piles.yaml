@@ -10,3 +10,5 @@ bin_half_size: [0.2, 0.2]   # m, inner half extents of the temporary bin (0.4 x 
 bin_height: 0.25            # m
 speed_threshold: 0.01       # m/s, a pile is settled below this
 nthread: 0                  # native MuJoCo threads; 0 = all CPU cores
+backend: mujoco             # mujoco (native, all CPU cores) | mjx (jit + vmap, GPU) | auto (the measured faster one here)
+mjx_collision: auto         # mjx: auto (warp if warp-lang imports, else grouped) | grouped | mjx | warp

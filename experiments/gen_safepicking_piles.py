@@ -7,6 +7,10 @@ settled on native MuJoCo, the bin removed and settled again, top-down visibility
 layout (``piles_{k:05d}.npz`` shards of ``sim.piles.PileResult`` arrays with the object-class ids, + ``manifest.json``);
 shards are written atomically and a rerun with the same arguments continues with the missing ones. Read them with
 ``skills.safepicking.piles.load_piles(out, ids)``.
+
+``backend`` (mujoco | mjx | auto) and ``mjx_collision`` (auto | grouped | mjx | warp) choose the physics through
+``sim.backends.resolve`` (mjx on a GPU: ``backend=mjx mjx_collision=warp``); each shard's manifest record names the
+implementation it ran on. The default is native MuJoCo on all CPU cores.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from __future__ import annotations
 import dataclasses
 import time
 
-from experiments import harness
+from experiments import gen_piles, harness
 from sim import scene
 from skills.safepicking import piles as sp
 
@@ -30,9 +34,14 @@ def run(cfg) -> dict:
     params = dataclasses.replace(
         sp.DEFAULT_PARAMS, objects_per_pile=cfg.objects_per_pile, speed_threshold=cfg.speed_threshold,
         bin=scene.BinSpec(half_size=tuple(float(v) for v in cfg.bin_half_size), height=cfg.bin_height))
+    if cfg.backend in ("auto", "mjx") and cfg.mjx_collision in ("auto", "warp"):
+        from sim.backends.warp import leave_gpu_memory_for_warp
+
+        leave_gpu_memory_for_warp()  # before JAX's first device use (as gen_piles)
     t0 = time.perf_counter()
     out = sp.generate_to_folder(cfg.out, cfg.n, cfg.objects, cfg.objects_dir, cfg.seed, cfg.batch, params,
-                                nthread=cfg.nthread or None)
+                                nthread=cfg.nthread or None, backend=cfg.backend,
+                                impl=gen_piles.mjx_impl(cfg.mjx_collision), options=gen_piles.backend_options(cfg))
     m = sp.manifest(out)["items"]
     summary = {"out": str(out), "piles": sum(v["count"] for v in m.values()),
                "stable": sum(v["stable"] for v in m.values()), "seconds": time.perf_counter() - t0}

@@ -43,6 +43,7 @@ from typing import Iterable
 
 import numpy as np
 
+from sim import backends
 from sim import io as sio
 from sim import objects as sobj
 from sim import piles, scene
@@ -123,35 +124,43 @@ def sample_specs(oset, copies, ids: Iterable[int], seed: int, params: piles.Pile
 
 
 def generate(oset, ids: Iterable[int], seed: int = 0, params: piles.PileParams = DEFAULT_PARAMS,
-             render: bool = True, nthread: int | None = None, generator=None) -> piles.PileResult:
-    """Settle piles ``ids`` (native MuJoCo) and measure them; class ids folded back to ``oset`` ids."""
+             render: bool = True, nthread: int | None = None, generator=None, backend: str = "native") -> piles.PileResult:
+    """Settle piles ``ids`` and measure them; class ids folded back to ``oset`` ids. ``backend``: a resolved
+    implementation (``sim.backends.Impl`` name: "native" | "jax" | "warp"; ``sim.backends.resolve`` maps "auto" /
+    "mjx" onto them)."""
     ids = list(ids)
     gen = generator or piles.PileGenerator(copies_set(oset, params.objects_per_pile), params)
-    res = gen.run(sample_specs(oset, gen.object_set, ids, seed, params), backend="mujoco", render=render, nthread=nthread)
+    res = gen.run(sample_specs(oset, gen.object_set, ids, seed, params), backend=backend, render=render, nthread=nthread)
     return dataclasses.replace(res, class_ids=(res.class_ids % COPY_STRIDE).astype(np.int32))
 
 
 def generate_to_folder(out, n: int, set_name: str = "primitives", objects_dir: str | None = None, seed: int = 0,
                        batch: int = 32, params: piles.PileParams = DEFAULT_PARAMS,
-                       nthread: int | None = None) -> pathlib.Path:
+                       nthread: int | None = None, backend: str = "mujoco", impl: str = "auto",
+                       options: backends.Options = backends.Options()) -> pathlib.Path:
     """Piles 0..n-1 into ``out`` as gen_piles shards (resumable: recorded shards are skipped; CLI:
-    ``experiments/gen_safepicking_piles.py``)."""
+    ``experiments/gen_safepicking_piles.py``). ``backend`` "mujoco" | "mjx" | "auto" and MJX ``impl`` "auto" |
+    "jax" | "warp" go through ``sim.backends.resolve``; each shard's record names the implementation it ran on."""
+    from sim.piles.rates import GPU_FASTER
+
     out = pathlib.Path(out)
     oset = object_set(set_name, objects_dir)
     meta = {"kind": "safepicking_piles", "set": set_name, "ids": list(oset.ids), "seed": int(seed), "batch": int(batch),
             "objects_per_pile": params.objects_per_pile, "bin_half_size": list(params.bin.half_size),
             "bin_height": params.bin.height, "speed_threshold": params.speed_threshold}
     shards = sio.ShardedOutput(out, meta)
-    gen = None
+    gen, resolved = None, None
     for k in range(-(-n // batch)):
         key = f"piles_{k:05d}.npz"
         ids = range(k * batch, min(n, (k + 1) * batch))
         if (shards.items.get(key) or {}).get("count", 0) >= len(ids) and (out / key).exists():
             continue
-        gen = gen or piles.PileGenerator(copies_set(oset, params.objects_per_pile), params)
-        res = generate(oset, ids, seed, params, nthread=nthread, generator=gen)
+        resolved = resolved or backends.resolve(backend, impl, gpu_faster=GPU_FASTER)
+        gen = gen or piles.PileGenerator(copies_set(oset, params.objects_per_pile), params, options)
+        res = generate(oset, ids, seed, params, nthread=nthread, generator=gen, backend=resolved.impl)
         sio.atomic_save_npz(out / key, **res.arrays())
-        shards.add(key, {"start": ids.start, "count": len(ids), "stable": int(res.stable.sum())})
+        shards.add(key, {"start": ids.start, "count": len(ids), "stable": int(res.stable.sum()),
+                         "backend": backends.Impl(resolved.impl).value})
     return out
 
 
