@@ -19,7 +19,8 @@ Tasks (``tasks``), written to ``out``: ``summary.json`` (rows + the hardware rec
   ``replay_gb_design`` = the buffer at the design's 50,000 transitions.
 * ``eval``: seconds per episode of the evaluation protocol (``evaluate.run_episode``, reset included) for every
   method of ``eval.methods`` (baselines; variants run with freshly initialised parameters: same work as trained
-  ones up to episode length) in every setting it runs in (``evaluate.runs_in``) on ``eval.piles`` piles, and the
+  ones up to episode length) in every setting it runs in (``evaluate.runs_in``) on the first ``eval.piles`` piles
+  that reset (after one untimed episode: compilation), and the
   projected time of the full table: ``eval.table_piles`` piles x those episodes, serial and spread over every core.
 """
 
@@ -292,17 +293,20 @@ def bench_eval(cfg, piles: dict, ids: list) -> list[dict]:
             for sname, noise, miss in ev.settings(True):
                 if not ev.runs_in(m, sname):
                     continue
-                secs, skipped, first = [], 0, True
-                for p in ids[: cfg.eval.piles] * (2 if m.kind == "learned" else 1):
+                secs, skipped, warm = [], 0, True
+                for p in ids:  # the first eval.piles piles that reset (piles without a valid target are counted)
                     t0 = time.perf_counter()
                     rec = ev.run_episode(env, piles[p], m, noise, miss, policy, T)
-                    if first and m.kind == "learned":  # first learned episode compiles the policy: untimed
-                        first = False
-                        continue
                     if rec["skipped"]:
                         skipped += 1
+                    elif warm:  # the first episode compiles (IK, policy): untimed, then the same pile again
+                        warm, t1 = False, time.perf_counter()
+                        ev.run_episode(env, piles[p], m, noise, miss, policy, T)
+                        secs.append(time.perf_counter() - t1)
                     else:
                         secs.append(time.perf_counter() - t0)
+                    if len(secs) >= cfg.eval.piles:
+                        break
                 rows.append({"task": "eval", "impl": m.name, "setting": sname, "episodes": len(secs),
                              "skipped": skipped, "s_per_episode": float(np.mean(secs)) if secs else None})
     finally:
@@ -340,13 +344,15 @@ def run(cfg) -> dict:
     t_start = time.perf_counter()
     piles, ids = load_or_generate_piles(cfg.piles, cfg.out, train_range=False)
     rows = []
+    say = lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", flush=True)  # noqa: E731
+    say(f"{len(ids)} piles")
     if "env" in cfg.tasks:
         mod = batched_module(cfg.batched.module)
         motions = np.random.default_rng(cfg.env.seed).integers(0, 486, (cfg.env.episodes, cfg.env.max_steps))
         job = EnvJob(_folder(cfg), cfg.piles.objects, tuple(ids), motions, cfg.env.seed, mod is not None)
         native, recs = bench_native(job, cfg.env.workers, cfg.env.timeout_s)
         rows.append(native)
-        print(harness.table([native], COLS[:13]), flush=True)
+        say(f"native env: {harness.fmt(native['steps_per_s'])} steps/s on {native['workers']} workers")
         if mod is None:
             rows.append({"task": "env", "impl": "batched", "status": f"not available ({cfg.batched.module} does not "
                                                                      "import)"})
@@ -358,9 +364,10 @@ def run(cfg) -> dict:
     if "learner" in cfg.tasks:
         for v in cfg.learner.variants:
             rows.append(bench_learner(v, cfg.learner))
-            print(f"learner {v}: {rows[-1]['updates_per_s']:.4g} updates/s", flush=True)
+            say(f"learner {v}: {harness.fmt(rows[-1]['updates_per_s'])} updates/s")
     if "eval" in cfg.tasks:
         rows += bench_eval(cfg, piles, ids)
+        say(f"eval: full table projected {harness.fmt(rows[-1]['wall_s'])} s serial")
     cols = [c for c in COLS if any(c in r for r in rows)]
     text = harness.table(rows, cols)
     summary = {"rows": rows, "hardware": harness.hardware(), "config": cfg.to_dict(),
