@@ -16,7 +16,7 @@ When a batch holds the same slot twice, :func:`update_priorities` keeps one of t
 
 Storage layout (the authors' scale: 50,000 transitions of 128 x 128 heightmaps). A buffer initialised from a
 :class:`Transition` of ``observation.Observation`` s stores it compactly (:class:`StoredTransition`): the heightmap
-once per transition at float16 (|error| <= 2^-11 |h|, i.e. <= 0.25 mm below 0.55 m), the target mask bit-packed
+once per transition at float16 (|error| <= 2^-11 |h|: <= 0.27 mm up to 0.55 m), the target mask bit-packed
 (uint8, 8 cells a byte), and of ``next_obs`` only the fields a step changes (``observation.STEP_FIELDS``: current
 object poses and the ee history) -- heightmap, mask, labels, flags, ``*_init`` and origin are static per episode,
 so ``next_obs`` shares them with ``obs`` (:func:`check_static` verifies this on concrete inputs). :func:`add_batch`
