@@ -63,12 +63,14 @@ __all__ = [
     "Observation",
     "class_one_hot",
     "encode_poses",
+    "decode_poses",
     "init_ee_history",
     "push_ee_history",
     "sample_noise_params",
     "detect",
     "make_observation",
     "update_observation",
+    "STEP_FIELDS",
     "random_observation",
 ]
 
@@ -168,6 +170,20 @@ def encode_poses(positions: jax.Array, quats: jax.Array, origin_xy: jax.Array) -
     return jnp.concatenate([p - shift, q], -1).astype(jnp.float32)
 
 
+def decode_poses(poses: jax.Array, origin_xy: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Inverse of :func:`encode_poses`: world ``positions[..., 3]`` (m) and unit quaternions ``[..., 4]`` (w, x, y,
+    z) of pose rows ``poses[..., 7]`` and ``origin_xy[..., 2]`` (broadcast). Quaternions are normalised (the noise
+    model leaves them unnormalised); an all-zero row (misdetected) gives the identity."""
+    p, o = geo._f(poses, "poses"), geo._f(origin_xy, "origin_xy")
+    geo._check_last(p, (POSE_DIM,), "poses")
+    geo._check_last(o, (2,), "origin_xy")
+    pos = p[..., :3] + jnp.concatenate([o, jnp.zeros_like(o[..., :1])], -1)
+    q = p[..., 3:]
+    n = jnp.linalg.norm(q, axis=-1, keepdims=True)
+    ident = jnp.asarray([1.0, 0.0, 0.0, 0.0], q.dtype)
+    return pos, jnp.where(n > 1e-12, q / jnp.maximum(n, 1e-12), ident)
+
+
 def init_ee_history(ee_pose: jax.Array) -> jax.Array:
     """History ``[..., 5, 7]`` holding only ``ee_pose[..., 7]`` (newest last, zeros before)."""
     ee_pose = jnp.asarray(ee_pose, jnp.float32)
@@ -241,6 +257,9 @@ def make_observation(key: jax.Array, class_ids: jax.Array, positions: jax.Array,
     obs = Observation(labels, poses, flags, valid, l0, p0, f0, v0, ee, jnp.asarray(heightmap, jnp.float32),
                       jnp.asarray(maskmap), origin)
     return obs.check()
+
+
+STEP_FIELDS = ("object_poses", "ee_poses")  # the only fields update_observation changes; the rest are per episode
 
 
 def update_observation(obs: Observation, positions: jax.Array, quats: jax.Array, tip_pos: jax.Array,
