@@ -1,0 +1,472 @@
+"""ReorientBot's planners (authors' design, sections 3 "Inference", 4 and 5): the learned planner and the heuristic
+baseline, with the native MuJoCo execution of the reorientation and of the final pick-and-place into the shelf.
+
+Scene (:class:`ReorientScene`): the task's table, pile (``skills.reorientbot.tasks``), the shelf with its tiled copies
+(``shelf.add_shelf_to_spec``, static) and the Panda with the task's suction tool and one suction weld per pile object,
+stepped by ``skills.execution.Executor``.
+
+Learned (:func:`learned_candidates`, design section 3 "Inference"): pile grasps from the wrist depth image (32) and
+goal-side grasps (32); the pose model scores every valid reorientation candidate (10 x 8 x 512, pre-checked) x goal
+grasp in one batched call (``scorers.score_reorient_poses``); ``scorers.select_poses`` keeps <= 1000 above the first
+threshold leaving > 100; the waypoint model scores pile grasps x those poses; the top ``top_per_grasp`` (3) poses per
+grasp (96 candidates) are planned in score order (product of the three probabilities).
+
+Heuristic (:func:`heuristic_candidates`, design section 5): the goal grasp nearest the centroid of the goal-visible
+points; one spot (0.5, -0.5) with the canonical orientation at 16 yaws resting 1 mm above the table; a pose is kept if
+the object there collides with nothing and the goal grasp's normal, projected horizontally, is within 45 deg of -X;
+up to 3 random pile grasps (of 100) per kept pose.
+
+Reorientation plan (:func:`plan_reorient`, the design's ``plan_reorient``; batched IK over all candidates, then OMPL in
+order): grasp IK (yaw free) and a 1 cm press, pre-grasp ``pregrasp`` back along the normal, the attached-object IK
+at the reorientation pose, lift ``lift`` (world z) and pre-place ``preplace_height`` above it; RRT-Connect home ->
+pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place configuration.
+Execution (:func:`execute_reorient`): free motion at ``free_speed`` (2.4 rad/s), approach until suction engages,
+lift, transport + place at ``transport_speed`` (1.2 rad/s), release, settle ``settle`` (2 s), retreat.
+Pick-and-place (:func:`pick_and_place`, ``plan_place``): per goal grasp on the settled object: grasp / pre-grasp
+(10 cm back) / lift IK, the tip at pre-place and goal with the object; RRT to pre-grasp and for the transport, a
+straight insertion; wait 1 s, release, retreat.
+
+Success (:func:`adds_auc`): nearest-neighbour distances between the class's surface points at the goal and at the
+achieved pose (symmetric, ADD-S style); AUC over thresholds 0-10 cm in 50 steps > 0.9.
+
+Where this differs from the design: the cup's 1 mm creep is a straight approach stopped when suction engages;
+collision checks use MuJoCo contacts (``skills.planning``) rather than PyBullet's per-pair distances; the
+insertion is one densely checked straight joint motion instead of 5 IK'd poses; the robot retreats to home
+before the pick-and-place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import jax
+import mujoco
+import numpy as np
+import scipy.spatial
+
+from sim import robot as rb
+from sim import scene as sim_scene
+from skills import kinematics as kin
+from skills import planning as pl
+from skills.execution import Executor
+from skills.reorientbot import grasps as gr
+from skills.reorientbot import reorient_poses as rp
+from skills.reorientbot import scorers as sc
+from skills.reorientbot import shelf
+from skills.reorientbot import tasks as tk
+from skills.suction import Suction
+
+METHODS = ("learned", "heuristic")
+
+
+@dataclasses.dataclass(frozen=True)
+class PlannerParams:
+    """Planner settings (m, rad, s)."""
+
+    n_pile_grasps: int = 32  # learned; the heuristic draws from 100
+    n_goal_grasps: int = 32  # learned pose scoring; the pick-and-place tries up to 20
+    top_per_grasp: int = 3
+    max_plans: int = 96  # reorientation candidates planned at most
+    rrt_timeout: float = 1.0
+    simplify_time: float = 0.2
+    pregrasp: float = 0.10
+    press: float = 0.01
+    lift: float = 0.2
+    preplace_height: float = 0.1
+    free_speed: float = 2.4
+    transport_speed: float = 1.2
+    approach_speed: float = 0.3
+    settle: float = 2.0
+    heuristic_spot: tuple[float, float] = (0.5, -0.5)
+    heuristic_yaws: int = 16
+    heuristic_grasps_per_pose: int = 3
+    place_grasps: int = 20
+    max_length: float = 4.5  # rad, pitcher transport paths longer than this are discarded (design)
+    auc_threshold: float = 0.9
+    ik_batch: int = 32
+
+
+# ---------------------------------------------------------------------------------------------------------- scene
+
+
+class ReorientScene:
+    """The live scene of one task (module doc): ``model``, ``data``, ``info``, ``robot``, ``suction``, ``exec``,
+    ``kp`` (IK params), ``target_body``, ``layout`` (shelf), ``obj`` (target class)."""
+
+    def __init__(self, task: tk.Task, oset, params: tk.TaskParams, seed: int = 0):
+        if task.status != 0:
+            raise ValueError(f"task of seed {task.seed} has status {tk.STATUS[task.status]!r}: nothing to plan")
+        classes = [oset.by_id(int(c)) for c in task.pile_class_ids]
+        spec, slots = sim_scene.scene_spec(classes, visual=True)
+        g = spec.worldbody.add_geom()
+        g.name, g.type = "table", mujoco.mjtGeom.mjGEOM_BOX
+        g.size = [0.45, 0.8, params.table_z / 2]
+        g.pos = [0.6, -0.1, params.table_z / 2]
+        g.rgba, g.group = [0.7, 0.6, 0.5, 1.0], 2
+        self.obj = oset.by_id(task.class_id)
+        self.layout = shelf.shelf_layout(self.obj, task.face_name, key=jax.random.PRNGKey(int(task.seed)))
+        shelf.add_shelf_to_spec(spec, self.layout, self.obj, ghost=False)
+        rb.add_robot(spec, tool=params.tool)
+        rb.add_suction_welds(spec, [f"obj_{s}" for s in range(len(classes))])
+        self.model, self.info = sim_scene.compile_scene(spec, slots)
+        self.data = mujoco.MjData(self.model)
+        P = task.pile_poses
+        sim_scene.set_object_poses(self.model, self.data, self.info, P[:, 3:], P[:, :3])
+        rb.set_initial_arm_qpos(self.model, self.data, rb.Q_HOME)
+        mujoco.mj_forward(self.model, self.data)
+        self.robot = rb.RobotIndex.from_model(self.model)
+        self.suction = Suction(self.model, self.robot)
+        self.exec = Executor(self.model, self.data, self.suction, np.random.default_rng(seed), clearance=0.0)
+        self.kp = kin.make_params(params.tool, range_fraction=pl.PLANNING_RANGE_FRACTION)
+        self.target_body = int(self.info.body_ids[task.target])
+        self.target_adr = int(self.info.qpos_adr[task.target])
+        self.task, self.params, self.oset = task, params, oset
+        self.key = jax.random.PRNGKey(seed)
+
+    def next_key(self):
+        self.key, k = jax.random.split(self.key)
+        return k
+
+    def target_pose(self) -> np.ndarray:
+        return np.array(self.data.qpos[self.target_adr : self.target_adr + 7])
+
+    def wrist_depth(self):
+        K, T = tk.wrist_camera(self.params)
+        W, H = self.params.camera_size
+        depth, gid = gr.raycast_depth(self.model, self.data, K, T, W, H, groups=(1, 2))
+        mask = (gid >= 0) & (self.info.geom_slot[np.maximum(gid, 0)] == self.task.target)
+        return depth, mask, K, T
+
+    def ik(self, T, q_seed, free_axis: bool, batch: int) -> tuple[np.ndarray, np.ndarray]:
+        keys = jax.random.split(self.next_key(), kin.n_chunks(len(T), batch))
+        r = kin.ik_fixed_batch(self.kp, np.asarray(T, np.float32), keys, np.asarray(q_seed, np.float32),
+                               batch_size=batch, free_axis=free_axis)
+        return np.asarray(r.q, np.float64), np.asarray(r.success)
+
+    def tip_of(self, q) -> np.ndarray:
+        return np.asarray(kin.tip_pose(self.kp, np.asarray(q, np.float32)), np.float64)
+
+    def checker(self) -> pl.CollisionChecker:
+        self.exec.checker.sync(self.data)
+        return self.exec.checker
+
+
+def _up(T, h):
+    T = np.array(T, np.float64)
+    T[..., 2, 3] += h
+    return T
+
+
+def adds_auc(points: np.ndarray, pose_goal, pose_achieved, max_threshold: float = 0.1, steps: int = 50) -> float:
+    """AUC (0-1) of the nearest-neighbour distances between ``points`` (N, 3, object frame) at the two poses (7,)
+    over thresholds ``linspace(0, max_threshold, steps)`` (the design's success criterion)."""
+    Tg, Ta = gr.pose_matrix(pose_goal), gr.pose_matrix(pose_achieved)
+    a = points @ Tg[:3, :3].T + Tg[:3, 3]
+    b = points @ Ta[:3, :3].T + Ta[:3, 3]
+    d, _ = scipy.spatial.cKDTree(b).query(a)
+    t = np.linspace(0.0, max_threshold, steps)
+    return float(np.mean(d[None] < t[:, None]))
+
+
+# ---------------------------------------------------------------------------------------------------- candidates
+
+
+def _grasp_feature(points_obj, normals_obj) -> np.ndarray:
+    return np.concatenate([points_obj, points_obj - normals_obj], 1).astype(np.float32)  # tool z = inward normal
+
+
+def learned_candidates(scene: ReorientScene, pose_params, waypoint_params, heightmap, p: PlannerParams,
+                       rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """(grasp points (K, 3) world, normals (K, 3), reorient poses (K, 7), info) in planning order (module doc)."""
+    from skills.reorientbot import labels as lb
+
+    task = scene.task
+    depth, mask, K, T_wc = scene.wrist_depth()
+    pg = gr.pile_grasps(depth, mask, K, T_wc, rng, gr.GraspParams(n_max=p.n_pile_grasps), class_id=task.thesis_id)
+    gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
+                        dataclasses.replace(gr.GOAL_PARAMS, n_max=p.n_goal_grasps))
+    poses = lb.reorient_candidates(task, scene.oset, scene.params, 10**9, rng)
+    info = {"n_pile_grasps": len(pg), "n_goal_grasps": len(gg), "n_poses": len(poses)}
+    if len(pg) == 0 or len(gg) == 0 or len(poses) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 7)), info
+    onehot = sc.class_one_hot(task.thesis_id)
+    init = np.asarray(task.init_pose, np.float32)
+    s_pose = sc.score_reorient_poses(pose_params, heightmap, onehot, init, _grasp_feature(gg.points, gg.normals),
+                                     poses.astype(np.float32))
+    idx, ok = sc.select_poses(s_pose, jax.random.PRNGKey(int(rng.integers(2**31))))
+    sel = np.asarray(idx)[np.asarray(ok)]
+    Tinv = np.linalg.inv(gr.pose_matrix(task.init_pose))
+    gp_o = pg.points @ Tinv[:3, :3].T + Tinv[:3, 3]
+    gn_o = pg.normals @ Tinv[:3, :3].T
+    score, _, _ = sc.score_waypoints(waypoint_params, heightmap, onehot, init, _grasp_feature(gp_o, gn_o),
+                                     poses[sel].astype(np.float32))
+    score = np.asarray(score)  # (G, n)
+    k = min(p.top_per_grasp, score.shape[1])
+    top = np.argsort(-score, axis=1)[:, :k]  # (G, k)
+    gi = np.repeat(np.arange(len(pg)), k)
+    pi = top.reshape(-1)
+    s = score[gi, pi]
+    order = np.argsort(-s, kind="stable")[: p.max_plans]
+    info.update(n_selected=int(len(sel)), best_score=float(s.max()) if len(s) else 0.0)
+    return pg.points[gi[order]], pg.normals[gi[order]], poses[sel][pi[order]], info
+
+
+def heuristic_goal_grasp(gg: gr.GraspSet) -> tuple[np.ndarray, np.ndarray]:
+    """The goal-visible point nearest the centroid of them all and its outward normal (object frame)."""
+    i = int(np.argmin(np.linalg.norm(gg.points - gg.points.mean(0), axis=1)))
+    return gg.points[i], gg.normals[i]
+
+
+def heuristic_poses(scene: ReorientScene, normal_obj: np.ndarray, p: PlannerParams) -> tuple[np.ndarray, int]:
+    """(kept poses (M, 7), tried): the design's one spot x ``heuristic_yaws`` upright yaws, collision-free, with the
+    goal-grasp normal within 45 deg of -X (horizontal projection)."""
+    verts = shelf.object_vertices(scene.obj)
+    q0 = shelf.canonical_quaternion(scene.obj.class_id, verts)
+    out = []
+    m = scene.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = scene.data.qpos
+    for k in range(p.heuristic_yaws):
+        a = 2 * np.pi * k / p.heuristic_yaws
+        qz = np.array([np.cos(a / 2), 0, 0, np.sin(a / 2)])
+        q = np.empty(4)
+        mujoco.mju_mulQuat(q, qz, np.asarray(q0, np.float64))
+        z = float(rp.rest_heights(verts.astype(np.float32), q[None].astype(np.float32), scene.params.table_z)[0])
+        pose = np.array([*p.heuristic_spot, z + 0.001, *q])
+        n = gr.pose_matrix(pose)[:3, :3] @ normal_obj
+        h = n[:2] / max(np.linalg.norm(n[:2]), 1e-9)
+        if np.linalg.norm(n[:2]) < 1e-6 or h @ np.array([-1.0, 0.0]) < np.cos(np.pi / 4):
+            continue
+        d.qpos[scene.target_adr : scene.target_adr + 7] = pose
+        mujoco.mj_forward(m, d)
+        hit = any(scene.target_body in (m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]) and c.dist < 0
+                  for c in d.contact[: d.ncon])
+        if not hit:
+            out.append(pose)
+    return np.array(out).reshape(-1, 7), p.heuristic_yaws
+
+
+def heuristic_candidates(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator):
+    """(grasp points, normals, poses, info) of the heuristic in planning order (module doc)."""
+    task = scene.task
+    depth, mask, K, T_wc = scene.wrist_depth()
+    pg = gr.pile_grasps(depth, mask, K, T_wc, rng, gr.GraspParams(n_max=100), class_id=task.thesis_id)
+    gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
+                        dataclasses.replace(gr.GOAL_PARAMS, n_max=p.place_grasps))
+    info = {"n_pile_grasps": len(pg), "n_goal_grasps": len(gg)}
+    if len(pg) == 0 or len(gg) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 7)), info
+    _, n_obj = heuristic_goal_grasp(gg)
+    poses, _ = heuristic_poses(scene, n_obj, p)
+    info["n_poses"] = len(poses)
+    P, N, R = [], [], []
+    for pose in poses:
+        j = rng.choice(len(pg), min(p.heuristic_grasps_per_pose, len(pg)), replace=False)
+        P.append(pg.points[j]), N.append(pg.normals[j]), R.append(np.repeat(pose[None], len(j), 0))
+    if not P:
+        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 7)), info
+    return np.concatenate(P), np.concatenate(N), np.concatenate(R), info
+
+
+# ---------------------------------------------------------------------------------------------------- planning
+
+
+def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams) -> tuple[dict | None, dict]:
+    """The first candidate (in the given order) with a full reorientation plan (module doc). Returns (plan or None,
+    counts {"ik": candidates passing the IK and collision checks, "rrt": RRT-Connect queries})."""
+    n = len(points)
+    counts = {"candidates": n, "ik": 0, "rrt": 0}
+    if n == 0:
+        return None, counts
+    B = p.ik_batch
+    T_g = gr.tip_poses(points, normals)
+    q_g, ok = scene.ik(T_g, rb.Q_HOME, True, B)
+    T_tip = scene.tip_of(q_g)
+    T_press = T_tip.copy()
+    T_press[:, :3, 3] += p.press * T_tip[:, :3, 2]
+    T_pre = T_tip.copy()
+    T_pre[:, :3, 3] -= p.pregrasp * T_tip[:, :3, 2]
+    q_press, ok_press = scene.ik(T_press, q_g, False, B)
+    q_pre, ok_pre = scene.ik(T_pre, q_g, False, B)
+    T_obj_tip = np.linalg.inv(gr.pose_matrix(scene.task.init_pose))[None] @ T_tip
+    T_place = gr.pose_matrix(poses) @ T_obj_tip
+    q_pl, ok_pl = scene.ik(T_place, q_g, False, B)
+    q_post, ok_post = scene.ik(_up(T_tip, p.lift), q_g, False, B)
+    q_pp, ok_pp = scene.ik(_up(T_place, p.preplace_height), q_pl, False, B)
+    ok = ok & ok_press & ok_pre & ok_pl & ok_post & ok_pp
+    ck = scene.checker()
+    contact = [(scene.robot.cup_body, scene.target_body)]
+    table = [(scene.target_body, 0)]
+    for s in np.flatnonzero(ok):
+        att = pl.Attachment(scene.target_body, np.linalg.inv(T_obj_tip[s]))
+        if not (ck.is_valid(q_g[s], None, contact) and ck.is_valid(q_pre[s]) and ck.is_valid(q_pl[s], att, table)
+                and ck.is_valid(q_post[s], att) and ck.is_valid(q_pp[s], att)):
+            continue
+        counts["ik"] += 1
+        counts["rrt"] += 1
+        r1 = pl.plan(ck, rb.Q_HOME, q_pre[s], timeout=p.rrt_timeout, simplify_time=p.simplify_time)
+        if not r1.success:
+            continue
+        counts["rrt"] += 1
+        r2 = pl.plan(ck, q_post[s], q_pp[s], att, timeout=p.rrt_timeout, simplify_time=p.simplify_time)
+        if not r2.success:
+            continue
+        transport = np.concatenate([r2.path, q_pl[s][None]])
+        length = float(np.sum(np.linalg.norm(np.diff(transport, axis=0), axis=1)))
+        if scene.task.thesis_id == 11 and length > p.max_length:
+            continue
+        return {"index": int(s), "q_pregrasp": q_pre[s], "q_grasp": q_g[s], "q_press": q_press[s], "q_post": q_post[s],
+                "q_preplace": q_pp[s], "q_place": q_pl[s], "free_path": r1.path, "transport": transport,
+                "length": length, "reorient_pose": poses[s]}, counts
+    return None, counts
+
+
+def _run(scene: ReorientScene, path, speed, stop=None) -> pl.ExecResult:
+    return pl.execute(scene.model, scene.data, pl.time_parameterize(np.asarray(path), speed),
+                      callbacks=scene.exec.callbacks, stop=stop, start_tol=0.1)
+
+
+def _line(scene, q, speed, stop=None):
+    return _run(scene, np.stack([scene.exec.q(), q]), speed, stop)
+
+
+def _grasp(scene: ReorientScene, q_press, p: PlannerParams) -> bool:
+    scene.suction.arm()
+    _line(scene, q_press, p.approach_speed, stop=lambda: scene.suction.attached >= 0)
+    if scene.suction.attached != scene.target_body:
+        scene.suction.release(scene.data)
+        return False
+    return True
+
+
+def execute_reorient(scene: ReorientScene, plan: dict, p: PlannerParams) -> dict:
+    """Execute ``plan`` in the physics (module doc). Returns {"held", "execution_time" (s, transport only),
+    "settled_pose" (7,)}."""
+    _run(scene, plan["free_path"], p.free_speed)
+    _line(scene, plan["q_grasp"], p.approach_speed)
+    if not _grasp(scene, plan["q_press"], p):
+        return {"held": False, "execution_time": 0.0, "settled_pose": scene.target_pose().tolist()}
+    _line(scene, plan["q_post"], p.approach_speed)
+    ex = _run(scene, plan["transport"], p.transport_speed)
+    held = scene.suction.attached == scene.target_body
+    scene.suction.release(scene.data)
+    scene.exec.step(0.2)
+    _line(scene, plan["q_preplace"], p.approach_speed)
+    scene.exec.step(p.settle)
+    return {"held": bool(held), "execution_time": float(ex.duration), "settled_pose": scene.target_pose().tolist()}
+
+
+def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator, q0=None) -> dict | None:
+    """The design's ``plan_place`` for the target where it is now (module doc): the first goal grasp with grasp,
+    press, pre-grasp, lift, pre-place and goal IKs, collision-free, a densely checked straight insertion and both
+    RRT-Connect paths (from ``q0``, default the current joints). None when no goal grasp gives a plan."""
+    task = scene.task
+    q0 = scene.exec.q() if q0 is None else np.asarray(q0, np.float64)
+    gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
+                        dataclasses.replace(gr.GOAL_PARAMS, n_max=p.place_grasps))
+    if len(gg) == 0:
+        return None
+    T_wo = gr.pose_matrix(scene.target_pose())
+    pw = gg.points @ T_wo[:3, :3].T + T_wo[:3, 3]
+    nw = gg.normals @ T_wo[:3, :3].T
+    B = p.ik_batch
+    q_g, ok = scene.ik(gr.tip_poses(pw, nw), q0, True, B)
+    T_tip = scene.tip_of(q_g)
+    T_press, T_pre = T_tip.copy(), T_tip.copy()
+    T_press[:, :3, 3] += p.press * T_tip[:, :3, 2]
+    T_pre[:, :3, 3] -= p.pregrasp * T_tip[:, :3, 2]
+    q_press, ok1 = scene.ik(T_press, q_g, False, B)
+    q_pre, ok2 = scene.ik(T_pre, q_g, False, B)
+    q_post, ok3 = scene.ik(_up(T_tip, p.lift), q_g, False, B)
+    T_obj_tip = np.linalg.inv(T_wo)[None] @ T_tip
+    q_goal, ok4 = scene.ik(gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_g, False, B)
+    q_ins, ok5 = scene.ik(gr.pose_matrix(task.preplace_pose) @ T_obj_tip, q_goal, False, B)
+    ok = ok & ok1 & ok2 & ok3 & ok4 & ok5
+    ck = scene.checker()
+    contact = [(scene.robot.cup_body, scene.target_body)]
+    for s in np.flatnonzero(ok):
+        att = pl.Attachment(scene.target_body, np.linalg.inv(T_obj_tip[s]))
+        if not (ck.is_valid(q_g[s], None, contact) and ck.is_valid(q_pre[s]) and ck.is_valid(q_post[s], att)
+                and ck.is_valid(q_ins[s], att)):
+            continue
+        if not ck.motion_valid(np.stack([q_ins[s], q_goal[s]]), att, (), resolution=0.01)[0]:
+            continue
+        r1 = pl.plan(ck, q0, q_pre[s], timeout=p.rrt_timeout, simplify_time=p.simplify_time)
+        if not r1.success:
+            continue
+        r2 = pl.plan(ck, q_post[s], q_ins[s], att, timeout=p.rrt_timeout, simplify_time=p.simplify_time)
+        if r2.success:
+            return {"free_path": r1.path, "q_grasp": q_g[s], "q_press": q_press[s], "q_post": q_post[s],
+                    "transport": r2.path, "q_goal": q_goal[s], "q_preplace": q_ins[s]}
+    return None
+
+
+def pick_and_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator) -> dict:
+    """Back home, then :func:`plan_place` and its execution (module doc). Returns {"planned", "held",
+    "place_planning_time"}."""
+    free = pl.plan(scene.checker(), scene.exec.q(), rb.Q_HOME, timeout=p.rrt_timeout)
+    if free.success:
+        _run(scene, free.path, p.free_speed)
+    t0 = time.perf_counter()
+    plan = plan_place(scene, p, rng)
+    out = {"planned": plan is not None, "held": False, "place_planning_time": time.perf_counter() - t0}
+    if plan is None:
+        return out
+    _run(scene, plan["free_path"], p.free_speed)
+    _line(scene, plan["q_grasp"], p.approach_speed)
+    if not _grasp(scene, plan["q_press"], p):
+        return out
+    _line(scene, plan["q_post"], p.approach_speed)
+    _run(scene, plan["transport"], p.transport_speed)
+    _line(scene, plan["q_goal"], p.transport_speed)
+    out["held"] = scene.suction.attached == scene.target_body
+    scene.exec.step(1.0)
+    scene.suction.release(scene.data)
+    scene.exec.step(0.3)
+    _line(scene, plan["q_preplace"], p.approach_speed)
+    scene.exec.step(0.5)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------- task
+
+
+def run_task(task: tk.Task, oset, tparams: tk.TaskParams, method: str, p: PlannerParams = PlannerParams(),
+             pose_params=None, waypoint_params=None, seed: int = 0) -> dict:
+    """Plan and execute one task with ``method`` ("learned" needs both scorers' parameters). Returns the per-task
+    record: success_reorient, success_place (given reorientation), success, auc, planning_time (s, reset until the
+    reorientation plan), execution_time (s simulated, transport), trajectory_length (rad, transport), counts."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+    if method == "learned" and (pose_params is None or waypoint_params is None):
+        raise ValueError("the learned planner needs the pose and waypoint scorers' parameters")
+    rng = np.random.default_rng([task.seed, seed])
+    t0 = time.perf_counter()
+    scene = ReorientScene(task, oset, tparams, seed=int(task.seed))
+    if method == "learned":
+        from skills.reorientbot import train as T
+
+        hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset, table_z=tparams.table_z)[0]
+        P, N, R, info = learned_candidates(scene, pose_params, waypoint_params, hm, p, rng)
+    else:
+        P, N, R, info = heuristic_candidates(scene, p, rng)
+    plan, counts = plan_reorient(scene, P, N, R, p)
+    rec = {"seed": int(task.seed), "method": method, "tool": tparams.tool, "class_id": int(task.class_id),
+           "thesis_id": int(task.thesis_id), "face": task.face_name, "planning_time": time.perf_counter() - t0,
+           "counts": {**info, **counts}, "success_reorient": False, "success_place": False, "success": False,
+           "execution_time": None, "trajectory_length": None, "auc": None}
+    if plan is None:
+        rec["message"] = "no reorientation plan"
+        return rec
+    ex = execute_reorient(scene, plan, p)
+    rec.update(success_reorient=bool(ex["held"]), execution_time=ex["execution_time"], trajectory_length=plan["length"],
+               reorient_pose=np.asarray(plan["reorient_pose"]).tolist(), settled_pose=ex["settled_pose"])
+    if not ex["held"]:
+        rec["message"] = "reorientation grasp or transport failed"
+        return rec
+    pp = pick_and_place(scene, p, rng)
+    auc = adds_auc(np.asarray(scene.obj.surface_points, np.float64), task.goal_pose, scene.target_pose())
+    rec.update(place=pp, auc=auc, final_pose=scene.target_pose().tolist(), success_place=bool(auc > p.auc_threshold))
+    rec["success"] = rec["success_reorient"] and rec["success_place"]
+    return rec
