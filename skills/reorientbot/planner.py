@@ -20,7 +20,7 @@ Reorientation plan (:func:`plan_reorient`, the design's ``plan_reorient``; batch
 order): grasp IK (yaw free) and a 1 cm press, pre-grasp ``pregrasp`` back along the normal, the attached-object IK
 at the reorientation pose, lift ``lift`` (world z) and pre-place ``preplace_height`` above it; RRT-Connect home ->
 pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place configuration.
-Execution (:func:`execute_reorient`): free motion at ``free_speed`` (2.4 rad/s), approach until suction engages,
+Execution (:func:`execute_reorient`): free motion at ``free_speed`` (2.175 rad/s), approach until suction engages,
 lift, transport + place at ``transport_speed`` (1.2 rad/s), release, settle ``settle`` (2 s), retreat.
 Pick-and-place (:func:`pick_and_place`, ``plan_place``): per goal grasp on the settled object: grasp / pre-grasp
 (10 cm back) / lift IK, the tip at pre-place and goal with the object; RRT to pre-grasp and for the transport, a
@@ -74,7 +74,7 @@ class PlannerParams:
     press: float = 0.01
     lift: float = 0.2
     preplace_height: float = 0.1
-    free_speed: float = 2.4
+    free_speed: float = 2.175  # the design runs 2.4 rad/s; the Franka limit of joints 1-4 caps it here
     transport_speed: float = 1.2
     approach_speed: float = 0.3
     settle: float = 2.0
@@ -94,7 +94,7 @@ class ReorientScene:
     """The live scene of one task (module doc): ``model``, ``data``, ``info``, ``robot``, ``suction``, ``exec``,
     ``kp`` (IK params), ``target_body``, ``layout`` (shelf), ``obj`` (target class)."""
 
-    def __init__(self, task: tk.Task, oset, params: tk.TaskParams, seed: int = 0):
+    def __init__(self, task: tk.Task, oset, params: tk.TaskParams, seed: int = 0, settle: float = 1.0):
         if task.status != 0:
             raise ValueError(f"task of seed {task.seed} has status {tk.STATUS[task.status]!r}: nothing to plan")
         classes = [oset.by_id(int(c)) for c in task.pile_class_ids]
@@ -123,6 +123,8 @@ class ReorientScene:
         self.target_adr = int(self.info.qpos_adr[task.target])
         self.task, self.params, self.oset = task, params, oset
         self.key = jax.random.PRNGKey(seed)
+        self.exec.step(settle)  # the design's 1 s settle after loading
+        self.init_pose = self.target_pose()  # the target's pose after it (sensed, planned from)
 
     def next_key(self):
         self.key, k = jax.random.split(self.key)
@@ -191,12 +193,12 @@ def learned_candidates(scene: ReorientScene, pose_params, waypoint_params, heigh
     if len(pg) == 0 or len(gg) == 0 or len(poses) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 7)), info
     onehot = sc.class_one_hot(task.thesis_id)
-    init = np.asarray(task.init_pose, np.float32)
+    init = np.asarray(scene.init_pose, np.float32)
     s_pose = sc.score_reorient_poses(pose_params, heightmap, onehot, init, _grasp_feature(gg.points, gg.normals),
                                      poses.astype(np.float32))
     idx, ok = sc.select_poses(s_pose, jax.random.PRNGKey(int(rng.integers(2**31))))
     sel = np.asarray(idx)[np.asarray(ok)]
-    Tinv = np.linalg.inv(gr.pose_matrix(task.init_pose))
+    Tinv = np.linalg.inv(gr.pose_matrix(scene.init_pose))
     gp_o = pg.points @ Tinv[:3, :3].T + Tinv[:3, 3]
     gn_o = pg.normals @ Tinv[:3, :3].T
     score, _, _ = sc.score_waypoints(waypoint_params, heightmap, onehot, init, _grasp_feature(gp_o, gn_o),
@@ -289,7 +291,7 @@ def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams
     T_pre[:, :3, 3] -= p.pregrasp * T_tip[:, :3, 2]
     q_press, ok_press = scene.ik(T_press, q_g, False, B)
     q_pre, ok_pre = scene.ik(T_pre, q_g, False, B)
-    T_obj_tip = np.linalg.inv(gr.pose_matrix(scene.task.init_pose))[None] @ T_tip
+    T_obj_tip = np.linalg.inv(gr.pose_matrix(scene.init_pose))[None] @ T_tip
     T_place = gr.pose_matrix(poses) @ T_obj_tip
     q_pl, ok_pl = scene.ik(T_place, q_g, False, B)
     q_post, ok_post = scene.ik(_up(T_tip, p.lift), q_g, False, B)
@@ -331,9 +333,13 @@ def _line(scene, q, speed, stop=None):
     return _run(scene, np.stack([scene.exec.q(), q]), speed, stop)
 
 
-def _grasp(scene: ReorientScene, q_press, p: PlannerParams) -> bool:
+def _grasp(scene: ReorientScene, q_grasp, q_press, p: PlannerParams) -> bool:
+    """Suction armed, straight approach to contact then the press, stopped when suction engages."""
     scene.suction.arm()
-    _line(scene, q_press, p.approach_speed, stop=lambda: scene.suction.attached >= 0)
+    held = lambda: scene.suction.attached >= 0  # noqa: E731
+    _line(scene, q_grasp, p.approach_speed, stop=held)
+    if not held():
+        _line(scene, q_press, p.approach_speed, stop=held)
     if scene.suction.attached != scene.target_body:
         scene.suction.release(scene.data)
         return False
@@ -344,8 +350,7 @@ def execute_reorient(scene: ReorientScene, plan: dict, p: PlannerParams) -> dict
     """Execute ``plan`` in the physics (module doc). Returns {"held", "execution_time" (s, transport only),
     "settled_pose" (7,)}."""
     _run(scene, plan["free_path"], p.free_speed)
-    _line(scene, plan["q_grasp"], p.approach_speed)
-    if not _grasp(scene, plan["q_press"], p):
+    if not _grasp(scene, plan["q_grasp"], plan["q_press"], p):
         return {"held": False, "execution_time": 0.0, "settled_pose": scene.target_pose().tolist()}
     _line(scene, plan["q_post"], p.approach_speed)
     ex = _run(scene, plan["transport"], p.transport_speed)
@@ -414,8 +419,7 @@ def pick_and_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Genera
     if plan is None:
         return out
     _run(scene, plan["free_path"], p.free_speed)
-    _line(scene, plan["q_grasp"], p.approach_speed)
-    if not _grasp(scene, plan["q_press"], p):
+    if not _grasp(scene, plan["q_grasp"], plan["q_press"], p):
         return out
     _line(scene, plan["q_post"], p.approach_speed)
     _run(scene, plan["transport"], p.transport_speed)
