@@ -1,0 +1,18 @@
+# python -m experiments.eval_reorientbot key=value ...   (see experiments/eval_reorientbot.py)
+out: out/eval_reorientbot   # tasks_{tool}.json, {tool}/{method}/{seed:06d}.json (resumable), summary.json, tables.md
+piles: out/safepicking_piles  # gen_safepicking_piles folder; tasks come from its unseen piles
+pile_ids: []                # pile ids to draw from; [] = the folder's test range (ids >= 9000), else all of it
+objects: primitives         # object set of the piles: primitives | ycb
+objects_dir: null           # ycb models folder; null = the default
+tools: [i, l]               # suction tools: i (straight) | l (L-shaped)
+methods: [learned, heuristic]  # learned (scorers + OMPL) | heuristic (the design's baseline)
+scorers_i: out/train_reorientbot  # train_reorientbot run folder (pose_params.npz, waypoint_params.npz) of tool i; null = untrained scorers
+scorers_l: out/train_reorientbot_l  # the same for tool l
+n_tasks: 100                # tasks per tool (the design's protocol: >= 100)
+first_seed: 0               # task seeds scanned from here (seed -> pile, target, face as in skills.reorientbot.tasks)
+max_seeds: 2000             # seeds scanned at most per tool while collecting n_tasks
+faces: [front, right, left] # shelf goal faces
+max_plans: 96               # reorientation candidates planned at most (learned: 32 grasps x top 3)
+rrt_timeout: 1.0            # s per RRT-Connect query (the design's)
+n_resamples: 2000           # bootstrap resamples of the 95 % intervals
+compile_cache: null         # JAX persistent compilation cache folder; null = off

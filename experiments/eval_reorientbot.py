@@ -1,0 +1,162 @@
+"""Evaluate ReorientBot's planners: ``python -m experiments.eval_reorientbot piles=DIR tools=[i,l]
+methods=[learned,heuristic] scorers_i=RUN scorers_l=RUN n_tasks=100 ...`` (configs/eval_reorientbot.yaml).
+
+Tasks (per tool, ``tasks_{tool}.json``, made once and reused): seeds from ``first_seed`` on draw a pile among the
+unseen piles, a target of visibility > 0.95 and a goal face (``skills.reorientbot.tasks``); a task is kept only if
+direct pick-and-place planning fails (``planner.plan_place`` from the settled pile), so that every task needs a
+reorientation. Rejected seeds are counted by reason (no eligible target, direct pick-and-place planned).
+Per tool, method and task: ``skills.reorientbot.planner.run_task`` -> ``{tool}/{method}/{seed:06d}.json``
+(success_reorient, success_place, success, auc, planning_time, execution_time, trajectory_length, counts); finished
+tasks are skipped on a rerun. Summary (``summary.json``, ``tables.md``): reorientation success, placement success
+given reorientation, overall success with 95 % bootstrap intervals (``mf.stats``), and planning time, execution time
+and trajectory length (mean, median) over the tasks that both methods solved.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import time
+
+import numpy as np
+
+from experiments import harness
+
+
+def main(argv=None) -> dict:
+    """``python -m experiments.eval_reorientbot key=value ...`` (``argv``: a list raises instead of exiting)."""
+    return harness.main("eval_reorientbot", run, argv, resumable=True)
+
+
+def _ci(values, n_resamples: int) -> dict:
+    from mf import stats
+
+    v = np.asarray(values, np.float64)
+    if v.size == 0:
+        return {"mean": None, "lo": None, "hi": None, "n": 0}
+    r = stats.paired_bootstrap(v, np.zeros_like(v), n_boot=n_resamples)  # mean(v) - 0: the mean's interval
+    return {"mean": r["estimate"], "lo": r["lo"], "hi": r["hi"], "n": int(v.size)}
+
+
+def make_tasks(cfg, tool, piles, oset, tparams, p) -> dict:
+    """``tasks_{tool}.json``: accepted seeds and rejection counts (resumable: reused when present)."""
+    from sim import io as sio
+    from skills.reorientbot import planner as P
+    from skills.reorientbot import tasks as tk
+
+    path = pathlib.Path(cfg.out) / f"tasks_{tool}.json"
+    key = {"first_seed": cfg.first_seed, "max_seeds": cfg.max_seeds, "n_tasks": cfg.n_tasks, "faces": list(cfg.faces),
+           "piles": sorted(piles)}
+    if path.exists():
+        d = json.loads(path.read_text())
+        if d.get("key") == key:
+            return d
+    seeds, rejected = [], {"no_target": 0, "direct_pick_place_planned": 0}
+    for seed in range(cfg.first_seed, cfg.first_seed + cfg.max_seeds):
+        if len(seeds) >= cfg.n_tasks:
+            break
+        t = tk.make_task(seed, piles, oset, tparams)
+        if t.status:
+            rejected[tk.STATUS[t.status]] = rejected.get(tk.STATUS[t.status], 0) + 1
+            continue
+        scene = P.ReorientScene(t, oset, tparams, seed=seed)
+        if P.plan_place(scene, p, np.random.default_rng([seed, 7])) is not None:
+            rejected["direct_pick_place_planned"] += 1
+            continue
+        seeds.append(seed)
+    d = {"key": key, "seeds": seeds, "rejected": rejected, "scanned": len(seeds) + sum(rejected.values())}
+    sio.atomic_write_json(path, d)
+    return d
+
+
+def summarize(recs: dict, n_resamples: int) -> dict:
+    """{method: rates with intervals} and the timings over the tasks every method solved."""
+    out = {}
+    for m, rs in recs.items():
+        reo = [float(r["success_reorient"]) for r in rs]
+        place = [float(r["success_place"]) for r in rs if r["success_reorient"]]
+        out[m] = {"tasks": len(rs), "success_reorient": _ci(reo, n_resamples),
+                  "success_place_given_reorient": _ci(place, n_resamples),
+                  "success": _ci([float(r["success"]) for r in rs], n_resamples)}
+    solved = set.intersection(*[{r["seed"] for r in rs if r["success"]} for rs in recs.values()]) if recs else set()
+    for m, rs in recs.items():
+        both = [r for r in rs if r["seed"] in solved]
+        for k in ("planning_time", "execution_time", "trajectory_length"):
+            v = np.array([r[k] for r in both], np.float64)
+            out[m][k] = {"mean": float(v.mean()) if v.size else None, "median": float(np.median(v)) if v.size else None,
+                         "n": int(v.size)}
+    return out
+
+
+def _fmt(c):
+    return "-" if c["mean"] is None else f"{c['mean']:.3f} [{c['lo']:.3f}, {c['hi']:.3f}] (n={c['n']})"
+
+
+def run(cfg) -> dict:
+    import jax
+
+    from sim import io as sio
+    from skills.reorientbot import planner as P
+    from skills.reorientbot import scorers as sc
+    from skills.reorientbot import tasks as tk
+    from skills.reorientbot import train as T
+    from skills.safepicking import piles as sp
+
+    for tool in cfg.tools:
+        T.check_tool(tool)
+    bad = [m for m in cfg.methods if m not in P.METHODS]
+    if bad or not cfg.methods:
+        raise ValueError(f"methods must name planners from {', '.join(P.METHODS)}, got {list(cfg.methods)}")
+    if cfg.n_tasks < 1 or cfg.max_seeds < 1:
+        raise ValueError(f"n_tasks and max_seeds must be >= 1, got {cfg.n_tasks} and {cfg.max_seeds}")
+    out = pathlib.Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    piles = sp.load_piles(cfg.piles, cfg.pile_ids or None)
+    if not cfg.pile_ids:
+        test = {i: v for i, v in piles.items() if i not in sp.TRAIN_IDS}
+        piles = test or piles
+    oset = sp.object_set(cfg.objects, cfg.objects_dir)
+    p = P.PlannerParams(max_plans=cfg.max_plans, rrt_timeout=cfg.rrt_timeout)
+    t0 = time.perf_counter()
+    summary: dict = {"config": cfg.to_dict(), "hardware": harness.hardware(), "tools": {}}
+    lines = ["| tool | method | tasks | reorientation | placement given reorientation | overall | planning s (median) "
+             "| execution s (median) | trajectory rad (median) |", "|" + "---|" * 9]
+    for tool in cfg.tools:
+        tparams = tk.TaskParams(tool=tool, faces=tuple(cfg.faces), objects=cfg.objects)
+        weights = {}
+        if "learned" in cfg.methods:
+            folder = cfg.scorers_i if tool == "i" else cfg.scorers_l
+            for kind in T.KINDS:
+                weights[kind] = (T.load_scorer_params(pathlib.Path(folder) / f"{kind}_params.npz", kind, tool)
+                                 if folder is not None else sc.init_params(T.model_of(kind), jax.random.PRNGKey(0)))
+        tasks = make_tasks(cfg, tool, piles, oset, tparams, p)
+        recs = {}
+        for m in cfg.methods:
+            d = out / tool / m
+            d.mkdir(parents=True, exist_ok=True)
+            recs[m] = []
+            for seed in tasks["seeds"]:
+                f = d / f"{seed:06d}.json"
+                if not f.exists():
+                    task = tk.make_task(seed, piles, oset, tparams)
+                    r = P.run_task(task, oset, tparams, m, p, weights.get("pose"), weights.get("waypoint"))
+                    sio.atomic_write_json(f, r)
+                recs[m].append(json.loads(f.read_text()))
+        s = summarize(recs, cfg.n_resamples)
+        summary["tools"][tool] = {"tasks": tasks, "methods": s}
+        for m, v in s.items():
+            med = lambda k: "-" if v[k]["median"] is None else f"{v[k]['median']:.3f}"  # noqa: E731
+            lines.append(f"| {tool} | {m} | {v['tasks']} | {_fmt(v['success_reorient'])} | "
+                         f"{_fmt(v['success_place_given_reorient'])} | {_fmt(v['success'])} | {med('planning_time')} | "
+                         f"{med('execution_time')} | {med('trajectory_length')} |")
+        print(f"tool {tool}: {len(tasks['seeds'])} tasks from {tasks['scanned']} seeds, rejected {tasks['rejected']}",
+              flush=True)
+    summary["seconds"] = time.perf_counter() - t0
+    sio.atomic_write_json(out / "summary.json", summary)
+    (out / "tables.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return summary
+
+
+if __name__ == "__main__":
+    main()
