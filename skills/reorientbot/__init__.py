@@ -11,11 +11,15 @@ Modules (imported lazily):
   tasks           -- label-generation tasks: seed -> pile, visible target, goal face; the task's MuJoCo scene
   labels          -- training labels of the two scorers: pose labels from batched drops + IK, waypoint labels from IK +
                      OMPL RRT-Connect, per seed (task), in worker processes
+  train           -- training of the two scorers from a label folder: seed split, heightmaps, checkpoints, best-F1
+                     parameter files
+  planner         -- the learned planner and the heuristic baseline: candidate scoring / selection, reorientation
+                     plan (batched IK + RRT-Connect), native MuJoCo execution, pick-and-place into the shelf, success
 """
 
 import importlib
 
-_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "tasks", "labels")
+_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "tasks", "labels", "train", "planner")
 __all__ = list(_MODULES)
 
 

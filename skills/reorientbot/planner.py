@@ -168,7 +168,7 @@ def adds_auc(points: np.ndarray, pose_goal, pose_achieved, max_threshold: float 
     b = points @ Ta[:3, :3].T + Ta[:3, 3]
     d, _ = scipy.spatial.cKDTree(b).query(a)
     t = np.linspace(0.0, max_threshold, steps)
-    return float(np.mean(d[None] < t[:, None]))
+    return float(np.mean(d[None] <= t[:, None]))
 
 
 # ---------------------------------------------------------------------------------------------------- candidates
@@ -268,7 +268,8 @@ def heuristic_candidates(scene: ReorientScene, p: PlannerParams, rng: np.random.
         P.append(pg.points[j]), N.append(pg.normals[j]), R.append(np.repeat(pose[None], len(j), 0))
     if not P:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 7)), info
-    return np.concatenate(P), np.concatenate(N), np.concatenate(R), info
+    m = p.max_plans
+    return np.concatenate(P)[:m], np.concatenate(N)[:m], np.concatenate(R)[:m], info
 
 
 # ---------------------------------------------------------------------------------------------------- planning

@@ -1,0 +1,92 @@
+"""ReorientBot planners: the ADD-S AUC success criterion (analytic cases), the heuristic's reorientation poses on a
+real task scene (spot, resting height, grasp-normal rule recomputed), and experiments.eval_reorientbot end to end at
+tiny size (per-task JSON, summary recomputed from them, resume skips finished tasks, one-paragraph errors)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import eval_reorientbot as ev
+from skills.reorientbot import grasps as gr
+from skills.reorientbot import planner as P
+from skills.reorientbot import shelf
+from skills.reorientbot import tasks as tk
+from skills.safepicking import piles as sp
+from tests.experiments.test_harness import run_script
+
+
+def test_adds_auc_analytic():
+    pose = np.array([0.1, 0.2, 0.3, 1.0, 0.0, 0.0, 0.0])
+    pts = np.random.default_rng(0).normal(size=(50, 3)) * 0.01
+    assert P.adds_auc(pts, pose, pose) == 1.0
+    far = pose + np.array([0.3, 0, 0, 0, 0, 0, 0])
+    assert P.adds_auc(pts, pose, far) == 0.0
+    # one point shifted 5 cm: the fraction of the 50 thresholds in [0, 0.1] above 0.05
+    one = np.zeros((1, 3))
+    shifted = pose + np.array([0, 0.05, 0, 0, 0, 0, 0])
+    assert P.adds_auc(one, pose, shifted) == pytest.approx(np.mean(np.linspace(0, 0.1, 50) >= 0.05))
+    # symmetric: a ring of points turned by one step about its axis matches itself (nearest neighbour, not ADD)
+    a = np.linspace(0, 2 * np.pi, 36, endpoint=False)
+    ring = np.stack([0.05 * np.cos(a), 0.05 * np.sin(a), np.zeros_like(a)], 1)
+    turn = np.array([0.1, 0.2, 0.3, np.cos(np.pi / 36), 0, 0, np.sin(np.pi / 36)])
+    assert P.adds_auc(ring, pose, turn) >= 1.0 - 1 / 50  # only the 0 threshold may miss (round-off)
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    d = tmp_path_factory.mktemp("reorient_plan")
+    sp.generate_to_folder(d / "piles", 2, batch=2)
+    return d
+
+
+def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
+    piles = sp.load_piles(work / "piles")
+    oset = sp.object_set("primitives")
+    tp = tk.TaskParams()
+    task = next(t for t in (tk.make_task(s, piles, oset, tp) for s in range(8)) if t.status == 0)
+    scene = P.ReorientScene(task, oset, tp)
+    p = P.PlannerParams()
+    verts = shelf.object_vertices(scene.obj)
+    kept_any = False
+    for n_obj in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])):
+        poses, tried = P.heuristic_poses(scene, n_obj, p)
+        assert tried == 16 and len(poses) <= 16
+        for pose in poses:
+            T = gr.pose_matrix(pose)
+            assert np.allclose(pose[:2], p.heuristic_spot)
+            low = (verts @ T[:3, :3].T + T[:3, 3])[:, 2].min()
+            assert low == pytest.approx(tp.table_z + 0.001, abs=1e-4)  # resting 1 mm above the table
+            n = T[:3, :3] @ n_obj
+            assert -n[0] / np.linalg.norm(n[:2]) >= np.cos(np.pi / 4) - 1e-9
+            kept_any = True
+    assert kept_any
+
+
+def test_eval_cli_end_to_end_resume_and_errors(work):
+    out = work / "ev"
+    args = [f"out={out}", f"piles={work / 'piles'}", "tools=[i]", "scorers_i=null", "n_tasks=1", "max_seeds=6",
+            "max_plans=4", "n_resamples=50"]
+    s = ev.main(args)
+    tasks = json.loads((out / "tasks_i.json").read_text())
+    assert len(tasks["seeds"]) == 1 and tasks["scanned"] == 1 + sum(tasks["rejected"].values())
+    recs = {}
+    for m in ("learned", "heuristic"):
+        files = sorted((out / "i" / m).glob("*.json"))
+        assert [f.name for f in files] == [f"{tasks['seeds'][0]:06d}.json"]
+        recs[m] = [json.loads(f.read_text()) for f in files]
+        r = recs[m][0]
+        assert r["success"] == (r["success_reorient"] and r["success_place"]) and r["planning_time"] > 0
+        assert r["counts"]["candidates"] <= 4
+        got = s["tools"]["i"]["methods"][m]
+        assert got["success"]["mean"] == pytest.approx(np.mean([x["success"] for x in recs[m]]))
+        assert got["success_reorient"]["mean"] == pytest.approx(np.mean([x["success_reorient"] for x in recs[m]]))
+    assert (out / "tables.md").read_text().count("| i |") == 2
+    # rerun: every task is finished, nothing is rewritten
+    mt = {f: f.stat().st_mtime_ns for f in out.glob("i/*/*.json")}
+    ev.main(args)
+    assert {f: f.stat().st_mtime_ns for f in out.glob("i/*/*.json")} == mt
+    r = run_script("eval_reorientbot", *args, "methods=[magic]", cwd=work)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "magic" in r.stderr
+    r = run_script("eval_reorientbot", *args, "tools=[x]", cwd=work)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and "unknown suction tool 'x'" in r.stderr
