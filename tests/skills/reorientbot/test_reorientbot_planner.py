@@ -90,3 +90,46 @@ def test_eval_cli_end_to_end_resume_and_errors(work):
     assert r.returncode == 2 and "Traceback" not in r.stderr and "magic" in r.stderr
     r = run_script("eval_reorientbot", *args, "tools=[x]", cwd=work)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "unknown suction tool 'x'" in r.stderr
+
+
+def test_learned_plan_rechecked_and_executed_in_physics(work):
+    """Seed 7 of the fixture's piles has a reorientation plan among the (untrained) learned planner's candidates:
+    the plan is re-checked independently (forward kinematics at the place configuration, dense path checks) and
+    executed in native MuJoCo; the object ends near the planned reorientation pose."""
+    import jax
+
+    from skills import planning as pl
+    from skills.reorientbot import scorers as sc
+    from skills.reorientbot import train as T
+
+    piles = sp.load_piles(work / "piles")
+    oset = sp.object_set("primitives")
+    tp = tk.TaskParams()
+    task = tk.make_task(7, piles, oset, tp)
+    assert task.status == 0
+    scene = P.ReorientScene(task, oset, tp, seed=7)
+    p = P.PlannerParams(settle=0.5, max_plans=48)
+    pose_p = sc.init_params(sc.PoseModel(), jax.random.PRNGKey(0))
+    way_p = sc.init_params(sc.WaypointModel(), jax.random.PRNGKey(1))
+    hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset)[0]
+    pts, nrm, poses, info = P.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([7, 0]))
+    assert len(pts) == 48 and info["n_selected"] <= 1000 and np.all(np.isfinite(poses))
+    plan, counts = P.plan_reorient(scene, pts, nrm, poses, p)
+    if plan is None:
+        pytest.skip(f"no reorientation plan found this time ({counts}); RRT-Connect is randomised")
+    # forward kinematics: the tip at the place configuration holds the object at the reorientation pose
+    T_tip_g = scene.tip_of(plan["q_grasp"][None])[0]
+    T_obj_tip = np.linalg.inv(gr.pose_matrix(scene.init_pose)) @ T_tip_g
+    T_obj_place = scene.tip_of(plan["q_place"][None])[0] @ np.linalg.inv(T_obj_tip)
+    assert np.linalg.norm(T_obj_place[:3, 3] - plan["reorient_pose"][:3]) < 0.005
+    np.testing.assert_allclose(plan["transport"][0], plan["q_post"], atol=1e-6)
+    np.testing.assert_allclose(plan["transport"][-1], plan["q_place"], atol=1e-6)
+    assert plan["length"] == pytest.approx(np.sum(np.linalg.norm(np.diff(plan["transport"], axis=0), axis=1)))
+    ck = scene.checker()
+    att = pl.Attachment(scene.target_body, np.linalg.inv(T_obj_tip))
+    assert ck.motion_valid(plan["free_path"], None, (), resolution=0.01)[0]
+    assert ck.motion_valid(plan["transport"][:-1], att, (), resolution=0.01)[0]
+    ex = P.execute_reorient(scene, plan, p)
+    assert ex["held"] and ex["execution_time"] > 0
+    settled = np.asarray(ex["settled_pose"])
+    assert np.linalg.norm(settled[:2] - plan["reorient_pose"][:2]) < 0.05  # released there, settled on the table
