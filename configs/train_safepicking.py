@@ -49,6 +49,8 @@ class Config(config.Config):
     n_transitions: int
     max_rounds: int
     actors: int
+    actor_backend: Literal["native", "batched"]
+    actor_impl: Literal["warp", "jax"]
     seed: int
     ckpt_every: int
     keep: int

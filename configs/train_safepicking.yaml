@@ -6,7 +6,9 @@ variant: fusion_net         # fusion_net (pose + heightmap) | openloop_pose_net 
 noise: false                # noise training: per episode noise scale 1 + 4u and miss threshold 0.2 + 0.8u, u ~ U(0, 1)
 n_transitions: 8            # stop once this many env transitions were collected (whole rounds)
 max_rounds: 0               # stop after this many rounds (one episode per actor each); 0 = no limit
-actors: 2                   # native PickingEnv instances, one episode each per round
+actors: 2                   # episodes per round: native PickingEnv instances, or the rows of the batched env
+actor_backend: native       # native (PickingEnv, MuJoCo C, one episode after the other) | batched (BatchedPickingEnv on MJX, all at once; for a GPU)
+actor_impl: warp            # MJX implementation of the batched actors: warp (MuJoCo Warp, also runs on a CPU) | jax (MJX-JAX)
 seed: 0                     # episode e depends only on (seed, e)
 ckpt_every: 1               # rounds between checkpoints (learner + replay buffer + counters together)
 keep: 10                    # checkpoints kept

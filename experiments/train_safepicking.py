@@ -1,8 +1,10 @@
 """Train a SafePicking Q network: ``python -m experiments.train_safepicking variant=fusion_net noise=true
 piles.folder=DIR n_transitions=INT dqn.batch_size=128 ...`` (configs/train_safepicking.yaml).
 
-DQN with prioritized replay (``skills.safepicking.train``: rounds of one episode per native ``PickingEnv`` actor,
-then the learner updates the replay ratio allows). Output in ``out``: ``checkpoints/`` (orbax: learner, replay
+DQN with prioritized replay (``skills.safepicking.train``: rounds of one episode per actor, then the learner
+updates the replay ratio allows). Actors: ``actor_backend=native`` (``actors`` native ``PickingEnv`` instances) or
+``actor_backend=batched`` (one ``BatchedPickingEnv`` of ``actors`` rows on MJX, ``actor_impl`` warp | jax;
+``skills.safepicking.batched_actors``; the same episodes). Output in ``out``: ``checkpoints/`` (orbax: learner, replay
 buffer and counters; meta = variant), ``metrics.jsonl`` (one line per round), ``params.npz`` (for
 ``eval_safepicking``), ``curve.png``, ``summary.json``. Rerunning the same command after a kill resumes from the
 last checkpoint exactly; a run folder of another variant is refused.
@@ -45,6 +47,10 @@ def load_or_generate_piles(pcfg, out, train_range: bool) -> tuple[dict, list[int
 
 
 def run(cfg) -> dict:
+    if cfg.actor_backend == "batched" and cfg.actor_impl == "warp":
+        from sim.backends.warp import leave_gpu_memory_for_warp
+
+        leave_gpu_memory_for_warp()  # before JAX's first device use
     from sim import io as sio
     from skills.safepicking import dqn, train
     from skills.safepicking import env as E
@@ -58,9 +64,19 @@ def run(cfg) -> dict:
     t0 = time.perf_counter()
     piles, ids = load_or_generate_piles(cfg.piles, cfg.out, train_range=True)
     oset = sp.object_set(cfg.piles.objects)
-    envs = [E.PickingEnv(oset, cfg.piles.objects) for _ in range(cfg.actors)]
-    try:
+    if cfg.actor_backend == "batched":
+        from skills.safepicking import batched_actors as ba
+        from skills.safepicking import batched_env as be
+
+        env_cfg = E.EnvConfig(max_steps=dqn_cfg.max_episode_steps)
+        benv = be.BatchedPickingEnv(oset, cfg.piles.objects, batch=cfg.actors, cfg=env_cfg, impl=cfg.actor_impl,
+                                    copies=be.slot_copies(oset, [piles[i] for i in ids]))
+        envs = [benv]
+        actors = ba.BatchedActors(benv, piles, ids, cfg.noise, cfg.seed, dqn_cfg.max_episode_steps)
+    else:
+        envs = [E.PickingEnv(oset, cfg.piles.objects) for _ in range(cfg.actors)]
         actors = train.NativeActors(envs, piles, ids, cfg.noise, cfg.seed, dqn_cfg.max_episode_steps)
+    try:
         summary = train.train(tcfg, dqn_cfg, actors, cfg.out, progress=cfg.progress)
     finally:
         for e in envs:
