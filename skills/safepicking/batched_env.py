@@ -48,7 +48,7 @@ Differences from native (all from the physics engine, none in the protocol):
   from MuJoCo's, so object motions after contact differ; IK success is a threshold on float32 poses of slightly
   different q, so a motion at the very edge of the 1 mm / 1 deg tolerance can flip (the agreement test measures it);
 * the model has parked extra slots (needed for one model shape); they are far from everything and not measured;
-* reset: solver warm start and time start at zero after loading (native restores its warm start);
+* reset: the loaded rows start at time 0 (native keeps the reset's time; nothing depends on it);
 * the suction is only the weld (engaged at reset, never released), as native during steps; native's contact monitor
   (``info["penetrations"]``) and the per-step trajectory array are not produced (the path and peak speed are
   accumulated instead); ``penetrations`` stay the native env's (evaluation runs on it).
@@ -208,6 +208,7 @@ class BatchedPickingEnv:
             self._d0 = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), d0)
             self._batched = jax.tree.map(lambda x: True, d0)
         self._eq0 = np.asarray(m.eq_data, np.float32)
+        self._forward = jax.jit(jax.vmap(mjx.forward, in_axes=(None, 0)))
 
     @property
     def dt(self) -> float:
@@ -245,6 +246,7 @@ class BatchedPickingEnv:
         m, B, K = self.model, self.batch, ob.N_OBJECTS
         qpos = np.tile(m.qpos0, (B, 1))
         qvel = np.zeros((B, m.nv))
+        warm = np.zeros((B, m.nv))
         ctrl = np.zeros((B, m.nu))
         eq = np.broadcast_to(self._eq0, (B,) + self._eq0.shape).copy()
         eq_active = np.zeros((B, m.neq), bool)
@@ -268,12 +270,14 @@ class BatchedPickingEnv:
             sl = self.slots_of(s.class_ids)
             qpos[b, self.robot.qpos_adr] = nat.data.qpos[nat.robot.qpos_adr]
             qvel[b, self.robot.dof_adr] = nat.data.qvel[nat.robot.dof_adr]
+            warm[b, self.robot.dof_adr] = nat.data.qacc_warmstart[nat.robot.dof_adr]
             ctrl[b, self.robot.actuator_ids] = nat.data.ctrl[nat.robot.actuator_ids]
             for i in range(N):
                 a, na = self.info.qpos_adr[sl[i]], nat.info.qpos_adr[i]
                 qpos[b, a:a + 7] = nat.data.qpos[na:na + 7]
                 dv, ndv = self.info.dof_adr[sl[i]], nat.info.dof_adr[i]
                 qvel[b, dv:dv + 6] = nat.data.qvel[ndv:ndv + 6]
+                warm[b, dv:dv + 6] = nat.data.qacc_warmstart[ndv:ndv + 6]
             w = self.slot_weld[sl[s.target]]
             eq[b, w] = s.weld
             eq_active[b, w] = True
@@ -285,8 +289,9 @@ class BatchedPickingEnv:
         d = self._d0
         f = lambda x, like: jnp.asarray(x, like.dtype)  # noqa: E731
         d = d.replace(qpos=f(qpos, d.qpos), qvel=f(qvel, d.qvel), ctrl=f(ctrl, d.ctrl),
-                      eq_active=f(eq_active, d.eq_active))
-        obs = jax.tree.map(lambda *x: jnp.stack([jnp.asarray(v) for v in x]), *obs_rows)
+                      eq_active=f(eq_active, d.eq_active), qacc_warmstart=f(warm, d.qacc_warmstart))
+        d = self._forward(self.mx, d)  # as native restore (mj_forward): the first step starts from its kinematics
+        obs = jax.tree.map(lambda *x: jnp.asarray(np.stack([np.asarray(v) for v in x])), *obs_rows)  # strong dtypes
         return BatchState(data=d, eq_data=jnp.asarray(eq), slots=jnp.asarray(slots), present=jnp.asarray(present),
                           target=jnp.asarray(target), step=jnp.asarray(step), done=jnp.asarray(done),
                           path=jnp.asarray(path), peak_speed=jnp.asarray(peak), obs=obs,
