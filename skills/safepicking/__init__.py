@@ -14,6 +14,10 @@ Native MuJoCo environment:
   env          -- PickingEnv: reset (target, wrist capture, heightmap, suction grasp) / step (IK, movej, reward)
   baselines    -- naive, heuristic and RRT-Connect extraction on the same episodes
 
+Batched MJX environment (training on a GPU):
+  batched_env     -- BatchedPickingEnv: B episodes on MuJoCo Warp / MJX-JAX, native resets, pure-JAX step
+  batched_actors  -- BatchedActors: the training loop's actor interface on the batched env
+
 Training and evaluation (scripts: experiments/train_safepicking.py, experiments/eval_safepicking.py):
   train        -- DQN training loop: actor rounds, replay, learner; checkpoint + exact resume; training curve
   evaluate     -- paired evaluation protocol of every method, bootstrap intervals, side-by-side GIFs
@@ -22,7 +26,7 @@ Training and evaluation (scripts: experiments/train_safepicking.py, experiments/
 import importlib
 
 _MODULES = ("actions", "observation", "heightmap", "qnet", "replay", "dqn", "piles", "motion", "env", "baselines",
-            "train", "evaluate")
+            "batched_env", "batched_actors", "train", "evaluate")
 __all__ = list(_MODULES)
 
 

@@ -82,9 +82,9 @@ def scripted(key, obs, valid, last, eps):
 def episodes(benv, native, piles, starts):
     """Episodes 0 and 1 of the native and the batched actors (same piles, targets, grasps, actions)."""
     ids = sorted({i for i, _, _ in starts})
-    nat = tr.NativeActors([native], piles, ids, noise=False, seed=3, max_steps=CFG.max_steps)
+    nat = tr.NativeActors([native], piles, ids, noise=False, seed=2, max_steps=CFG.max_steps)  # seed 2: both piles
     out_n = [nat.run_episodes(scripted, [e], 0.0) for e in (0, 1)]
-    bat = ba.BatchedActors(benv, piles, ids, noise=False, seed=3, max_steps=CFG.max_steps)
+    bat = ba.BatchedActors(benv, piles, ids, noise=False, seed=2, max_steps=CFG.max_steps)
     out_b = bat.run_episodes(scripted, [0, 1], 0.0)
     return ([x for o in out_n for x in o[0]], [x for o in out_n for x in o[1]], sum(o[2] for o in out_n)), out_b
 
@@ -107,7 +107,6 @@ def test_agreement_with_native(episodes):
             assert _close(float(tb.reward), float(tn.reward)), (tb.reward, tn.reward)
             if not tn.done:  # float32 IK at the edge of its tolerance may flip a few of the 486
                 assert np.mean(tb.next_valid == tn.next_valid) >= 0.98
-        print("AGREE", ib["pile"], [(float(a.reward), float(b.reward)) for a, b in zip(eb, en)], ib, inn)
         assert _close(ib["translation"], inn["translation"]), (ib["translation"], inn["translation"])
         assert abs(ib["max_speed"] - inn["max_speed"]) <= SPEED_ATOL + SPEED_RTOL * inn["max_speed"]
         assert ib["return"] == pytest.approx(sum(float(t.reward) for t in eb), abs=1e-5)
