@@ -52,7 +52,8 @@ Differences from native (all from the physics engine, none in the protocol):
 * the suction is only the weld (engaged at reset, never released), as native during steps; native's contact monitor
   (``info["penetrations"]``) and the per-step trajectory array are not produced (the path and peak speed are
   accumulated instead); ``penetrations`` stay the native env's (evaluation runs on it).
-Differences from the authors are the native env's (PyBullet -> MuJoCo, module doc of ``skills.safepicking.env``).
+Differences from the authors: the native env's (PyBullet -> MuJoCo, module doc of ``skills.safepicking.env``), and
+the authors' training actors are 5 PyBullet processes, here one batch of B rows on one accelerator.
 Units: m, rad, s; quaternions (w, x, y, z).
 """
 
