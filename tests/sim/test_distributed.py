@@ -169,18 +169,17 @@ def test_resume_after_a_process_was_killed(tmp_path, one_process):
     _assert_same_piles(ref, one_process)  # piles 0..7 as in the 8-pile job (pile i depends on (seed, i) only)
 
 
-def test_mjx_batch_sharded_over_local_devices_equals_one_device():
-    """MJX-JAX piles with the world axis split over 8 fake CPU devices (3 piles padded to 8 worlds, in batch mode
-    and streamed through 2 refilled worlds) = one device.
+# One Python process with 4 fake CPU devices runs the local-device cases below (a process start and the shared
+# imports once); each case is a section of it, run to the end whatever the others do, and reported to its own test.
+_LOCAL_DEVICES = 4
 
-    The same per-world computation in another layout differs by float rounding (~1e-6 after a chunk), which a
-    bouncing drop grows to ~0.3 mm; the discrete outcome (settle step, stable, class slots) must be the same and the
-    poses within the 2 mm / 2 degrees of tests/sim/test_piles.py's backend agreement."""
-    _python("""
+_LOCAL_CASES = {}
+
+_LOCAL_CASES["mjx_batch"] = """
 import numpy as np, jax
 from sim import backends, objects, piles, scene
 from sim.backends import mjx_jax
-assert jax.local_device_count() == 8
+assert jax.local_device_count() == 4
 prims = objects.load_object_set("primitives")
 one = objects.ObjectSet("one", (prims.classes[1],))  # a box: few collision functions (compile time)
 p = piles.PileParams(objects_per_pile=1, collision="convex", bin=scene.BinSpec(half_size=(0.15, 0.15), height=0.2),
@@ -188,16 +187,16 @@ p = piles.PileParams(objects_per_pile=1, collision="convex", bin=scene.BinSpec(h
 spec = piles.sample_pile_specs(one, 3, seed=11, params=p)
 fast = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 res = {}
-for dev in (1, 0):  # one device | all 8
+for dev in (1, 0):  # one device | all 4
     gen = piles.PileGenerator(one, p, backends.Options(mjx=backends.MjxOptions(devices=dev, pad="max")))
     sim = gen.make_sim("jax", 3, compiler_options=fast)
-    assert (len(sim.devices), sim.rows) == ((1, 3) if dev == 1 else (8, 8))
+    assert (len(sim.devices), sim.rows) == ((1, 3) if dev == 1 else (4, 4))
     assert len(sim.d.qpos.sharding.device_set) == len(sim.devices)
     res[dev] = gen.run(spec, backend="jax", render=False, sim=sim)
     assert gen.stats["devices"] == len(sim.devices) and sim.get()[0].shape[0] == 3
-# streamed through 2 worlds (padded to 8: the compiled program of the batch above), refilled world by world
+# streamed through 2 worlds (padded to 4: the compiled program of the batch above), refilled world by world
 s = gen.run(spec, backend="jax", render=False, slots=2, compiler_options=fast)
-assert gen.stats["devices"] == 8 and gen.stats["compile_s"] == 0.0
+assert gen.stats["devices"] == 4 and gen.stats["compile_s"] == 0.0
 a, b = res[1], res[0]
 np.testing.assert_array_equal(s.steps, b.steps)
 np.testing.assert_allclose(s.pos, b.pos, atol=2e-3)
@@ -209,23 +208,18 @@ np.testing.assert_allclose(a.pos, b.pos, atol=2e-3)
 dots = np.abs(np.sum(a.quat * b.quat, axis=-1))
 assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(2.0)), dots
 try:
-    mjx_jax.local_devices(9)
+    mjx_jax.local_devices(5)
 except ValueError as e:
-    assert "mjx_devices=9: this process has 8 JAX device(s)" in str(e), e
+    assert "mjx_devices=5: this process has 4 JAX device(s)" in str(e), e
 else:
-    raise AssertionError("9 of 8 devices must fail")
-print("ok")
-""", devices=8)
+    raise AssertionError("5 of 4 devices must fail")
+"""
 
-
-def test_mjx_drops_sharded_over_local_devices_equal_one_device():
-    """Batched MJX-JAX drops (sim.drops.drop(devices=8): 5 drops padded to 8, one per fake CPU device) = one device:
-    the same settled flags and settle times (chunk ends), poses within float rounding grown over a tumble."""
-    _python("""
+_LOCAL_CASES["mjx_drops"] = """
 import numpy as np, jax
 from scipy.spatial.transform import Rotation
 from sim import drops, objects
-assert jax.local_device_count() == 8
+assert jax.local_device_count() == 4
 oset = objects.load_object_set("primitives")
 scene = drops.make_drop_scene([oset.by_id(i) for i in (2, 1)], drops.DropConfig(max_time=1.0, chunk_steps=20))
 cid = np.array([2, 2, 1, 1, 2])
@@ -233,7 +227,7 @@ q = Rotation.random(5, random_state=3).as_quat(scalar_first=True)
 low = drops.min_vertex_height(scene, scene.class_index(cid), q, np.zeros((5, 3)))
 pos = np.c_[np.arange(5) * 0.3, np.zeros(5), 0.03 - low]
 a = drops.drop(scene, cid, q, pos, backend="mjx")
-b = drops.drop(scene, cid, q, pos, backend="mjx", devices=8)
+b = drops.drop(scene, cid, q, pos, backend="mjx", devices=2)
 assert len(b) == 5 and a.settled.all(), a.settled
 np.testing.assert_array_equal(a.settled, b.settled)
 np.testing.assert_array_equal(a.settle_time, b.settle_time)
@@ -241,13 +235,85 @@ np.testing.assert_allclose(a.pos, b.pos, atol=1e-3)
 dots = np.abs(np.sum(a.quat * b.quat, axis=1))
 assert np.all(2 * np.arccos(np.clip(dots, 0, 1)) < np.deg2rad(1.0)), dots
 try:
-    drops.drop(scene, cid, q, pos, backend="mjx", devices=8, slots=2)
+    drops.drop(scene, cid, q, pos, backend="mjx", devices=2, slots=2)
 except ValueError as e:
     assert "streaming loop (slots=) runs on one device" in str(e)
 else:
     raise AssertionError("devices with slots must fail")
-print("ok")
-""", devices=8)
+"""
+
+_LOCAL_CASES["safepicking_loop"] = """
+import pathlib, tempfile
+import jax, numpy as np
+from skills.safepicking import train as tr
+from tests.skills.safepicking.test_safepicking_train import BANDIT, BanditActors
+assert jax.local_device_count() == 4
+d = pathlib.Path(tempfile.mkdtemp())
+runs = {}
+for n in (1, 4):
+    s = tr.train(tr.TrainConfig(variant="conv_net", n_transitions=10_000, max_rounds=3, keep=1, devices=n), BANDIT,
+                 BanditActors(n=4), d / str(n), progress=False)
+    runs[n] = s, tr.load_policy_params(d / str(n), "conv_net")
+(a, pa), (b, pb) = runs[1], runs[4]
+assert (a["devices"], b["devices"]) == (1, 4) and a["updates"] == b["updates"] == 16
+assert a["transitions"] == b["transitions"] == 12
+for k in a["metrics"]:
+    np.testing.assert_allclose(b["metrics"][k], a["metrics"][k], rtol=1e-4, atol=1e-7, err_msg=k)
+moved = 0.0
+p0 = tr.qnet.init_params(tr.qnet.make_qnet("conv_net"), jax.random.PRNGKey(0))
+for x, y, z in zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(pb), jax.tree_util.tree_leaves(p0)):
+    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6)
+    moved = max(moved, float(np.abs(np.asarray(x) - np.asarray(z)).max()))
+assert moved > 1e-4, moved  # the updates changed the network
+assert tr.learner_devices(0, 12) == 4 and tr.learner_devices(0, 6) == 3  # automatic: the most devices dividing the batch
+for bad in ((3, 8), (16, 16)):
+    try:
+        tr.learner_devices(*bad)
+    except ValueError as e:
+        assert "devices=" in str(e) and "dqn.batch_size" in str(e), e
+    else:
+        raise AssertionError(bad)
+"""
+
+
+@pytest.fixture(scope="module")
+def local_device_cases():
+    """{case: "ok" | its traceback} of the _LOCAL_CASES, each run in one subprocess with 4 fake CPU devices."""
+    out = _python(f"""
+import json, traceback
+res = {{}}
+for name, src in json.loads({json.dumps(_LOCAL_CASES)!r}).items():
+    try:
+        exec(compile(src, "<" + name + ">", "exec"), {{"__name__": name}})
+        res[name] = "ok"
+    except BaseException:
+        res[name] = traceback.format_exc()
+print("CASES " + json.dumps(res))
+""", devices=_LOCAL_DEVICES, timeout=600)
+    return json.loads(next(l for l in out.splitlines() if l.startswith("CASES "))[6:])
+
+
+def test_mjx_batch_sharded_over_local_devices_equals_one_device(local_device_cases):
+    """MJX-JAX piles with the world axis split over 4 fake CPU devices (3 piles padded to 4 worlds, in batch mode
+    and streamed through 2 refilled worlds) = one device.
+
+    The same per-world computation in another layout differs by float rounding (~1e-6 after a chunk), which a
+    bouncing drop grows to ~0.3 mm; the discrete outcome (settle step, stable, class slots) must be the same and the
+    poses within the 2 mm / 2 degrees of tests/sim/test_piles.py's backend agreement."""
+    assert local_device_cases["mjx_batch"] == "ok", local_device_cases["mjx_batch"]
+
+
+def test_mjx_drops_sharded_over_local_devices_equal_one_device(local_device_cases):
+    """Batched MJX-JAX drops (sim.drops.drop(devices=2): 5 drops padded to 6, on the first 2 of 4 fake CPU devices)
+    = one device: the same settled flags and settle times (chunk ends), poses within float rounding grown over a
+    tumble."""
+    assert local_device_cases["mjx_drops"] == "ok", local_device_cases["mjx_drops"]
+
+
+def test_safepicking_training_loop_on_local_devices_equals_one_device(local_device_cases):
+    """skills.safepicking.train with the learner step over 4 fake CPU devices (TrainConfig.devices): the same
+    transitions, updates and trained parameters as on one device (3 rounds of 4 bandit episodes, 16 updates)."""
+    assert local_device_cases["safepicking_loop"] == "ok", local_device_cases["safepicking_loop"]
 
 
 def test_dataset_split_equals_one_process(tmp_path):
@@ -412,44 +478,6 @@ def test_two_process_train_posenet_equals_one_process(tmp_path):
     pa, pb = (tr.load_params(mcfg, d / "params", prefix="densefusion") for d in (one, two))
     for x, y in zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(pb)):  # bf16: equal up to a bf16 step
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-2, atol=1e-6)
-
-
-def test_safepicking_training_loop_on_8_devices_equals_one_device():
-    """skills.safepicking.train with the learner step over 8 fake CPU devices (TrainConfig.devices): the same
-    transitions, updates and trained parameters as on one device (3 rounds of 4 bandit episodes, 16 updates)."""
-    _python("""
-import pathlib, tempfile
-import jax, numpy as np
-from skills.safepicking import train as tr
-from tests.skills.safepicking.test_safepicking_train import BANDIT, BanditActors
-assert jax.local_device_count() == 8
-d = pathlib.Path(tempfile.mkdtemp())
-runs = {}
-for n in (1, 8):
-    s = tr.train(tr.TrainConfig(variant="conv_net", n_transitions=10_000, max_rounds=3, keep=1, devices=n), BANDIT,
-                 BanditActors(n=4), d / str(n), progress=False)
-    runs[n] = s, tr.load_policy_params(d / str(n), "conv_net")
-(a, pa), (b, pb) = runs[1], runs[8]
-assert (a["devices"], b["devices"]) == (1, 8) and a["updates"] == b["updates"] == 16
-assert a["transitions"] == b["transitions"] == 12
-for k in a["metrics"]:
-    np.testing.assert_allclose(b["metrics"][k], a["metrics"][k], rtol=1e-4, atol=1e-7, err_msg=k)
-moved = 0.0
-p0 = tr.qnet.init_params(tr.qnet.make_qnet("conv_net"), jax.random.PRNGKey(0))
-for x, y, z in zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(pb), jax.tree_util.tree_leaves(p0)):
-    np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6)
-    moved = max(moved, float(np.abs(np.asarray(x) - np.asarray(z)).max()))
-assert moved > 1e-4, moved  # the updates changed the network
-assert tr.learner_devices(0, 12) == 6  # automatic: the most devices that divide the batch
-for bad in ((3, 8), (16, 16)):
-    try:
-        tr.learner_devices(*bad)
-    except ValueError as e:
-        assert "devices=" in str(e) and "dqn.batch_size" in str(e), e
-    else:
-        raise AssertionError(bad)
-print("ok")
-""", devices=8)
 
 
 # ------------------------------------------------------------------------------------------------ benchmark
