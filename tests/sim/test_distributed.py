@@ -38,9 +38,14 @@ def _env(devices: int = 1) -> dict:
     return env
 
 
-def _python(code: str, devices: int, timeout: float = 300) -> str:
+def _fast_env(devices: int) -> dict:
     env = _env(devices)  # CPU compile time / 2 (the same options for both layouts)
     env["XLA_FLAGS"] += " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+    return env
+
+
+def _python(code: str, devices: int, timeout: float = 300) -> str:
+    env = _fast_env(devices)
     r = subprocess.run([sys.executable, "-c", textwrap.dedent(code)], env=env, cwd=ROOT, capture_output=True,
                        text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout + r.stderr
@@ -169,8 +174,8 @@ def test_resume_after_a_process_was_killed(tmp_path, one_process):
     _assert_same_piles(ref, one_process)  # piles 0..7 as in the 8-pile job (pile i depends on (seed, i) only)
 
 
-# One Python process with 4 fake CPU devices runs the local-device cases below (a process start and the shared
-# imports once); each case is a section of it, run to the end whatever the others do, and reported to its own test.
+# The local-device cases below (4 fake CPU devices each) are compile bound and single threaded: one module fixture
+# starts them as concurrent subprocesses (CI's 2 cores both busy) and each test asserts its own case's outcome.
 _LOCAL_DEVICES = 4
 
 _LOCAL_CASES = {}
@@ -276,21 +281,22 @@ for bad in ((3, 8), (16, 16)):
 """
 
 
+def _python_many(codes: dict[str, str], devices: int, timeout: float = 600) -> dict[str, str]:
+    """Run the ``codes`` as concurrent subprocesses (the options of :func:`_python`); {name: "ok" | its output}."""
+    env = _fast_env(devices)
+    procs = {k: subprocess.Popen([sys.executable, "-c", textwrap.dedent(c)], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                                 stderr=subprocess.STDOUT, text=True) for k, c in codes.items()}
+    res = {}
+    for k, p in procs.items():
+        out, _ = p.communicate(timeout=timeout)
+        res[k] = "ok" if p.returncode == 0 else f"exit code {p.returncode}\n{out}"
+    return res
+
+
 @pytest.fixture(scope="module")
 def local_device_cases():
-    """{case: "ok" | its traceback} of the _LOCAL_CASES, each run in one subprocess with 4 fake CPU devices."""
-    out = _python(f"""
-import json, traceback
-res = {{}}
-for name, src in json.loads({json.dumps(_LOCAL_CASES)!r}).items():
-    try:
-        exec(compile(src, "<" + name + ">", "exec"), {{"__name__": name}})
-        res[name] = "ok"
-    except BaseException:
-        res[name] = traceback.format_exc()
-print("CASES " + json.dumps(res))
-""", devices=_LOCAL_DEVICES, timeout=600)
-    return json.loads(next(l for l in out.splitlines() if l.startswith("CASES "))[6:])
+    """{case: "ok" | its output} of the _LOCAL_CASES, each in its own subprocess with 4 fake CPU devices."""
+    return _python_many(_LOCAL_CASES, devices=_LOCAL_DEVICES)
 
 
 def test_mjx_batch_sharded_over_local_devices_equals_one_device(local_device_cases):
@@ -452,8 +458,8 @@ def test_two_process_train_posenet_equals_one_process(tmp_path):
                                             "progress=false", "width=160", "height=120"]).to_dict())
     args = [f"dataset={data}", "variants=[densefusion]", "progress=false", "gen.enabled=false", "model.image_size=32",
             "model.grid_size=8", "model.width_mult=0.125", "model.trunk_blocks=[1,1,1,1]", "data.n_points=32",
-            "data.n_model_points=48", "data.min_visible_pixels=20", "data.threads=1", "data.cache_threads=1",
-            "train.batch_size=4", "train.lr=0.002", "train.max_steps=2", "augment.enabled=false", "eval.enabled=false",
+            "data.n_model_points=48", "data.min_visible_pixels=20", "data.occupancy=none", "data.threads=1",
+            "data.cache_threads=1", "train.batch_size=4", "train.lr=0.002", "train.max_steps=2", "augment.enabled=false", "eval.enabled=false",
             "export.pack=false"]
     env = _env(1)  # CPU compile time / 2 (the same options for both runs)
     env["XLA_FLAGS"] += " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
