@@ -459,8 +459,8 @@ def test_two_process_train_posenet_equals_one_process(tmp_path):
     args = [f"dataset={data}", "variants=[densefusion]", "progress=false", "gen.enabled=false", "model.image_size=32",
             "model.grid_size=8", "model.width_mult=0.125", "model.trunk_blocks=[1,1,1,1]", "data.n_points=32",
             "data.n_model_points=48", "data.min_visible_pixels=20", "data.occupancy=none", "data.threads=1",
-            "data.cache_threads=1", "train.batch_size=4", "train.lr=0.002", "train.max_steps=2", "augment.enabled=false", "eval.enabled=false",
-            "export.pack=false"]
+            "data.cache_threads=1", "train.batch_size=4", "train.lr=0.002", "train.max_steps=2",
+            "augment.enabled=false", "eval.enabled=false", "export.pack=false"]
     env = _env(1)  # CPU compile time / 2 (the same options for both runs)
     env["XLA_FLAGS"] += " --xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
     cmd = [sys.executable, "-m", "experiments.train_posenet"]
