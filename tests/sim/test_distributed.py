@@ -270,7 +270,7 @@ for x, y, z in zip(jax.tree_util.tree_leaves(pa), jax.tree_util.tree_leaves(pb),
     np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-4, atol=1e-6)
     moved = max(moved, float(np.abs(np.asarray(x) - np.asarray(z)).max()))
 assert moved > 1e-4, moved  # the updates changed the network
-assert tr.learner_devices(0, 12) == 4 and tr.learner_devices(0, 6) == 3  # automatic: the most devices dividing the batch
+assert tr.learner_devices(0, 12) == 4 and tr.learner_devices(0, 6) == 3  # automatic: most devices dividing it
 for bad in ((3, 8), (16, 16)):
     try:
         tr.learner_devices(*bad)
