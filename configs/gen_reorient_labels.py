@@ -21,6 +21,7 @@ class Config(config.Config):
     samples_per_seed: int
     faces: list[str]
     backend: Literal["auto", "mujoco", "mjx"]
+    mjx_devices: int
     seeds_per_shard: int
     workers: int
     ik_batch: int

@@ -9,6 +9,7 @@ seeds: [0, 5000]          # seeds [first, last + 1): one task each; the design t
 samples_per_seed: 100     # samples per seed and kind (the design's cap)
 faces: [front, right, left]  # shelf goal faces a task draws from
 backend: auto             # drops: auto (MJX on a GPU, else native MuJoCo) | mujoco | mjx
+mjx_devices: 0            # mjx drops: local devices each shard's drop batch is split over (0: all of this process)
 seeds_per_shard: 16       # seeds per output shard (the unit of resuming; pose drops of a shard run as one batch)
 workers: 0                # waypoint-label processes; 0: all CPU cores (at most 16) | 1: in-process
 ik_batch: 64              # IK targets per compiled call

@@ -39,7 +39,7 @@ from sim import distributed
 from sim import io as sio
 
 KINDS = ("pose", "waypoint")
-_NOT_IN_META = ("out", "workers", "compile_cache", "distributed")  # do not change the labels
+_NOT_IN_META = ("out", "workers", "compile_cache", "distributed", "mjx_devices")  # do not change the labels
 
 
 def main(argv=None) -> dict:
@@ -81,7 +81,8 @@ def _params(cfg):
 
     tp = tk.TaskParams(tool=str(cfg.tool), faces=tuple(cfg.faces), objects=cfg.objects)
     lp = lb.LabelParams(samples=cfg.samples_per_seed, drop_time=cfg.drop_time, rrt_timeout=cfg.rrt_timeout,
-                        simplify_time=cfg.simplify_time, ik_batch=cfg.ik_batch)
+                        simplify_time=cfg.simplify_time, ik_batch=cfg.ik_batch,
+                        devices=cfg.mjx_devices)
     return tp, lp
 
 

@@ -80,8 +80,11 @@ class LabelParams:
     rrt_timeout: float = 1.0
     simplify_time: float = 0.5
     ik_batch: int = 64  # targets per compiled IK call
+    devices: int = 0  # MJX drops: local devices the drop batch is split over (0: all; sim.drops.drop devices=)
 
     def __post_init__(self):
+        if self.devices < 0:
+            raise ValueError(f"devices must be >= 0 (0: every local device), got {self.devices}")
         if self.samples < 1 or self.approach_steps < 1 or self.ik_batch < 1:
             raise ValueError(f"samples, approach_steps and ik_batch must be >= 1, got {self.samples}, "
                              f"{self.approach_steps}, {self.ik_batch}")
@@ -192,7 +195,7 @@ def pose_labels(tasks, oset, tparams: tk.TaskParams, params: LabelParams, key, b
     cid = np.concatenate([np.full(len(p[1]), p[0].class_id) for p in per])
     low = sdrops.min_vertex_height(scene, scene.class_index(cid), reo[:, 3:], reo[:, :3])
     rel = reo[:, :3] + np.stack([np.zeros_like(low), np.zeros_like(low), tparams.table_z - low + params.release_gap], 1)
-    res = sdrops.drop(scene, cid, reo[:, 3:], rel, backend=backend,
+    res = sdrops.drop(scene, cid, reo[:, 3:], rel, backend=backend, devices=params.devices,
                       pad_to=None if pad_to is None else max(int(pad_to), len(cid)))
     settled_pose = np.concatenate([res.pos, res.quat], 1)
     ok_drop = np.asarray(res.settled) & np.isfinite(settled_pose).all(1)
