@@ -85,6 +85,8 @@ class PlannerParams:
     max_length: float = 4.5  # rad, pitcher transport paths longer than this are discarded (design)
     auc_threshold: float = 0.9
     ik_batch: int = 32
+    insertion_steps: int = 5  # IK'd poses along the straight shelf insertion (design)
+    max_insertion_step: float = 0.3  # rad, largest joint change between two of them
 
 
 # ---------------------------------------------------------------------------------------------------------- scene
@@ -99,11 +101,7 @@ class ReorientScene:
             raise ValueError(f"task of seed {task.seed} has status {tk.STATUS[task.status]!r}: nothing to plan")
         classes = [oset.by_id(int(c)) for c in task.pile_class_ids]
         spec, slots = sim_scene.scene_spec(classes, visual=True)
-        g = spec.worldbody.add_geom()
-        g.name, g.type = "table", mujoco.mjtGeom.mjGEOM_BOX
-        g.size = [0.45, 0.8, params.table_z / 2]
-        g.pos = [0.6, -0.1, params.table_z / 2]
-        g.rgba, g.group = [0.7, 0.6, 0.5, 1.0], 2
+        tk.add_table(spec, params.table_z)
         self.obj = oset.by_id(task.class_id)
         self.layout = shelf.shelf_layout(self.obj, task.face_name, key=jax.random.PRNGKey(int(task.seed)))
         shelf.add_shelf_to_spec(spec, self.layout, self.obj, ghost=False)
@@ -272,6 +270,26 @@ def heuristic_candidates(scene: ReorientScene, p: PlannerParams, rng: np.random.
     return np.concatenate(P)[:m], np.concatenate(N)[:m], np.concatenate(R)[:m], info
 
 
+def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: PlannerParams) -> dict:
+    """Press, pre-grasp, place (object at ``T_R`` (n, 4, 4)), lift and pre-place configurations (n, 7) for grasp
+    configurations ``q_g`` (n, 7) of the object at ``T_init`` (4, 4), the cup yaw fixed by ``q_g``; "T_obj_tip"
+    (n, 4, 4) and "ok" (n,) bool: every IK succeeded."""
+    B = p.ik_batch
+    T_tip = scene.tip_of(q_g)
+    T_press, T_pre = T_tip.copy(), T_tip.copy()
+    T_press[:, :3, 3] += p.press * T_tip[:, :3, 2]
+    T_pre[:, :3, 3] -= p.pregrasp * T_tip[:, :3, 2]
+    q_press, ok1 = scene.ik(T_press, q_g, False, B)
+    q_pre, ok2 = scene.ik(T_pre, q_g, False, B)
+    T_obj_tip = np.linalg.inv(T_init)[None] @ T_tip
+    T_place = T_R @ T_obj_tip
+    q_pl, ok3 = scene.ik(T_place, q_place_seed, False, B)
+    q_post, ok4 = scene.ik(_up(T_tip, p.lift), q_g, False, B)
+    q_pp, ok5 = scene.ik(_up(T_place, p.preplace_height), q_pl, False, B)
+    return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "preplace": q_pp, "T_obj_tip": T_obj_tip,
+            "ok": ok1 & ok2 & ok3 & ok4 & ok5}
+
+
 # ---------------------------------------------------------------------------------------------------- planning
 
 
@@ -283,21 +301,28 @@ def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams
     if n == 0:
         return None, counts
     B = p.ik_batch
+    T_init = gr.pose_matrix(scene.init_pose)
+    T_R = gr.pose_matrix(poses)
     T_g = gr.tip_poses(points, normals)
+    # grasp first: the cup yaw that the free-axis grasp IK picks, then the place with that yaw
     q_g, ok = scene.ik(T_g, rb.Q_HOME, True, B)
-    T_tip = scene.tip_of(q_g)
-    T_press = T_tip.copy()
-    T_press[:, :3, 3] += p.press * T_tip[:, :3, 2]
-    T_pre = T_tip.copy()
-    T_pre[:, :3, 3] -= p.pregrasp * T_tip[:, :3, 2]
-    q_press, ok_press = scene.ik(T_press, q_g, False, B)
-    q_pre, ok_pre = scene.ik(T_pre, q_g, False, B)
-    T_obj_tip = np.linalg.inv(gr.pose_matrix(scene.init_pose))[None] @ T_tip
-    T_place = gr.pose_matrix(poses) @ T_obj_tip
-    q_pl, ok_pl = scene.ik(T_place, q_g, False, B)
-    q_post, ok_post = scene.ik(_up(T_tip, p.lift), q_g, False, B)
-    q_pp, ok_pp = scene.ik(_up(T_place, p.preplace_height), q_pl, False, B)
-    ok = ok & ok_press & ok_pre & ok_pl & ok_post & ok_pp
+    c = _reorient_configs(scene, q_g, T_init, T_R, q_g, p)
+    ok = ok & c.pop("ok")
+    bad = np.flatnonzero(~ok)
+    if len(bad):  # place first: the yaw that the free-axis place IK picks, then the grasp with that yaw
+        T_pl0 = T_R[bad] @ np.linalg.inv(T_init)[None] @ T_g[bad]
+        q_pl0, ok_pl0 = scene.ik(T_pl0, rb.Q_HOME, True, B)
+        T_g2 = T_init[None] @ np.linalg.inv(T_R[bad]) @ scene.tip_of(q_pl0)
+        q_g2, ok_g2 = scene.ik(T_g2, rb.Q_HOME, False, B)
+        c2 = _reorient_configs(scene, q_g2, T_init, T_R[bad], q_pl0, p)
+        ok2 = ok_pl0 & ok_g2 & c2.pop("ok")
+        take = bad[ok2]
+        q_g[take] = q_g2[ok2]
+        for k in c:
+            c[k][take] = c2[k][ok2]
+        ok[take] = True
+        counts["place_first"] = int(ok2.sum())
+    q_press, q_pre, q_pl, q_post, q_pp, T_obj_tip = (c[k] for k in ("press", "pre", "place", "post", "preplace", "T_obj_tip"))
     ck = scene.checker()
     contact = [(scene.robot.cup_body, scene.target_body)]
     table = [(scene.target_body, 0)]
@@ -363,6 +388,23 @@ def execute_reorient(scene: ReorientScene, plan: dict, p: PlannerParams) -> dict
     return {"held": bool(held), "execution_time": float(ex.duration), "settled_pose": scene.target_pose().tolist()}
 
 
+def _insertion_paths(scene: ReorientScene, T_goal_tip, q_goal, out, p: PlannerParams) -> tuple[np.ndarray, np.ndarray]:
+    """Straight-line insertions (design: 5 interpolated poses): for tip poses ``T_goal_tip`` (n, 4, 4) at the goal
+    with configurations ``q_goal`` (n, 7), the tip moved back by ``out`` (3,) m (goal -> pre-place) in
+    ``insertion_steps`` equal steps, each IK'd (fixed orientation) from the previous step's configuration. Returns
+    (paths (n, steps + 1, 7) from pre-place to goal, ok (n,): every IK succeeded and no step moved a joint by more
+    than ``max_insertion_step`` rad, so the joint-space segments stay close to the Cartesian line)."""
+    n, k = len(T_goal_tip), p.insertion_steps
+    qs, ok = [np.asarray(q_goal, np.float64)], np.ones(n, bool)
+    for i in range(1, k + 1):
+        T = np.array(T_goal_tip, np.float64)
+        T[:, :3, 3] += (i / k) * np.asarray(out, np.float64)
+        q, o = scene.ik(T, qs[-1], False, p.ik_batch)
+        ok &= o & (np.abs(q - qs[-1]).max(-1) <= p.max_insertion_step)
+        qs.append(q)
+    return np.stack(qs[::-1], 1), ok
+
+
 def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator, q0=None) -> dict | None:
     """The design's ``plan_place`` for the target where it is now (module doc): the first goal grasp with grasp,
     press, pre-grasp, lift, pre-place and goal IKs, collision-free, a densely checked straight insertion and both
@@ -387,7 +429,9 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
     q_post, ok3 = scene.ik(_up(T_tip, p.lift), q_g, False, B)
     T_obj_tip = np.linalg.inv(T_wo)[None] @ T_tip
     q_goal, ok4 = scene.ik(gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_g, False, B)
-    q_ins, ok5 = scene.ik(gr.pose_matrix(task.preplace_pose) @ T_obj_tip, q_goal, False, B)
+    insertion, ok5 = _insertion_paths(scene, gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_goal,
+                                      task.preplace_pose[:3] - task.goal_pose[:3], p)
+    q_ins = insertion[:, 0]
     ok = ok & ok1 & ok2 & ok3 & ok4 & ok5
     ck = scene.checker()
     contact = [(scene.robot.cup_body, scene.target_body)]
@@ -396,7 +440,7 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
         if not (ck.is_valid(q_g[s], None, contact) and ck.is_valid(q_pre[s]) and ck.is_valid(q_post[s], att)
                 and ck.is_valid(q_ins[s], att)):
             continue
-        if not ck.motion_valid(np.stack([q_ins[s], q_goal[s]]), att, (), resolution=0.01)[0]:
+        if not ck.motion_valid(insertion[s], att, (), resolution=0.01)[0]:
             continue
         r1 = pl.plan(ck, q0, q_pre[s], timeout=p.rrt_timeout, simplify_time=p.simplify_time)
         if not r1.success:
@@ -404,7 +448,7 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
         r2 = pl.plan(ck, q_post[s], q_ins[s], att, timeout=p.rrt_timeout, simplify_time=p.simplify_time)
         if r2.success:
             return {"free_path": r1.path, "q_grasp": q_g[s], "q_press": q_press[s], "q_post": q_post[s],
-                    "transport": r2.path, "q_goal": q_goal[s], "q_preplace": q_ins[s]}
+                    "transport": r2.path, "q_goal": q_goal[s], "q_preplace": q_ins[s], "insertion": insertion[s]}
     return None
 
 
@@ -424,12 +468,12 @@ def pick_and_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Genera
         return out
     _line(scene, plan["q_post"], p.approach_speed)
     _run(scene, plan["transport"], p.transport_speed)
-    _line(scene, plan["q_goal"], p.transport_speed)
+    _run(scene, plan["insertion"], p.transport_speed)
     out["held"] = scene.suction.attached == scene.target_body
     scene.exec.step(1.0)
     scene.suction.release(scene.data)
     scene.exec.step(0.3)
-    _line(scene, plan["q_preplace"], p.approach_speed)
+    _run(scene, plan["insertion"][::-1], p.approach_speed)
     scene.exec.step(0.5)
     return out
 

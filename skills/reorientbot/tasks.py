@@ -117,6 +117,16 @@ def make_task(seed: int, piles: dict, oset, params: TaskParams) -> Task:
                 goal_pose=lay.goal_pose, preplace_pose=lay.preplace_pose, **base)
 
 
+def add_table(spec: mujoco.MjSpec, table_z: float) -> None:
+    """Adds the static table box (world body, group 2: ray-cast, not drawn with the robot) whose top is ``table_z``
+    (m), 0.9 x 1.6 m centred at (0.6, -0.1): under the pile and the reorientation region, clear of the robot base."""
+    g = spec.worldbody.add_geom()
+    g.name, g.type = "table", mujoco.mjtGeom.mjGEOM_BOX
+    g.size = [0.45, 0.8, table_z / 2]
+    g.pos = [0.6, -0.1, table_z / 2]
+    g.rgba, g.group = [0.7, 0.6, 0.5, 1.0], 2
+
+
 def wrist_camera(params: TaskParams) -> tuple[np.ndarray, np.ndarray]:
     """(K (3, 3), T_world_cam (4, 4)) of the wrist camera looking straight down from ``camera_eye``."""
     W, H = params.camera_size
@@ -134,11 +144,7 @@ class TaskScene:
             raise ValueError(f"task of seed {task.seed} has status {STATUS[task.status]!r}: nothing to build")
         classes = [oset.by_id(int(c)) for c in task.pile_class_ids]
         spec, slots = sim_scene.scene_spec(classes, visual=True)
-        g = spec.worldbody.add_geom()
-        g.name, g.type = "table", mujoco.mjtGeom.mjGEOM_BOX
-        g.size = [0.45, 0.8, params.table_z / 2]
-        g.pos = [0.6, -0.1, params.table_z / 2]
-        g.rgba, g.group = [0.7, 0.6, 0.5, 1.0], 2
+        add_table(spec, params.table_z)
         rb.add_robot(spec, tool=params.tool)
         self.model, self.info = sim_scene.compile_scene(spec, slots)
         self.data = mujoco.MjData(self.model)
