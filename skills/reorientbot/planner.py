@@ -87,6 +87,7 @@ class PlannerParams:
     ik_batch: int = 32
     insertion_steps: int = 5  # IK'd poses along the straight shelf insertion (design)
     max_insertion_step: float = 0.3  # rad, largest joint change between two of them
+    place_yaws: int = 6  # cup yaws per goal grasp in the pick-and-place (design)
 
 
 # ---------------------------------------------------------------------------------------------------------- scene
@@ -295,9 +296,11 @@ def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: P
 
 def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams) -> tuple[dict | None, dict]:
     """The first candidate (in the given order) with a full reorientation plan (module doc). Returns (plan or None,
-    counts {"ik": candidates passing the IK and collision checks, "rrt": RRT-Connect queries})."""
+    counts {"candidates", "solved": candidates with every IK solved, "place_first": of them, solved only with
+    the cup yaw chosen at the place, "ik": candidates passing the IK and collision checks, "rrt": RRT-Connect
+    queries})."""
     n = len(points)
-    counts = {"candidates": n, "ik": 0, "rrt": 0}
+    counts = {"candidates": n, "solved": 0, "place_first": 0, "ik": 0, "rrt": 0}
     if n == 0:
         return None, counts
     B = p.ik_batch
@@ -322,6 +325,7 @@ def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams
             c[k][take] = c2[k][ok2]
         ok[take] = True
         counts["place_first"] = int(ok2.sum())
+    counts["solved"] = int(ok.sum())
     q_press, q_pre, q_pl, q_post, q_pp, T_obj_tip = (c[k] for k in ("press", "pre", "place", "post", "preplace", "T_obj_tip"))
     ck = scene.checker()
     contact = [(scene.robot.cup_body, scene.target_body)]
@@ -405,21 +409,29 @@ def _insertion_paths(scene: ReorientScene, T_goal_tip, q_goal, out, p: PlannerPa
     return np.stack(qs[::-1], 1), ok
 
 
-def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator, q0=None) -> dict | None:
+def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator, q0=None,
+               counts: dict | None = None) -> dict | None:
     """The design's ``plan_place`` for the target where it is now (module doc): the first goal grasp with grasp,
     press, pre-grasp, lift, pre-place and goal IKs, collision-free, a densely checked straight insertion and both
-    RRT-Connect paths (from ``q0``, default the current joints). None when no goal grasp gives a plan."""
+    RRT-Connect paths (from ``q0``, default the current joints). None when no goal grasp gives a plan. ``counts``
+    (optional dict) receives how many goal grasps passed each stage: "grasps", "grasp_ik", "ik" (all IKs and the
+    insertion line), "valid" (collision-free configurations), "insertion" (densely checked), "rrt" (both paths)."""
+    counts = {} if counts is None else counts
+    counts.update(grasps=0, grasp_ik=0, ik=0, valid=0, insertion=0, rrt=0)
     task = scene.task
     q0 = scene.exec.q() if q0 is None else np.asarray(q0, np.float64)
     gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
                         dataclasses.replace(gr.GOAL_PARAMS, n_max=p.place_grasps))
+    counts["grasps"] = len(gg)
     if len(gg) == 0:
         return None
     T_wo = gr.pose_matrix(scene.target_pose())
-    pw = gg.points @ T_wo[:3, :3].T + T_wo[:3, 3]
-    nw = gg.normals @ T_wo[:3, :3].T
+    Y = p.place_yaws  # the design's 6 cup yaws per goal grasp (grasp-major order): the free-axis IK's one yaw
+    pw = np.repeat(gg.points @ T_wo[:3, :3].T + T_wo[:3, 3], Y, 0)  # often puts the wrist into the table
+    nw = np.repeat(gg.normals @ T_wo[:3, :3].T, Y, 0)
     B = p.ik_batch
-    q_g, ok = scene.ik(gr.tip_poses(pw, nw), q0, True, B)
+    yaw = np.tile(2 * np.pi * np.arange(Y) / Y, len(gg))
+    q_g, ok = scene.ik(gr.tip_poses(pw, nw, yaw), q0, False, B)
     T_tip = scene.tip_of(q_g)
     T_press, T_pre = T_tip.copy(), T_tip.copy()
     T_press[:, :3, 3] += p.press * T_tip[:, :3, 2]
@@ -432,7 +444,9 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
     insertion, ok5 = _insertion_paths(scene, gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_goal,
                                       task.preplace_pose[:3] - task.goal_pose[:3], p)
     q_ins = insertion[:, 0]
+    counts["grasp_ik"] = int(ok.sum())
     ok = ok & ok1 & ok2 & ok3 & ok4 & ok5
+    counts["ik"] = int(ok.sum())
     ck = scene.checker()
     contact = [(scene.robot.cup_body, scene.target_body)]
     for s in np.flatnonzero(ok):
@@ -440,13 +454,16 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
         if not (ck.is_valid(q_g[s], None, contact) and ck.is_valid(q_pre[s]) and ck.is_valid(q_post[s], att)
                 and ck.is_valid(q_ins[s], att)):
             continue
+        counts["valid"] += 1
         if not ck.motion_valid(insertion[s], att, (), resolution=0.01)[0]:
             continue
+        counts["insertion"] += 1
         r1 = pl.plan(ck, q0, q_pre[s], timeout=p.rrt_timeout, simplify_time=p.simplify_time)
         if not r1.success:
             continue
         r2 = pl.plan(ck, q_post[s], q_ins[s], att, timeout=p.rrt_timeout, simplify_time=p.simplify_time)
         if r2.success:
+            counts["rrt"] += 1
             return {"free_path": r1.path, "q_grasp": q_g[s], "q_press": q_press[s], "q_post": q_post[s],
                     "transport": r2.path, "q_goal": q_goal[s], "q_preplace": q_ins[s], "insertion": insertion[s]}
     return None
@@ -459,8 +476,10 @@ def pick_and_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Genera
     if free.success:
         _run(scene, free.path, p.free_speed)
     t0 = time.perf_counter()
-    plan = plan_place(scene, p, rng)
-    out = {"planned": plan is not None, "held": False, "place_planning_time": time.perf_counter() - t0}
+    counts = {}
+    plan = plan_place(scene, p, rng, counts=counts)
+    out = {"planned": plan is not None, "held": False, "place_planning_time": time.perf_counter() - t0,
+           "counts": counts}
     if plan is None:
         return out
     _run(scene, plan["free_path"], p.free_speed)
