@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from experiments import eval_reorientbot as ev
+from sim import robot as rb
 from skills.reorientbot import grasps as gr
 from skills.reorientbot import planner as P
 from skills.reorientbot import shelf
@@ -133,3 +134,63 @@ def test_learned_plan_rechecked_and_executed_in_physics(work):
     assert ex["held"] and ex["execution_time"] > 0
     settled = np.asarray(ex["settled_pose"])
     assert np.linalg.norm(settled[:2] - plan["reorient_pose"][:2]) < 0.05  # released there, settled on the table
+
+
+def test_shelf_insertion_follows_the_cartesian_line(work):
+    """The insertion paths of plan_place keep the held object on the straight pre-place -> goal line: forward
+    kinematics at every waypoint puts the tip on the segment with the goal orientation (the former single
+    joint-space segment swung the object into the shelf walls on most goal grasps)."""
+    piles = sp.load_piles(work / "piles")
+    oset = sp.object_set("primitives")
+    tp = tk.TaskParams()
+    task = tk.make_task(3, piles, oset, tp)
+    assert task.status == 0
+    scene = P.ReorientScene(task, oset, tp, seed=3)
+    p = P.PlannerParams()
+    gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, np.random.default_rng(0))
+    T_wo = gr.pose_matrix(task.goal_pose)
+    T_tip = gr.tip_poses(gg.points @ T_wo[:3, :3].T + T_wo[:3, 3], gg.normals @ T_wo[:3, :3].T)
+    q_goal, ok = scene.ik(T_tip, rb.Q_HOME, True, p.ik_batch)
+    T_goal = scene.tip_of(q_goal)
+    out = task.preplace_pose[:3] - task.goal_pose[:3]
+    paths, ok_line = P._insertion_paths(scene, T_goal, q_goal, out, p)
+    assert paths.shape == (len(gg), p.insertion_steps + 1, 7)
+    good = np.flatnonzero(ok & ok_line)
+    assert len(good) >= len(gg) // 2
+    for s in good:
+        # dense joint-space interpolation between the IK'd waypoints stays within 5 mm / 3 deg of the line
+        dense = np.concatenate([np.linspace(a, b, 10, endpoint=False) for a, b in zip(paths[s][:-1], paths[s][1:])])
+        T = scene.tip_of(np.concatenate([dense, paths[s][-1:]]))
+        rel = T[:, :3, 3] - T_goal[s, :3, 3]
+        along = rel @ out / (out @ out)
+        assert np.all((along > -0.01) & (along < 1.01))
+        assert np.linalg.norm(rel - along[:, None] * out, axis=1).max() < 0.005
+        cos = np.clip((np.einsum("nij,ij->n", T[:, :3, :3], T_goal[s, :3, :3]) - 1) / 2, -1, 1)
+        assert np.degrees(np.arccos(cos)).max() < 3.0
+        np.testing.assert_allclose(paths[s][-1], q_goal[s], atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def piles4(tmp_path_factory):
+    d = tmp_path_factory.mktemp("reorient_plan4")
+    sp.generate_to_folder(d / "piles", 4, batch=4)
+    return d / "piles"
+
+
+def test_heuristic_solves_a_task_end_to_end(piles4):
+    """The heuristic (no training) reorients and places seed 7 of four tiny piles into the shelf slot in native
+    MuJoCo; the ADD-S AUC of the final pose is recomputed here by brute-force nearest neighbours."""
+    oset = sp.object_set("primitives")
+    tp = tk.TaskParams()
+    task = tk.make_task(7, sp.load_piles(piles4), oset, tp)
+    assert task.status == 0
+    r = P.run_task(task, oset, tp, "heuristic", P.PlannerParams(settle=0.5))
+    assert r["success_reorient"], r["counts"]
+    assert r["place"]["planned"] and r["place"]["held"], r["place"]
+    pts = np.asarray(oset.by_id(task.class_id).surface_points, np.float64)
+    A, B = gr.pose_matrix(task.goal_pose), gr.pose_matrix(np.asarray(r["final_pose"]))
+    pa, pb = pts @ A[:3, :3].T + A[:3, 3], pts @ B[:3, :3].T + B[:3, 3]
+    d = np.concatenate([np.sqrt(((c[:, None] - pb[None]) ** 2).sum(-1)).min(1) for c in np.array_split(pa, -(-len(pa) // 256))])
+    auc = np.mean([np.mean(d <= t) for t in np.linspace(0, 0.1, 50)])
+    assert auc == pytest.approx(r["auc"], abs=1e-6)
+    assert auc > 0.9 and r["success"]
