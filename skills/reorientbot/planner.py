@@ -18,21 +18,23 @@ up to 3 random pile grasps (of 100) per kept pose.
 
 Reorientation plan (:func:`plan_reorient`, the design's ``plan_reorient``; batched IK over all candidates, then OMPL in
 order): grasp IK (yaw free) and a 1 cm press, pre-grasp ``pregrasp`` back along the normal, the attached-object IK
-at the reorientation pose, lift ``lift`` (world z) and pre-place ``preplace_height`` above it; RRT-Connect home ->
+at the reorientation pose (for candidates whose place IK fails with the cup yaw the grasp IK chose, the place IK is
+solved with the yaw free and the grasp re-solved with the yaw it chose), lift ``lift`` (world z) and pre-place ``preplace_height`` above it; RRT-Connect home ->
 pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place configuration.
 Execution (:func:`execute_reorient`): free motion at ``free_speed`` (2.175 rad/s), approach until suction engages,
 lift, transport + place at ``transport_speed`` (1.2 rad/s), release, settle ``settle`` (2 s), retreat.
 Pick-and-place (:func:`pick_and_place`, ``plan_place``): per goal grasp on the settled object: grasp / pre-grasp
-(10 cm back) / lift IK, the tip at pre-place and goal with the object; RRT to pre-grasp and for the transport, a
-straight insertion; wait 1 s, release, retreat.
+(10 cm back) / lift IK at ``place_yaws`` (6) cup yaws, the tip at the goal with the object and the straight
+insertion from pre-place as ``insertion_steps`` (5) IK'd poses along the line (joint steps <= ``max_insertion_step``),
+densely checked; RRT to pre-grasp and for the transport; wait 1 s, release, retreat along the insertion.
 
 Success (:func:`adds_auc`): nearest-neighbour distances between the class's surface points at the goal and at the
 achieved pose (symmetric, ADD-S style); AUC over thresholds 0-10 cm in 50 steps > 0.9.
 
 Where this differs from the design: the cup's 1 mm creep is a straight approach stopped when suction engages;
-collision checks use MuJoCo contacts (``skills.planning``) rather than PyBullet's per-pair distances; the
-insertion is one densely checked straight joint motion instead of 5 IK'd poses; the robot retreats to home
-before the pick-and-place.
+collision checks use MuJoCo contacts (``skills.planning``) rather than PyBullet's per-pair distances, with no
+penetration allowance at the insertion (the shelf layout leaves 2 mm to the boards and 1 cm to the copies); the
+reorientation place also tries the place-first cup yaw; the robot retreats to home before the pick-and-place.
 """
 
 from __future__ import annotations
@@ -276,19 +278,27 @@ def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: P
     configurations ``q_g`` (n, 7) of the object at ``T_init`` (4, 4), the cup yaw fixed by ``q_g``; "T_obj_tip"
     (n, 4, 4) and "ok" (n,) bool: every IK succeeded."""
     B = p.ik_batch
+    T_tip, q_press, q_pre, q_post, ok1 = _grasp_approach(scene, q_g, p)
+    T_obj_tip = np.linalg.inv(T_init)[None] @ T_tip
+    T_place = T_R @ T_obj_tip
+    q_pl, ok3 = scene.ik(T_place, q_place_seed, False, B)
+    q_pp, ok5 = scene.ik(_up(T_place, p.preplace_height), q_pl, False, B)
+    return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "preplace": q_pp, "T_obj_tip": T_obj_tip,
+            "ok": ok1 & ok3 & ok5}
+
+
+def _grasp_approach(scene: ReorientScene, q_g, p: PlannerParams):
+    """(T_tip (n, 4, 4), q_press, q_pre, q_post (n, 7), ok (n,)) for grasp configurations ``q_g`` (n, 7): the tip
+    pose, the ``press`` along the cup axis, the pre-grasp ``pregrasp`` back along it and the lift ``lift`` up."""
+    B = p.ik_batch
     T_tip = scene.tip_of(q_g)
     T_press, T_pre = T_tip.copy(), T_tip.copy()
     T_press[:, :3, 3] += p.press * T_tip[:, :3, 2]
     T_pre[:, :3, 3] -= p.pregrasp * T_tip[:, :3, 2]
     q_press, ok1 = scene.ik(T_press, q_g, False, B)
     q_pre, ok2 = scene.ik(T_pre, q_g, False, B)
-    T_obj_tip = np.linalg.inv(T_init)[None] @ T_tip
-    T_place = T_R @ T_obj_tip
-    q_pl, ok3 = scene.ik(T_place, q_place_seed, False, B)
-    q_post, ok4 = scene.ik(_up(T_tip, p.lift), q_g, False, B)
-    q_pp, ok5 = scene.ik(_up(T_place, p.preplace_height), q_pl, False, B)
-    return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "preplace": q_pp, "T_obj_tip": T_obj_tip,
-            "ok": ok1 & ok2 & ok3 & ok4 & ok5}
+    q_post, ok3 = scene.ik(_up(T_tip, p.lift), q_g, False, B)
+    return T_tip, q_press, q_pre, q_post, ok1 & ok2 & ok3
 
 
 # ---------------------------------------------------------------------------------------------------- planning
@@ -432,20 +442,14 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
     B = p.ik_batch
     yaw = np.tile(2 * np.pi * np.arange(Y) / Y, len(gg))
     q_g, ok = scene.ik(gr.tip_poses(pw, nw, yaw), q0, False, B)
-    T_tip = scene.tip_of(q_g)
-    T_press, T_pre = T_tip.copy(), T_tip.copy()
-    T_press[:, :3, 3] += p.press * T_tip[:, :3, 2]
-    T_pre[:, :3, 3] -= p.pregrasp * T_tip[:, :3, 2]
-    q_press, ok1 = scene.ik(T_press, q_g, False, B)
-    q_pre, ok2 = scene.ik(T_pre, q_g, False, B)
-    q_post, ok3 = scene.ik(_up(T_tip, p.lift), q_g, False, B)
+    T_tip, q_press, q_pre, q_post, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_wo)[None] @ T_tip
     q_goal, ok4 = scene.ik(gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_g, False, B)
     insertion, ok5 = _insertion_paths(scene, gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_goal,
                                       task.preplace_pose[:3] - task.goal_pose[:3], p)
     q_ins = insertion[:, 0]
     counts["grasp_ik"] = int(ok.sum())
-    ok = ok & ok1 & ok2 & ok3 & ok4 & ok5
+    ok = ok & ok1 & ok4 & ok5
     counts["ik"] = int(ok.sum())
     ck = scene.checker()
     contact = [(scene.robot.cup_body, scene.target_body)]

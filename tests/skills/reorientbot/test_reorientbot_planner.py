@@ -34,6 +34,12 @@ def test_adds_auc_analytic():
     assert P.adds_auc(ring, pose, turn) >= 1.0 - 1 / 50  # only the 0 threshold may miss (round-off)
 
 
+def _task_scene(piles, seed, tp=tk.TaskParams()):
+    task = tk.make_task(seed, sp.load_piles(piles), sp.object_set("primitives"), tp)
+    assert task.status == 0
+    return task, P.ReorientScene(task, sp.object_set("primitives"), tp, seed=seed)
+
+
 @pytest.fixture(scope="module")
 def work(tmp_path_factory):
     d = tmp_path_factory.mktemp("reorient_plan")
@@ -103,16 +109,11 @@ def test_learned_plan_rechecked_and_executed_in_physics(work):
     from skills.reorientbot import scorers as sc
     from skills.reorientbot import train as T
 
-    piles = sp.load_piles(work / "piles")
-    oset = sp.object_set("primitives")
-    tp = tk.TaskParams()
-    task = tk.make_task(7, piles, oset, tp)
-    assert task.status == 0
-    scene = P.ReorientScene(task, oset, tp, seed=7)
+    task, scene = _task_scene(work / "piles", 7)
     p = P.PlannerParams(settle=0.5, max_plans=48)
     pose_p = sc.init_params(sc.PoseModel(), jax.random.PRNGKey(0))
     way_p = sc.init_params(sc.WaypointModel(), jax.random.PRNGKey(1))
-    hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset)[0]
+    hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], sp.object_set("primitives"))[0]
     pts, nrm, poses, info = P.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([7, 0]))
     assert len(pts) == 48 and info["n_selected"] <= 1000 and np.all(np.isfinite(poses))
     plan, counts = P.plan_reorient(scene, pts, nrm, poses, p)
@@ -140,12 +141,7 @@ def test_shelf_insertion_follows_the_cartesian_line(work):
     """The insertion paths of plan_place keep the held object on the straight pre-place -> goal line: forward
     kinematics at every waypoint puts the tip on the segment with the goal orientation (the former single
     joint-space segment swung the object into the shelf walls on most goal grasps)."""
-    piles = sp.load_piles(work / "piles")
-    oset = sp.object_set("primitives")
-    tp = tk.TaskParams()
-    task = tk.make_task(3, piles, oset, tp)
-    assert task.status == 0
-    scene = P.ReorientScene(task, oset, tp, seed=3)
+    task, scene = _task_scene(work / "piles", 3)
     p = P.PlannerParams()
     gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, np.random.default_rng(0))
     T_wo = gr.pose_matrix(task.goal_pose)
