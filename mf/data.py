@@ -118,6 +118,12 @@ def validate_frame(frame: dict[str, np.ndarray], name: str = "frame") -> None:
         raise ValueError(f"{name}: Ts_cad2cam are not rigid transforms (or NaN)")
 
 
+# numpy parses each .npy header with ast.literal_eval, and CPython's AST construction is not thread-safe (python/cpython
+# gh-106905: "SystemError: AST constructor recursion depth mismatch" when loader / cache threads read frames at once);
+# frame reads take this lock. Reads are a small part of a sample (occupancy and sampling dominate), so little is lost.
+_NPZ_READ_LOCK = threading.Lock()
+
+
 def read_frame(path: str | pathlib.Path, keys: Sequence[str] | None = None, validate: bool = False) -> dict[str, np.ndarray]:
     """Load one frame ``.npz`` (all keys, or only ``keys``). ``validate`` runs :func:`validate_frame` (all keys)."""
     path = pathlib.Path(path)
@@ -128,7 +134,8 @@ def read_frame(path: str | pathlib.Path, keys: Sequence[str] | None = None, vali
         missing = [k for k in want if k not in z.files]
         if missing:
             raise ValueError(f"{path}: missing keys {missing}")
-        frame = {k: z[k] for k in want}
+        with _NPZ_READ_LOCK:
+            frame = {k: z[k] for k in want}
     if validate:
         validate_frame(frame, str(path))
     return frame
