@@ -378,6 +378,14 @@ def ik_fixed_batch(params: KinParams, T_target, keys, q_init, *, batch_size: int
     return parts[0] if k == 1 else jax.tree_util.tree_map(lambda *x: np.concatenate(x, 0), *parts)
 
 
+def ik_keyed_batch(params: KinParams, T_target, key, q_init, *, batch_size: int, free_axis: bool = False) -> IKResult:
+    """:func:`ik_fixed_batch` with its per-chunk keys split from one PRNG ``key``
+    (``jax.random.split(key, n_chunks(n, batch_size))``)."""
+    keys = jax.random.split(key, n_chunks(len(T_target), batch_size))
+    return ik_fixed_batch(params, np.asarray(T_target, np.float32), keys, np.asarray(q_init, np.float32),
+                          batch_size=batch_size, free_axis=free_axis)
+
+
 # --- collision checking (JAX) ---------------------------------------------------------------------------------
 
 

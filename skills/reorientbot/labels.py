@@ -126,9 +126,7 @@ def _common(task: tk.Task, reorient: np.ndarray, gp_obj: np.ndarray, gn_obj: np.
 
 
 def _ik(kp, T, q_init, key, batch: int, free_axis: bool) -> kin.IKResult:
-    keys = jax.random.split(key, kin.n_chunks(len(T), batch))
-    return kin.ik_fixed_batch(kp, np.asarray(T, np.float32), keys, np.asarray(q_init, np.float32), batch_size=batch,
-                              free_axis=free_axis)
+    return kin.ik_keyed_batch(kp, T, key, q_init, batch_size=batch, free_axis=free_axis)
 
 
 def _translate(T: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -142,7 +140,7 @@ def approach_ik(kp, T_contact: np.ndarray, normals: np.ndarray, key, params: Lab
 
     Returns (q (B, 1 + steps, 7), ok (B,) bool: every IK succeeded and consecutive configurations are within
     ``max_joint_step``). The approach keeps the pre-grasp's solved tip orientation."""
-    B, S = len(T_contact), params.approach_steps
+    S = params.approach_steps
     k0, *ks = jax.random.split(key, S + 1)
     T_pre = _translate(T_contact, params.pregrasp * normals)
     r = _ik(kp, T_pre, rb.Q_HOME, k0, params.ik_batch, free_axis=True)

@@ -48,7 +48,6 @@ import numpy as np
 import scipy.spatial
 
 from sim import robot as rb
-from sim import scene as sim_scene
 from skills import kinematics as kin
 from skills import planning as pl
 from skills.execution import Executor
@@ -100,21 +99,13 @@ class ReorientScene:
     ``kp`` (IK params), ``target_body``, ``layout`` (shelf), ``obj`` (target class)."""
 
     def __init__(self, task: tk.Task, oset, params: tk.TaskParams, seed: int = 0, settle: float = 1.0):
-        if task.status != 0:
-            raise ValueError(f"task of seed {task.seed} has status {tk.STATUS[task.status]!r}: nothing to plan")
-        classes = [oset.by_id(int(c)) for c in task.pile_class_ids]
-        spec, slots = sim_scene.scene_spec(classes, visual=True)
-        tk.add_table(spec, params.table_z)
+        spec, slots = tk.task_spec(task, oset, params, "nothing to plan")
         self.obj = oset.by_id(task.class_id)
         self.layout = shelf.shelf_layout(self.obj, task.face_name, key=jax.random.PRNGKey(int(task.seed)))
         shelf.add_shelf_to_spec(spec, self.layout, self.obj, ghost=False)
         rb.add_robot(spec, tool=params.tool)
-        rb.add_suction_welds(spec, [f"obj_{s}" for s in range(len(classes))])
-        self.model, self.info = sim_scene.compile_scene(spec, slots)
-        self.data = mujoco.MjData(self.model)
-        P = task.pile_poses
-        sim_scene.set_object_poses(self.model, self.data, self.info, P[:, 3:], P[:, :3])
-        rb.set_initial_arm_qpos(self.model, self.data, rb.Q_HOME)
+        rb.add_suction_welds(spec, [f"obj_{s}" for s in range(len(task.pile_class_ids))])
+        self.model, self.data, self.info = tk.load_task(spec, slots, task)
         mujoco.mj_forward(self.model, self.data)
         self.robot = rb.RobotIndex.from_model(self.model)
         self.suction = Suction(self.model, self.robot)
@@ -135,16 +126,10 @@ class ReorientScene:
         return np.array(self.data.qpos[self.target_adr : self.target_adr + 7])
 
     def wrist_depth(self):
-        K, T = tk.wrist_camera(self.params)
-        W, H = self.params.camera_size
-        depth, gid = gr.raycast_depth(self.model, self.data, K, T, W, H, groups=(1, 2))
-        mask = (gid >= 0) & (self.info.geom_slot[np.maximum(gid, 0)] == self.task.target)
-        return depth, mask, K, T
+        return tk.wrist_depth(self.model, self.data, self.info, self.task, self.params)
 
     def ik(self, T, q_seed, free_axis: bool, batch: int) -> tuple[np.ndarray, np.ndarray]:
-        keys = jax.random.split(self.next_key(), kin.n_chunks(len(T), batch))
-        r = kin.ik_fixed_batch(self.kp, np.asarray(T, np.float32), keys, np.asarray(q_seed, np.float32),
-                               batch_size=batch, free_axis=free_axis)
+        r = kin.ik_keyed_batch(self.kp, T, self.next_key(), q_seed, batch_size=batch, free_axis=free_axis)
         return np.asarray(r.q, np.float64), np.asarray(r.success)
 
     def tip_of(self, q) -> np.ndarray:

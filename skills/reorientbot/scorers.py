@@ -33,7 +33,6 @@ Shapes: B batch of samples; in scoring, G grasps, N poses. Units: m, rad.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 
 import chex

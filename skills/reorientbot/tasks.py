@@ -127,6 +127,36 @@ def add_table(spec: mujoco.MjSpec, table_z: float) -> None:
     g.rgba, g.group = [0.7, 0.6, 0.5, 1.0], 2
 
 
+def task_spec(task: Task, oset, params: TaskParams, what: str):
+    """(spec, slots) of the task's pile (visual meshes) on the table; ``what`` names the caller in the error for a
+    task with nothing to build (status != ok)."""
+    if task.status != 0:
+        raise ValueError(f"task of seed {task.seed} has status {STATUS[task.status]!r}: {what}")
+    spec, slots = sim_scene.scene_spec([oset.by_id(int(c)) for c in task.pile_class_ids], visual=True)
+    add_table(spec, params.table_z)
+    return spec, slots
+
+
+def load_task(spec, slots, task: Task):
+    """Compile ``spec`` and put the pile at the task's poses and the arm at Q_HOME: (model, data, info)."""
+    model, info = sim_scene.compile_scene(spec, slots)
+    data = mujoco.MjData(model)
+    P = task.pile_poses
+    sim_scene.set_object_poses(model, data, info, P[:, 3:], P[:, :3])
+    rb.set_initial_arm_qpos(model, data, rb.Q_HOME)
+    return model, data, info
+
+
+def wrist_depth(model, data, info, task: Task, params: TaskParams):
+    """(depth (H, W) m, target mask (H, W) bool, K, T_world_cam): the scene seen by the wrist camera (ray-cast
+    against the objects' visual meshes and the table, the arm left out)."""
+    K, T = wrist_camera(params)
+    W, H = params.camera_size
+    depth, gid = gr.raycast_depth(model, data, K, T, W, H, groups=(1, 2))
+    mask = (gid >= 0) & (info.geom_slot[np.maximum(gid, 0)] == task.target)
+    return depth, mask, K, T
+
+
 def wrist_camera(params: TaskParams) -> tuple[np.ndarray, np.ndarray]:
     """(K (3, 3), T_world_cam (4, 4)) of the wrist camera looking straight down from ``camera_eye``."""
     W, H = params.camera_size
@@ -140,17 +170,9 @@ class TaskScene:
     ``robot`` (RobotIndex), ``checker`` (CollisionChecker on a copy), ``target_body``."""
 
     def __init__(self, task: Task, oset, params: TaskParams):
-        if task.status != 0:
-            raise ValueError(f"task of seed {task.seed} has status {STATUS[task.status]!r}: nothing to build")
-        classes = [oset.by_id(int(c)) for c in task.pile_class_ids]
-        spec, slots = sim_scene.scene_spec(classes, visual=True)
-        add_table(spec, params.table_z)
+        spec, slots = task_spec(task, oset, params, "nothing to build")
         rb.add_robot(spec, tool=params.tool)
-        self.model, self.info = sim_scene.compile_scene(spec, slots)
-        self.data = mujoco.MjData(self.model)
-        P = task.pile_poses
-        sim_scene.set_object_poses(self.model, self.data, self.info, P[:, 3:], P[:, :3])
-        rb.set_initial_arm_qpos(self.model, self.data, rb.Q_HOME)
+        self.model, self.data, self.info = load_task(spec, slots, task)
         self.robot = rb.RobotIndex.from_model(self.model)
         self.target_body = int(self.info.body_ids[task.target])
         self.target_adr = int(self.info.qpos_adr[task.target])
@@ -164,13 +186,8 @@ class TaskScene:
         mujoco.mj_kinematics(self.checker.model, d)
 
     def wrist_depth(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(depth (H, W) m, target mask (H, W) bool, K, T_world_cam): the pile seen by the wrist camera (ray-cast
-        against the objects' visual meshes and the table)."""
-        K, T = wrist_camera(self.params)
-        W, H = self.params.camera_size
-        depth, gid = gr.raycast_depth(self.model, self.data, K, T, W, H, groups=(1, 2))
-        mask = (gid >= 0) & (self.info.geom_slot[np.maximum(gid, 0)] == self.task.target)
-        return depth, mask, K, T
+        """:func:`wrist_depth` of this scene (the pile seen by the wrist camera)."""
+        return wrist_depth(self.model, self.data, self.info, self.task, self.params)
 
     def collision_free(self, q, attached: pl.Attachment | None = None, allowed=()) -> bool:
         return self.checker.is_valid(np.asarray(q, np.float64), attached, allowed)

@@ -63,7 +63,7 @@ class BatchedActors:
         while not np.all(np.asarray(bs.done)[: len(rows)]):
             live = ~np.asarray(bs.done)
             step_no = np.asarray(bs.step)
-            obs = _host(bs.obs)
+            obs = tr._host(bs.obs)
             M, F = np.zeros(self.n, np.int32), np.zeros(self.n, np.int32)
             for b in range(len(rows)):
                 if live[b]:
@@ -72,8 +72,8 @@ class BatchedActors:
             bs, reward, done, info = benv.step(bs, M, F)
             reward, done = np.asarray(reward), np.asarray(done)
             nvalid = benv.valid_motions(bs) & ~done[:, None]
-            nobs = _host(bs.obs)
-            info = _host(info)
+            nobs = tr._host(bs.obs)
+            info = tr._host(info)
             for b in range(len(rows)):
                 if live[b]:
                     steps[b].append(dqn.Transition(obs=_row(obs, b), motion=np.int32(M[b]), terminate=np.int32(F[b]),
@@ -87,10 +87,6 @@ class BatchedActors:
         infos = [{"episode": int(e), "pile": int(pid), "return": float(rets[b]), "steps": len(steps[b]),
                   "noise_scale": noise, **last_info.get(b, {})} for b, (e, pid, _, noise) in enumerate(rows)]
         return steps, infos, skipped
-
-
-def _host(tree):
-    return jax.tree_util.tree_map(np.asarray, tree)
 
 
 def _row(tree, b: int):
