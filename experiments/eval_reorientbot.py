@@ -31,11 +31,10 @@ def main(argv=None) -> dict:
 def _ci(values, n_resamples: int) -> dict:
     from mf import stats
 
-    v = np.asarray(values, np.float64)
-    if v.size == 0:
-        return {"mean": None, "lo": None, "hi": None, "n": 0}
-    r = stats.paired_bootstrap(v, np.zeros_like(v), n_boot=n_resamples)  # mean(v) - 0: the mean's interval
-    return {"mean": r["estimate"], "lo": r["lo"], "hi": r["hi"], "n": int(v.size)}
+    v = np.asarray(values, np.float64).ravel()
+    m, lo, hi = stats.mean_interval(v, n_resamples=n_resamples)
+    f = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731  (no values / one value: no interval)
+    return {"mean": f(m), "lo": f(lo), "hi": f(hi), "n": int(v.size)}
 
 
 def make_tasks(cfg, tool, piles, oset, tparams, p) -> dict:
@@ -89,7 +88,10 @@ def summarize(recs: dict, n_resamples: int) -> dict:
 
 
 def _fmt(c):
-    return "-" if c["mean"] is None else f"{c['mean']:.3f} [{c['lo']:.3f}, {c['hi']:.3f}] (n={c['n']})"
+    if c["mean"] is None:
+        return "-"
+    ci = "" if c["lo"] is None else f" [{c['lo']:.3f}, {c['hi']:.3f}]"
+    return f"{c['mean']:.3f}{ci} (n={c['n']})"
 
 
 def run(cfg) -> dict:

@@ -1,4 +1,7 @@
-"""Statistics of pose-network comparisons: paired bootstrap confidence intervals (pure NumPy, seeded).
+"""Statistics of the evaluation tables: bootstrap confidence intervals (seeded).
+
+* :func:`mean_interval`: the mean of per-episode / per-task values and its 95 % percentile-bootstrap interval
+  (``scipy.stats.bootstrap``), for the SafePicking and ReorientBot tables.
 
 * :func:`paired_bootstrap`: percentile bootstrap interval of ``stat(a) - stat(b)`` where ``a`` and ``b`` are
   per-instance values of two methods on the same instances (e.g. ADD(-S) errors of two variants on one val set):
@@ -7,8 +10,8 @@
 * :func:`auc_stat` / :func:`class_averaged_auc_stat`: statistics for it (pooled / class-averaged AUC of
   ``mf.metrics``).
 
-Hand-written (a few lines of NumPy) rather than ``scipy.stats.bootstrap``: scipy is no dependency of the project,
-and the resampling of clusters with the class-averaged AUC is not one of its statistics' vectorised forms.
+:func:`paired_bootstrap` is hand-written (a few lines of NumPy) rather than ``scipy.stats.bootstrap``: resampling
+whole clusters (frames) for a class-averaged AUC is not one of scipy's resampling schemes.
 """
 
 from __future__ import annotations
@@ -19,7 +22,25 @@ import numpy as np
 
 from mf import metrics
 
-__all__ = ["paired_bootstrap", "auc_stat", "class_averaged_auc_stat"]
+__all__ = ["mean_interval", "paired_bootstrap", "auc_stat", "class_averaged_auc_stat"]
+
+
+def mean_interval(values, confidence: float = 0.95, n_resamples: int = 2000,
+                  seed: int = 0) -> tuple[float, float, float]:
+    """(mean, lo, hi): the mean of ``values`` and its percentile-bootstrap interval (``scipy.stats.bootstrap``);
+    NaN mean and interval for no values, NaN interval for one value, a zero-width interval for constant values."""
+    import scipy.stats
+
+    v = np.asarray(values, np.float64).ravel()
+    if len(v) == 0:
+        return float("nan"), float("nan"), float("nan")
+    if len(v) < 2:
+        return float(v[0]), float("nan"), float("nan")
+    if np.all(v == v[0]):  # every resample has the same mean (scipy warns on a degenerate distribution)
+        return float(v[0]), float(v[0]), float(v[0])
+    r = scipy.stats.bootstrap((v,), np.mean, confidence_level=confidence, n_resamples=n_resamples,
+                              method="percentile", random_state=np.random.default_rng(seed))
+    return float(v.mean()), float(r.confidence_interval.low), float(r.confidence_interval.high)
 
 
 def auc_stat(max_threshold: float = 0.1) -> Callable[[np.ndarray, np.ndarray], float]:

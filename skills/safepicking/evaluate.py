@@ -25,6 +25,7 @@ from typing import Callable, Sequence
 import jax
 import numpy as np
 
+from mf import stats
 from skills.safepicking import baselines as bl
 from skills.safepicking import train as tr
 from skills.safepicking.env import PickingEnv, ResetError
@@ -126,22 +127,7 @@ def run_episode(env: PickingEnv, pile, method: Method, noise: float, miss: float
             **{k: v for k, v in out.items() if k != "metrics"}}
 
 
-def bootstrap_ci(values, confidence: float = 0.95, n_resamples: int = 2000,
-                 seed: int = 0) -> tuple[float, float, float]:
-    """(mean, lo, hi): the mean and its percentile-bootstrap interval (``scipy.stats.bootstrap``); NaN interval for
-    fewer than 2 values."""
-    import scipy.stats
-
-    v = np.asarray(values, np.float64).ravel()
-    if len(v) == 0:
-        return float("nan"), float("nan"), float("nan")
-    if len(v) < 2:
-        return float(v[0]), float("nan"), float("nan")
-    if np.all(v == v[0]):  # every resample has the same mean (scipy warns on a degenerate distribution)
-        return float(v[0]), float(v[0]), float(v[0])
-    r = scipy.stats.bootstrap((v,), np.mean, confidence_level=confidence, n_resamples=n_resamples,
-                              method="percentile", random_state=np.random.default_rng(seed))
-    return float(v.mean()), float(r.confidence_interval.low), float(r.confidence_interval.high)
+bootstrap_ci = stats.mean_interval  # (mean, lo, hi) of per-pile values: mf.stats.mean_interval
 
 
 def summarize(records: Sequence[dict], methods: Sequence[str], n_resamples: int = 2000) -> dict:
