@@ -12,6 +12,7 @@ from experiments import config
 class Config(config.Config):
     out: str
     n: int
+    first: int
     objects: Literal["primitives", "ycb"]
     objects_dir: Optional[str]
     seed: int

@@ -3,6 +3,7 @@ out: out/safepicking_piles  # output folder: piles_{k:05d}.npz shards + manifest
 n: 10000                    # piles 0..n-1 (0-8999 train, 9000-9999 test); pile i depends only on (seed, i)
 objects: primitives         # primitives (default) | ycb (../shared/ycb/models, substitutes: skills/safepicking/piles.py)
 objects_dir: null           # ycb models folder; null = the default
+first: 0                    # first pile id made (piles first..n-1; e.g. first=9000 n=10000: the test range alone)
 seed: 0
 batch: 32                   # piles per shard
 objects_per_pile: 8         # classes drawn with replacement from the 7 SafePicking classes

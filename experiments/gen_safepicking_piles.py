@@ -29,6 +29,9 @@ def main(argv=None) -> dict:
 
 
 def run(cfg) -> dict:
+    if not 0 <= cfg.first < cfg.n:
+        raise ValueError(f"first must be in 0..n-1 (piles first..n-1 are made), got first={cfg.first}, n={cfg.n}; "
+                         "e.g. n=10000 first=9000 makes the test range 9000-9999 alone")
     if cfg.n < 1 or cfg.batch < 1 or cfg.objects_per_pile < 1:
         raise ValueError(f"n, batch and objects_per_pile must be >= 1, got {cfg.n}, {cfg.batch}, {cfg.objects_per_pile}")
     params = dataclasses.replace(
@@ -41,7 +44,8 @@ def run(cfg) -> dict:
     t0 = time.perf_counter()
     out = sp.generate_to_folder(cfg.out, cfg.n, cfg.objects, cfg.objects_dir, cfg.seed, cfg.batch, params,
                                 nthread=cfg.nthread or None, backend=cfg.backend,
-                                impl=gen_piles.mjx_impl(cfg.mjx_collision), options=gen_piles.backend_options(cfg))
+                                impl=gen_piles.mjx_impl(cfg.mjx_collision), options=gen_piles.backend_options(cfg),
+                                first=cfg.first)
     m = sp.manifest(out)["items"]
     summary = {"out": str(out), "piles": sum(v["count"] for v in m.values()),
                "stable": sum(v["stable"] for v in m.values()), "seconds": time.perf_counter() - t0}

@@ -137,9 +137,10 @@ def generate(oset, ids: Iterable[int], seed: int = 0, params: piles.PileParams =
 def generate_to_folder(out, n: int, set_name: str = "primitives", objects_dir: str | None = None, seed: int = 0,
                        batch: int = 32, params: piles.PileParams = DEFAULT_PARAMS,
                        nthread: int | None = None, backend: str = "mujoco", impl: str = "auto",
-                       options: backends.Options = backends.Options()) -> pathlib.Path:
-    """Piles 0..n-1 into ``out`` as gen_piles shards (resumable: recorded shards are skipped; CLI:
-    ``experiments/gen_safepicking_piles.py``). ``backend`` "mujoco" | "mjx" | "auto" and MJX ``impl`` "auto" |
+                       options: backends.Options = backends.Options(), first: int = 0) -> pathlib.Path:
+    """Piles first..n-1 into ``out`` as gen_piles shards (resumable: recorded shards are skipped; CLI:
+    ``experiments/gen_safepicking_piles.py``). Shard k always holds ids k*batch..(k+1)*batch-1 (clipped to
+    first..n-1), so ``first=9000`` makes the test range alone and a later run from 0 adds the rest. ``backend`` "mujoco" | "mjx" | "auto" and MJX ``impl`` "auto" |
     "jax" | "warp" go through ``sim.backends.resolve``; each shard's record names the implementation it ran on."""
     from sim.piles.rates import GPU_FASTER
 
@@ -150,9 +151,11 @@ def generate_to_folder(out, n: int, set_name: str = "primitives", objects_dir: s
             "bin_height": params.bin.height, "speed_threshold": params.speed_threshold}
     shards = sio.ShardedOutput(out, meta)
     gen, resolved = None, None
-    for k in range(-(-n // batch)):
+    if not 0 <= first < n:
+        raise ValueError(f"first must be in 0..n-1 (the piles made are first..n-1), got first={first}, n={n}")
+    for k in range(first // batch, -(-n // batch)):
         key = f"piles_{k:05d}.npz"
-        ids = range(k * batch, min(n, (k + 1) * batch))
+        ids = range(max(first, k * batch), min(n, (k + 1) * batch))
         if (shards.items.get(key) or {}).get("count", 0) >= len(ids) and (out / key).exists():
             continue
         resolved = resolved or backends.resolve(backend, impl, gpu_faster=GPU_FASTER)

@@ -80,6 +80,14 @@ def test_pile_folder_roundtrip_and_errors(oset, tmp_path):
         sp.load_piles(tmp_path / "nope")
     with pytest.raises(KeyError, match=r"\[7\]"):
         sp.load_piles(out, ids=[1, 7])
+    # first=: only piles first..n-1, shard k still ids k*batch.. (clipped); the same piles as a run from 0
+    part = sp.generate_to_folder(tmp_path / "q", 3, batch=2, params=params, first=1)
+    got = sp.load_piles(part)
+    assert sorted(got) == [1, 2] and sorted(sp.manifest(part)["items"]) == ["piles_00000.npz", "piles_00001.npz"]
+    for i in (1, 2):
+        np.testing.assert_allclose(got[i].pos, loaded[i].pos, atol=1e-6)
+    with pytest.raises(ValueError, match="first"):
+        sp.generate_to_folder(tmp_path / "r", 3, params=params, first=3)
 
 
 def test_no_valid_target_is_counted(env, pile_set):
