@@ -4,7 +4,8 @@ fusion_net:RUN] piles.folder=DIR ...`` (configs/eval_safepicking.yaml).
 Every method on the same test episodes (``skills.safepicking.evaluate``: same pile, target and grasp), without
 and with pose errors (noise 0.3, miss 0.2-0.5); piles with no valid target are skipped and counted. Output in
 ``out``: ``episodes/`` (one JSON per episode, resumable: rerunning skips finished ones), ``tables.md`` (methods
-table and observation-ablation table: mean [95 % bootstrap interval] of translation (m) and max_speed (m/s)),
+table and observation-ablation table: mean [95 % bootstrap interval] of translation (m) and max_speed (m/s); the
+thesis orderings, each a paired bootstrap interval of the per-pile difference with a verdict),
 ``summary.json`` and ``gifs/pile_<id>.gif`` (the methods side by side).
 """
 
@@ -29,6 +30,13 @@ def _table(rows, methods) -> str:
             **{f"{k}": f"{harness.fmt(r[k])} [{harness.fmt(r[k + '_lo'])}, {harness.fmt(r[k + '_hi'])}]"
                for k in ev.METRICS}} for r in rows if r["method"] in methods]
     return harness.table(out, ["method", "setting", "n", "translation", "max_speed"]) if out else "(no episodes)"
+
+
+def _orderings_table(rows) -> str:
+    out = [{"claim": r["claim"], "setting": r["kind"], "metric": r["metric"], "n": r["n"],
+            "difference": f"{harness.fmt(r['difference'])} [{harness.fmt(r['lo'])}, {harness.fmt(r['hi'])}]",
+            "verdict": r["verdict"]} for r in rows]
+    return harness.table(out, ["claim", "setting", "metric", "n", "difference", "verdict"]) if out else "(none)"
 
 
 def run(cfg) -> dict:
@@ -79,13 +87,16 @@ def run(cfg) -> dict:
     records = [json.loads((out / "episodes" / f"{k}.json").read_text()) for k in sorted(shards.done)]
     names = [m.name for m in methods]
     summ = ev.summarize(records, names, cfg.n_resamples)
+    orders = ev.orderings(records, methods, cfg.n_resamples)
     learned = [m.name for m in methods if m.kind == "learned"]
     text = ("## Methods (lower is better; mean [95 % bootstrap interval] over paired piles)\n\n"
             + _table(summ["rows"], names)
             + "\n\n## Observation ablation (learned policies)\n\n" + _table(summ["rows"], learned)
+            + "\n\n## Thesis orderings (paired per-pile difference worse - better, 95 % bootstrap interval)\n\n"
+            + _orderings_table(orders)
             + f"\n\npaired piles: {len(summ['piles'])}; skipped piles (reset failed): {len(summ['skipped'])}\n")
     sio.atomic_write_bytes(out / "tables.md", text.encode())
-    result = {**summ, "episodes": len(records), "seconds": time.perf_counter() - t0, "config": cfg.to_dict(),
+    result = {**summ, "orderings": orders, "episodes": len(records), "seconds": time.perf_counter() - t0, "config": cfg.to_dict(),
               "gifs": sorted(str(p) for p in (out / "gifs").glob("*.gif"))}
     harness.write_json(out / "summary.json", result)
     print(text)

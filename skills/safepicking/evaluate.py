@@ -14,7 +14,8 @@ observation, so they run in the ``clean`` setting only (:func:`runs_in`).
 Metrics per episode (over the whole extraction, non-target objects): ``translation`` (m, summed path length of
 their positions) and ``max_speed`` (m/s, summed per-object peak speed). Summaries keep the piles every method
 finished in every setting it runs (paired), average a pile over the miss thresholds for "with errors", and give
-the mean with a 95 % percentile bootstrap interval over piles (:func:`bootstrap_ci`).
+the mean with a 95 % percentile bootstrap interval over piles (:func:`bootstrap_ci`); :func:`orderings` tests the
+thesis' orderings on the same piles by paired bootstrap intervals of the per-pile differences.
 """
 
 from __future__ import annotations
@@ -133,31 +134,90 @@ bootstrap_ci = stats.mean_interval  # (mean, lo, hi) of per-pile values: mf.stat
 def summarize(records: Sequence[dict], methods: Sequence[str], n_resamples: int = 2000) -> dict:
     """Tables (module doc) from episode records: {"piles": paired pile ids, "skipped": {pile: reason},
     "rows": [{method, setting ("clean" | "with errors"), n, <metric>, <metric>_lo, <metric>_hi}]}."""
-    ok = [r for r in records if not r.get("skipped")]
-    skipped = {r["pile"]: r["skipped"] for r in records if r.get("skipped")}
-    runs: dict[str, set] = {}  # method -> setting names it ran
-    for r in ok:
-        runs.setdefault(r["method"], set()).add(_setting(r))
-    piles = sorted({r["pile"] for r in ok})
-    have = {(r["pile"], r["method"], _setting(r)) for r in ok}
-    paired = [p for p in piles if all((p, m, s) in have for m in methods for s in runs.get(m, ()))]
+    ok, paired, skipped = _paired(records, methods)
     rows = []
     for m in methods:
         for group in ("clean", "with errors"):
-            per_pile = []
-            for p in paired:
-                rs = [r for r in ok if r["pile"] == p and r["method"] == m and
-                      ((_setting(r) == "clean") == (group == "clean"))]
-                if rs:
-                    per_pile.append([np.mean([r[k] for r in rs]) for k in METRICS])
-            if not per_pile:
+            a = per_pile(ok, paired, m, group)
+            if a is None:
                 continue
-            a = np.asarray(per_pile)
             row = {"method": m, "setting": group, "n": len(a)}
             for j, k in enumerate(METRICS):
                 row[k], row[f"{k}_lo"], row[f"{k}_hi"] = bootstrap_ci(a[:, j], n_resamples=n_resamples)
             rows.append(row)
     return {"piles": paired, "skipped": skipped, "rows": rows}
+
+
+def _paired(records: Sequence[dict], methods: Sequence[str]) -> tuple[list[dict], list[int], dict]:
+    """(finished records, the piles every method finished in every setting it ran, {skipped pile: reason})."""
+    ok = [r for r in records if not r.get("skipped")]
+    skipped = {r["pile"]: r["skipped"] for r in records if r.get("skipped")}
+    runs: dict[str, set] = {}  # method -> setting names it ran
+    for r in ok:
+        runs.setdefault(r["method"], set()).add(_setting(r))
+    have = {(r["pile"], r["method"], _setting(r)) for r in ok}
+    paired = [p for p in sorted({r["pile"] for r in ok})
+              if all((p, m, s) in have for m in methods for s in runs.get(m, ()))]
+    return ok, paired, skipped
+
+
+def per_pile(ok: Sequence[dict], paired: Sequence[int], method: str, group: str) -> np.ndarray | None:
+    """(P, len(METRICS)) per-pile metrics of ``method`` over the ``paired`` piles in ``group`` ("clean" | "with
+    errors": the mean over the miss thresholds); None where the method did not run in that group."""
+    by = {}
+    for r in ok:
+        if r["method"] == method and (_setting(r) == "clean") == (group == "clean"):
+            by.setdefault(r["pile"], []).append([r[k] for k in METRICS])
+    if not by:
+        return None
+    return np.asarray([np.mean(by[p], axis=0) for p in paired], np.float64).reshape(len(paired), len(METRICS))
+
+
+def thesis_claims(methods: Sequence[Method]) -> list[tuple[str, str, str]]:
+    """The thesis' orderings among ``methods`` as (kind, worse, better): kind "clean" / "with errors" (``worse``
+    disturbs the pile more than ``better``) or "degradation" (``worse`` loses more from clean to with errors).
+    Methods: naive > heuristic > rrt_connect > each learned policy; observation ablation: Pose+Raw (fusion_net)
+    ahead of Pose-only and Raw-only, clean and with errors, and degrading least."""
+    names = [m.name for m in methods]
+    base = [b for b in ("naive", "heuristic", "rrt_connect") if b in names]
+    learned = [m for m in methods if m.kind == "learned"]
+    out = [("clean", a, b) for a, b in zip(base, base[1:])]
+    if base:
+        out += [("clean", base[-1], m.name) for m in learned]
+    if "rrt_connect" in names:
+        out += [("with errors", "rrt_connect", m.name) for m in learned]
+    for f in [m for m in learned if m.variant == "fusion_net"]:
+        for o in [m for m in learned if m.variant != "fusion_net"]:
+            out += [("clean", o.name, f.name), ("with errors", o.name, f.name), ("degradation", o.name, f.name)]
+    return out
+
+
+def orderings(records: Sequence[dict], methods: Sequence[Method], n_resamples: int = 2000) -> list[dict]:
+    """Each thesis claim (:func:`thesis_claims`) tested on the paired piles, per metric: the mean per-pile
+    difference worse - better (for "degradation": (worse with errors - worse clean) - (better with errors -
+    better clean)) with its paired 95 % bootstrap interval (``mf.stats.paired_bootstrap``); verdict "held" (the
+    interval above 0), "reversed" (below 0) or "not resolved"."""
+    names = [m.name for m in methods]
+    ok, paired, _ = _paired(records, names)
+    rows = []
+    for kind, worse, better in thesis_claims(methods):
+        if kind == "degradation":
+            parts = [per_pile(ok, paired, n, g) for n in (worse, better) for g in ("with errors", "clean")]
+            if any(x is None for x in parts):
+                continue
+            a, b = parts[0] - parts[1], parts[2] - parts[3]
+        else:
+            a, b = per_pile(ok, paired, worse, kind), per_pile(ok, paired, better, kind)
+            if a is None or b is None:
+                continue
+        if len(a) < 2:
+            continue
+        for j, k in enumerate(METRICS):
+            d = stats.paired_bootstrap(a[:, j], b[:, j], n_boot=n_resamples)
+            verdict = "held" if d["lo"] > 0 else "reversed" if d["hi"] < 0 else "not resolved"
+            rows.append({"claim": f"{worse} > {better}", "kind": kind, "metric": k, "n": d["n"],
+                         "difference": d["estimate"], "lo": d["lo"], "hi": d["hi"], "verdict": verdict})
+    return rows
 
 
 def _setting(r: dict) -> str:

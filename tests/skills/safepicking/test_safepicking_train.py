@@ -125,6 +125,44 @@ def test_bootstrap_interval_known_answers():
     assert ev.bootstrap_ci([0.3, 0.3, 0.3]) == (0.3, 0.3, 0.3)
 
 
+def _rec(pile, method, translation, speed, noise=0.0, miss=0.0):
+    return {"pile": pile, "method": method, "translation": translation, "max_speed": speed, "noise_scale": noise,
+            "miss_threshold": miss, "skipped": None}
+
+
+def test_orderings_verdicts_and_recomputation():
+    rng = np.random.default_rng(1)
+    n = 40
+    base = rng.uniform(0.2, 0.6, n)
+    methods = [ev.Method("naive", "naive"), ev.Method("heuristic", "heuristic"),
+               ev.Method("rrt_connect", "rrt_connect"), ev.Method("fusion_net", "learned", "fusion_net"),
+               ev.Method("conv_net", "learned", "conv_net")]
+    shift = {"naive": 0.3, "heuristic": 0.1, "rrt_connect": 0.1, "fusion_net": 0.0, "conv_net": 0.2}
+    recs = []
+    for i in range(n):
+        noise = rng.normal(0, 0.01, 8)
+        for j, (m, d) in enumerate(shift.items()):
+            recs.append(_rec(i, m, base[i] + d + noise[j], 1.0 - d))  # max_speed: every ordering reversed
+            if m in ("rrt_connect", "fusion_net", "conv_net"):  # with errors: conv_net degrades by 0.1, others 0
+                for miss in ev.MISS_THRESHOLDS:
+                    recs.append(_rec(i, m, base[i] + d + (0.1 if m == "conv_net" else 0.0), 1.0 - d, 0.3, miss))
+    recs.append({"pile": 99, "method": "naive", "skipped": "no target"})
+    rows = {(r["claim"], r["kind"], r["metric"]): r for r in ev.orderings(recs, methods, n_resamples=500)}
+    assert {c for c, _, _ in rows} == {"naive > heuristic", "heuristic > rrt_connect", "rrt_connect > fusion_net",
+                                       "rrt_connect > conv_net", "conv_net > fusion_net"}
+    assert rows[("naive > heuristic", "clean", "translation")]["verdict"] == "held"
+    assert rows[("naive > heuristic", "clean", "max_speed")]["verdict"] == "reversed"
+    assert rows[("heuristic > rrt_connect", "clean", "translation")]["verdict"] == "not resolved"  # equal means
+    assert rows[("rrt_connect > conv_net", "clean", "translation")]["verdict"] == "reversed"
+    r = rows[("conv_net > fusion_net", "degradation", "translation")]
+    assert r["verdict"] == "held" and r["difference"] == pytest.approx(0.1, abs=0.01) and r["n"] == n
+    # independent recomputation of a difference: mean over piles of (worse - better)
+    t = {(x["pile"], x["method"]): x["translation"] for x in recs if x.get("noise_scale") == 0}
+    r = rows[("naive > heuristic", "clean", "translation")]
+    assert r["difference"] == pytest.approx(np.mean([t[i, "naive"] - t[i, "heuristic"] for i in range(n)]))
+    assert r["lo"] < r["difference"] < r["hi"]
+
+
 # ------------------------------------------------------------------------------------------------ real env CLIs
 
 
@@ -181,6 +219,10 @@ def test_eval_cli_tiny_end_to_end(trained_run, tmp_path):
     for p in res["piles"]:
         assert len({r["target"] for r in done if r["pile"] == p}) == 1
     assert (out / "tables.md").read_text().count("| conv_net |") == 4  # both settings in both tables
+    for o in res["orderings"]:  # naive > conv_net (clean), recomputed from the episodes
+        assert o["claim"] == "naive > conv_net" and o["kind"] == "clean" and o["n"] == len(res["piles"])
+        m = {(r["pile"], r["method"]): r[o["metric"]] for r in done if r["noise_scale"] == 0}
+        assert o["difference"] == pytest.approx(np.mean([m[p, "naive"] - m[p, "conv_net"] for p in res["piles"]]))
     assert len(res["gifs"]) == 1
     import imageio.v2 as imageio
 
