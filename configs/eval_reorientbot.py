@@ -25,5 +25,8 @@ class Config(config.Config):
     faces: list[str]
     max_plans: int
     rrt_timeout: float
+    gif_tasks: int
+    gif_size: list[int]
+    gif_frames: int
     n_resamples: int
     compile_cache: Optional[str]

@@ -14,5 +14,8 @@ max_seeds: 2000             # seeds scanned at most per tool while collecting n_
 faces: [front, right, left] # shelf goal faces
 max_plans: 96               # reorientation candidates planned at most (learned: 32 grasps x top 3)
 rrt_timeout: 1.0            # s per RRT-Connect query (the design's)
+gif_tasks: 5                # first tasks per tool rendered as GIFs (gifs/{tool}_{seed}.gif, methods side by side); 0 = none
+gif_size: [240, 180]        # width, height in px of each method's tile
+gif_frames: 16              # frames per GIF, evenly spread over the executed run
 n_resamples: 2000           # bootstrap resamples of the 95 % intervals
 compile_cache: null         # JAX persistent compilation cache folder; null = off

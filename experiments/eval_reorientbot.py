@@ -10,6 +10,11 @@ Per tool, method and task: ``skills.reorientbot.planner.run_task`` -> ``{tool}/{
 tasks are skipped on a rerun. Summary (``summary.json``, ``tables.md``): reorientation success, placement success
 given reorientation, overall success with 95 % bootstrap intervals (``mf.stats``), and planning time, execution time
 and trajectory length (mean, median) over the tasks that both methods solved.
+GIFs (``gifs/{tool}_{seed:06d}.gif``): for the first ``gif_tasks`` tasks of each tool, every method's executed run
+of the same task, labelled with its outcome, side by side (``sim.video``: qpos every ``GIF_EVERY`` physics steps,
+``gif_frames`` frames of ``gif_size`` from a fixed camera over the pile, the reorientation area and the shelf; a
+method without a plan shows the start state); a task whose GIF is missing is run again for it (its JSON rewritten
+with that run).
 """
 
 from __future__ import annotations
@@ -21,6 +26,9 @@ import time
 import numpy as np
 
 from experiments import harness
+
+GIF_EVERY = 25  # physics steps between recorded snapshots (0.05 s at the 2 ms step)
+GIF_EYE, GIF_AT, GIF_FOVY = (1.55, -0.95, 1.25), (0.25, 0.0, 0.35), 52.0  # the GIF camera: pile, table area, shelf
 
 
 def main(argv=None) -> dict:
@@ -94,10 +102,22 @@ def _fmt(c):
     return f"{c['mean']:.3f}{ci} (n={c['n']})"
 
 
+def _outcome(r: dict) -> str:
+    return "success" if r["success"] else ("reoriented" if r["success_reorient"] else r.get("message", "failed"))
+
+
+def gif_camera(size) -> tuple[np.ndarray, np.ndarray]:
+    """(K, T_world_cam) of the GIF camera for ``size`` = (W, H)."""
+    from sim import cameras
+
+    return cameras.intrinsics_from_fovy(GIF_FOVY, *size), cameras.look_at(np.array(GIF_EYE), np.array(GIF_AT))
+
+
 def run(cfg) -> dict:
     import jax
 
     from sim import io as sio
+    from sim import video as svideo
     from skills.reorientbot import planner as P
     from skills.reorientbot import scorers as sc
     from skills.reorientbot import tasks as tk
@@ -111,6 +131,9 @@ def run(cfg) -> dict:
         raise ValueError(f"methods must name planners from {', '.join(P.METHODS)}, got {list(cfg.methods)}")
     if cfg.n_tasks < 1 or cfg.max_seeds < 1:
         raise ValueError(f"n_tasks and max_seeds must be >= 1, got {cfg.n_tasks} and {cfg.max_seeds}")
+    if cfg.gif_tasks < 0 or cfg.gif_frames < 1 or len(cfg.gif_size) != 2 or min(cfg.gif_size) < 16:
+        raise ValueError(f"gif_tasks must be >= 0, gif_frames >= 1 and gif_size [width, height] with both >= 16 px, "
+                         f"got {cfg.gif_tasks}, {cfg.gif_frames} and {list(cfg.gif_size)}")
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     piles = sp.load_piles(cfg.piles, cfg.pile_ids or None)
@@ -132,18 +155,28 @@ def run(cfg) -> dict:
                 weights[kind] = (T.load_scorer_params(pathlib.Path(folder) / f"{kind}_params.npz", kind, tool)
                                  if folder is not None else sc.init_params(T.model_of(kind), jax.random.PRNGKey(0)))
         tasks = make_tasks(cfg, tool, piles, oset, tparams, p)
-        recs = {}
+        recs = {m: [] for m in cfg.methods}
         for m in cfg.methods:
-            d = out / tool / m
-            d.mkdir(parents=True, exist_ok=True)
-            recs[m] = []
-            for seed in tasks["seeds"]:
-                f = d / f"{seed:06d}.json"
-                if not f.exists():
+            (out / tool / m).mkdir(parents=True, exist_ok=True)
+        for i, seed in enumerate(tasks["seeds"]):
+            gif = out / "gifs" / f"{tool}_{seed:06d}.gif"
+            want_gif = i < cfg.gif_tasks and not gif.exists()
+            frames = {}
+            for m in cfg.methods:
+                f = out / tool / m / f"{seed:06d}.json"
+                if not f.exists() or want_gif:
                     task = tk.make_task(seed, piles, oset, tparams)
-                    r = P.run_task(task, oset, tparams, m, p, weights.get("pose"), weights.get("waypoint"))
+                    rec_ = svideo.FrameRecorder(GIF_EVERY) if want_gif else None
+                    r = P.run_task(task, oset, tparams, m, p, weights.get("pose"), weights.get("waypoint"),
+                                   recorder=rec_)
                     sio.atomic_write_json(f, r)
+                    if rec_ is not None:
+                        frames[f"{m}: {_outcome(r)}"] = svideo.render_frames(
+                            rec_.model, rec_.qpos, *gif_camera(cfg.gif_size), tuple(cfg.gif_size), cfg.gif_frames)
                 recs[m].append(json.loads(f.read_text()))
+            if want_gif:
+                gif.parent.mkdir(parents=True, exist_ok=True)
+                svideo.side_by_side_gif(frames, gif)
         s = summarize(recs, cfg.n_resamples)
         summary["tools"][tool] = {"tasks": tasks, "methods": s}
         for m, v in s.items():
@@ -154,6 +187,7 @@ def run(cfg) -> dict:
         print(f"tool {tool}: {len(tasks['seeds'])} tasks from {tasks['scanned']} seeds, rejected {tasks['rejected']}",
               flush=True)
     summary["seconds"] = time.perf_counter() - t0
+    summary["gifs"] = sorted(str(g) for g in (out / "gifs").glob("*.gif"))
     sio.atomic_write_json(out / "summary.json", summary)
     (out / "tables.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

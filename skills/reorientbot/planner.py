@@ -39,6 +39,7 @@ reorientation place also tries the place-first cup yaw; the robot retreats to ho
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 
@@ -59,6 +60,10 @@ from skills.reorientbot import tasks as tk
 from skills.suction import Suction
 
 METHODS = ("learned", "heuristic")
+# planning-time stages (s, accumulated on ReorientScene.timing): scene build + settle, heightmap, sampling (wrist
+# depth, pile / goal grasps, candidate poses), scoring (scorers, selection), ik (IK and forward kinematics),
+# collision (configuration checks), ompl (RRT-Connect + simplification); run_task adds "other" (the rest)
+STAGES = ("scene", "heightmap", "sampling", "scoring", "ik", "collision", "ompl")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +122,16 @@ class ReorientScene:
         self.key = jax.random.PRNGKey(seed)
         self.exec.step(settle)  # the design's 1 s settle after loading
         self.init_pose = self.target_pose()  # the target's pose after it (sensed, planned from)
+        self.timing = dict.fromkeys(STAGES, 0.0)  # s per planning stage (STAGES), accumulated by timed()
+
+    @contextlib.contextmanager
+    def timed(self, stage: str):
+        """Adds the wall time of the ``with`` body to ``timing[stage]``."""
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timing[stage] += time.perf_counter() - t
 
     def next_key(self):
         self.key, k = jax.random.split(self.key)
@@ -129,11 +144,13 @@ class ReorientScene:
         return tk.wrist_depth(self.model, self.data, self.info, self.task, self.params)
 
     def ik(self, T, q_seed, free_axis: bool, batch: int) -> tuple[np.ndarray, np.ndarray]:
-        r = kin.ik_keyed_batch(self.kp, T, self.next_key(), q_seed, batch_size=batch, free_axis=free_axis)
-        return np.asarray(r.q, np.float64), np.asarray(r.success)
+        with self.timed("ik"):
+            r = kin.ik_keyed_batch(self.kp, T, self.next_key(), q_seed, batch_size=batch, free_axis=free_axis)
+            return np.asarray(r.q, np.float64), np.asarray(r.success)
 
     def tip_of(self, q) -> np.ndarray:
-        return np.asarray(kin.tip_pose(self.kp, np.asarray(q, np.float32)), np.float64)
+        with self.timed("ik"):
+            return np.asarray(kin.tip_pose(self.kp, np.asarray(q, np.float32)), np.float64)
 
     def checker(self) -> pl.CollisionChecker:
         self.exec.checker.sync(self.data)
@@ -170,14 +187,22 @@ def learned_candidates(scene: ReorientScene, pose_params, waypoint_params, heigh
     from skills.reorientbot import labels as lb
 
     task = scene.task
-    depth, mask, K, T_wc = scene.wrist_depth()
-    pg = gr.pile_grasps(depth, mask, K, T_wc, rng, gr.GraspParams(n_max=p.n_pile_grasps), class_id=task.thesis_id)
-    gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
-                        dataclasses.replace(gr.GOAL_PARAMS, n_max=p.n_goal_grasps))
-    poses = lb.reorient_candidates(task, scene.oset, scene.params, 10**9, rng)
+    with scene.timed("sampling"):
+        depth, mask, K, T_wc = scene.wrist_depth()
+        pg = gr.pile_grasps(depth, mask, K, T_wc, rng, gr.GraspParams(n_max=p.n_pile_grasps), class_id=task.thesis_id)
+        gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
+                            dataclasses.replace(gr.GOAL_PARAMS, n_max=p.n_goal_grasps))
+        poses = lb.reorient_candidates(task, scene.oset, scene.params, 10**9, rng)
     info = {"n_pile_grasps": len(pg), "n_goal_grasps": len(gg), "n_poses": len(poses)}
     if len(pg) == 0 or len(gg) == 0 or len(poses) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 7)), info
+    with scene.timed("scoring"):
+        return _learned_order(scene, pose_params, waypoint_params, heightmap, p, rng, pg, gg, poses, info)
+
+
+def _learned_order(scene, pose_params, waypoint_params, heightmap, p, rng, pg, gg, poses, info):
+    """learned_candidates after sampling: both scorers, pose selection, top poses per grasp, planning order."""
+    task = scene.task
     onehot = sc.class_one_hot(task.thesis_id)
     init = np.asarray(scene.init_pose, np.float32)
     s_pose = sc.score_reorient_poses(pose_params, heightmap, onehot, init, _grasp_feature(gg.points, gg.normals),
@@ -238,15 +263,17 @@ def heuristic_poses(scene: ReorientScene, normal_obj: np.ndarray, p: PlannerPara
 def heuristic_candidates(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator):
     """(grasp points, normals, poses, info) of the heuristic in planning order (module doc)."""
     task = scene.task
-    depth, mask, K, T_wc = scene.wrist_depth()
-    pg = gr.pile_grasps(depth, mask, K, T_wc, rng, gr.GraspParams(n_max=100), class_id=task.thesis_id)
-    gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
-                        dataclasses.replace(gr.GOAL_PARAMS, n_max=p.place_grasps))
+    with scene.timed("sampling"):
+        depth, mask, K, T_wc = scene.wrist_depth()
+        pg = gr.pile_grasps(depth, mask, K, T_wc, rng, gr.GraspParams(n_max=100), class_id=task.thesis_id)
+        gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
+                            dataclasses.replace(gr.GOAL_PARAMS, n_max=p.place_grasps))
     info = {"n_pile_grasps": len(pg), "n_goal_grasps": len(gg)}
     if len(pg) == 0 or len(gg) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 7)), info
     _, n_obj = heuristic_goal_grasp(gg)
-    poses, _ = heuristic_poses(scene, n_obj, p)
+    with scene.timed("sampling"):
+        poses, _ = heuristic_poses(scene, n_obj, p)
     info["n_poses"] = len(poses)
     P, N, R = [], [], []
     for pose in poses:
@@ -327,16 +354,20 @@ def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams
     table = [(scene.target_body, 0)]
     for s in np.flatnonzero(ok):
         att = pl.Attachment(scene.target_body, np.linalg.inv(T_obj_tip[s]))
-        if not (ck.is_valid(q_g[s], None, contact) and ck.is_valid(q_pre[s]) and ck.is_valid(q_pl[s], att, table)
-                and ck.is_valid(q_post[s], att) and ck.is_valid(q_pp[s], att)):
+        with scene.timed("collision"):
+            valid = (ck.is_valid(q_g[s], None, contact) and ck.is_valid(q_pre[s]) and ck.is_valid(q_pl[s], att, table)
+                     and ck.is_valid(q_post[s], att) and ck.is_valid(q_pp[s], att))
+        if not valid:
             continue
         counts["ik"] += 1
         counts["rrt"] += 1
-        r1 = pl.plan(ck, rb.Q_HOME, q_pre[s], timeout=p.rrt_timeout, simplify_time=p.simplify_time)
+        with scene.timed("ompl"):
+            r1 = pl.plan(ck, rb.Q_HOME, q_pre[s], timeout=p.rrt_timeout, simplify_time=p.simplify_time)
         if not r1.success:
             continue
         counts["rrt"] += 1
-        r2 = pl.plan(ck, q_post[s], q_pp[s], att, timeout=p.rrt_timeout, simplify_time=p.simplify_time)
+        with scene.timed("ompl"):
+            r2 = pl.plan(ck, q_post[s], q_pp[s], att, timeout=p.rrt_timeout, simplify_time=p.simplify_time)
         if not r2.success:
             continue
         transport = np.concatenate([r2.path, q_pl[s][None]])
@@ -489,11 +520,11 @@ def pick_and_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Genera
 # ---------------------------------------------------------------------------------------------------------- task
 
 
-def run_task(task: tk.Task, oset, tparams: tk.TaskParams, method: str, p: PlannerParams = PlannerParams(),
-             pose_params=None, waypoint_params=None, seed: int = 0) -> dict:
-    """Plan and execute one task with ``method`` ("learned" needs both scorers' parameters). Returns the per-task
-    record: success_reorient, success_place (given reorientation), success, auc, planning_time (s, reset until the
-    reorientation plan), execution_time (s simulated, transport), trajectory_length (rad, transport), counts."""
+def plan_task(task: tk.Task, oset, tparams: tk.TaskParams, method: str, p: PlannerParams = PlannerParams(),
+              pose_params=None, waypoint_params=None, seed: int = 0):
+    """The planning half of :func:`run_task`: scene, candidates of ``method`` and :func:`plan_reorient`. Returns
+    (scene, plan or None, record, rng); the record holds planning_time (s, reset until the reorientation plan),
+    timing (s per stage of ``STAGES`` + "other": the rest of planning_time) and counts."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
     if method == "learned" and (pose_params is None or waypoint_params is None):
@@ -501,18 +532,37 @@ def run_task(task: tk.Task, oset, tparams: tk.TaskParams, method: str, p: Planne
     rng = np.random.default_rng([task.seed, seed])
     t0 = time.perf_counter()
     scene = ReorientScene(task, oset, tparams, seed=int(task.seed))
+    scene.timing["scene"] = time.perf_counter() - t0
     if method == "learned":
         from skills.reorientbot import train as T
 
-        hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset, table_z=tparams.table_z)[0]
+        with scene.timed("heightmap"):
+            hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset, table_z=tparams.table_z)[0]
         P, N, R, info = learned_candidates(scene, pose_params, waypoint_params, hm, p, rng)
     else:
         P, N, R, info = heuristic_candidates(scene, p, rng)
     plan, counts = plan_reorient(scene, P, N, R, p)
+    planning_time = time.perf_counter() - t0
+    timing = {**scene.timing, "other": planning_time - sum(scene.timing.values())}
     rec = {"seed": int(task.seed), "method": method, "tool": tparams.tool, "class_id": int(task.class_id),
-           "thesis_id": int(task.thesis_id), "face": task.face_name, "planning_time": time.perf_counter() - t0,
-           "counts": {**info, **counts}, "success_reorient": False, "success_place": False, "success": False,
+           "thesis_id": int(task.thesis_id), "face": task.face_name, "planning_time": planning_time,
+           "timing": timing, "counts": {**info, **counts}, "success_reorient": False, "success_place": False, "success": False,
            "execution_time": None, "trajectory_length": None, "auc": None}
+    return scene, plan, rec, rng
+
+
+def run_task(task: tk.Task, oset, tparams: tk.TaskParams, method: str, p: PlannerParams = PlannerParams(),
+             pose_params=None, waypoint_params=None, seed: int = 0, recorder=None) -> dict:
+    """Plan (:func:`plan_task`) and execute one task with ``method`` ("learned" needs both scorers' parameters).
+    Returns the per-task record: success_reorient, success_place (given reorientation), success, auc, planning_time
+    (s, reset until the reorientation plan), timing (s per planning stage), execution_time (s simulated,
+    transport), trajectory_length (rad, transport), counts. ``recorder`` (e.g. ``sim.video.FrameRecorder``): a
+    physics callback ``f(model, data)`` called once at the planned-from state and then at every physics step of
+    the execution."""
+    scene, plan, rec, rng = plan_task(task, oset, tparams, method, p, pose_params, waypoint_params, seed)
+    if recorder is not None:
+        recorder(scene.model, scene.data)
+        scene.exec.callbacks.append(recorder)
     if plan is None:
         rec["message"] = "no reorientation plan"
         return rec

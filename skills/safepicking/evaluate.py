@@ -26,6 +26,7 @@ import jax
 import numpy as np
 
 from mf import stats
+from sim import video as svideo
 from skills.safepicking import baselines as bl
 from skills.safepicking import train as tr
 from skills.safepicking.env import PickingEnv, ResetError
@@ -78,16 +79,7 @@ def runs_in(method: Method, setting: str) -> bool:
     return setting == "clean" or method.kind == "learned" or method.kind in OBSERVING_BASELINES
 
 
-class FrameRecorder:
-    """movej callback keeping ``qpos`` every ``every`` physics steps (for GIFs)."""
-
-    def __init__(self, every: int):
-        self.every, self.n, self.qpos = max(1, int(every)), 0, []
-
-    def __call__(self, model, data):
-        if self.n % self.every == 0:
-            self.qpos.append(data.qpos.copy())
-        self.n += 1
+FrameRecorder = svideo.FrameRecorder  # qpos every few physics steps, for the GIFs (sim.video)
 
 
 def run_learned(env: PickingEnv, state, obs, policy: Callable, max_steps: int) -> dict:
@@ -165,42 +157,13 @@ def _setting(r: dict) -> str:
 
 
 def render_frames(env: PickingEnv, qpos_list: Sequence[np.ndarray], size=(160, 120), n_frames: int = 12) -> list:
-    """RGB frames (H, W, 3) uint8 of recorded ``qpos`` snapshots (a fixed oblique camera over the pile)."""
-    import cv2
-    import mujoco
-
+    """RGB frames (H, W, 3) uint8 of recorded ``qpos`` snapshots (a fixed oblique camera over the pile; the env's
+    renderer, resized to ``size``)."""
     from sim import cameras
 
-    d = mujoco.MjData(env.model)
     K = cameras.intrinsics_from_fovy(50.0, *env.cfg.wrist_size)
     T = cameras.look_at(np.array([1.05, -0.55, 0.65]), np.array([0.45, 0.0, 0.2]))
-    pick = np.linspace(0, len(qpos_list) - 1, min(n_frames, len(qpos_list))).round().astype(int)
-    frames = []
-    for i in pick:
-        d.qpos[:] = qpos_list[i]
-        mujoco.mj_forward(env.model, d)
-        rgb = env.renderer.render(d, K, T, rgb=True, depth=False, segmentation=False, allow_empty=True).rgb
-        frames.append(cv2.resize(np.asarray(rgb), size, interpolation=cv2.INTER_AREA))
-    return frames
+    return svideo.render_frames(env.model, qpos_list, K, T, size, n_frames, renderer=env.renderer)
 
 
-def side_by_side_gif(frames_by_method: dict[str, list], path, fps: float = 4.0) -> None:
-    """One GIF with the methods' frame lists side by side (labelled; shorter lists hold their last frame)."""
-    import cv2
-    import imageio.v2 as imageio
-
-    from sim import io as sio
-
-    n = max(len(f) for f in frames_by_method.values())
-    tiles = []
-    for name, fr in frames_by_method.items():
-        fr = [fr[min(i, len(fr) - 1)].copy() for i in range(n)]
-        for f in fr:
-            cv2.putText(f, name, (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
-        tiles.append(fr)
-    frames = [np.concatenate([t[i] for t in tiles], axis=1) for i in range(n)]
-    import io
-
-    buf = io.BytesIO()
-    imageio.mimsave(buf, frames, format="GIF", duration=1.0 / fps, loop=0)
-    sio.atomic_write_bytes(path, buf.getvalue())
+side_by_side_gif = svideo.side_by_side_gif  # labelled methods side by side in one GIF (sim.video)

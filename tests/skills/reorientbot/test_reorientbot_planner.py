@@ -1,6 +1,7 @@
 """ReorientBot planners: the ADD-S AUC success criterion (analytic cases), the heuristic's reorientation poses on a
 real task scene (spot, resting height, grasp-normal rule recomputed), and experiments.eval_reorientbot end to end at
-tiny size (per-task JSON, summary recomputed from them, resume skips finished tasks, one-paragraph errors)."""
+tiny size (per-task JSON, summary recomputed from them, the side-by-side GIF, resume skips finished tasks,
+one-paragraph errors)."""
 
 import json
 
@@ -73,7 +74,7 @@ def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
 def test_eval_cli_end_to_end_resume_and_errors(work):
     out = work / "ev"
     args = [f"out={out}", f"piles={work / 'piles'}", "tools=[i]", "scorers_i=null", "n_tasks=1", "max_seeds=6",
-            "max_plans=4", "n_resamples=50"]
+            "max_plans=4", "n_resamples=50", "gif_tasks=1", "gif_size=[48,36]", "gif_frames=3"]
     s = ev.main(args)
     tasks = json.loads((out / "tasks_i.json").read_text())
     assert len(tasks["seeds"]) == 1 and tasks["scanned"] == 1 + sum(tasks["rejected"].values())
@@ -89,6 +90,15 @@ def test_eval_cli_end_to_end_resume_and_errors(work):
         assert got["success"]["mean"] == pytest.approx(np.mean([x["success"] for x in recs[m]]))
         assert got["success_reorient"]["mean"] == pytest.approx(np.mean([x["success_reorient"] for x in recs[m]]))
     assert (out / "tables.md").read_text().count("| i |") == 2
+    # the task's GIF: both methods' executed runs side by side, gif_frames frames of 2 x 48 by 36 px
+    import imageio.v2 as imageio
+
+    gif = out / "gifs" / f"i_{tasks['seeds'][0]:06d}.gif"
+    assert s["gifs"] == [str(gif)]
+    frames = imageio.mimread(gif)
+    executed = any(r[0]["execution_time"] is not None for r in recs.values())  # else only the start state
+    assert len(frames) == (3 if executed else 1) and frames[0].shape[:2] == (36, 96)
+    assert all(np.asarray(f)[..., :3].std() > 1 for f in frames)  # rendered scenes, not blank tiles
     # rerun: every task is finished, nothing is rewritten
     mt = {f: f.stat().st_mtime_ns for f in out.glob("i/*/*.json")}
     ev.main(args)
