@@ -94,6 +94,8 @@ class PlannerParams:
     insertion_steps: int = 5  # IK'd poses along the straight shelf insertion (design)
     max_insertion_step: float = 0.3  # rad, largest joint change between two of them
     place_yaws: int = 6  # cup yaws per goal grasp in the pick-and-place (design)
+    pose_bucket: int = 4096  # learned: reorientation poses padded to a multiple of this (one pose-model compile each)
+    max_poses: int | None = None  # learned: at most this many valid reorientation poses scored (random); None = all
 
 
 # ---------------------------------------------------------------------------------------------------------- scene
@@ -192,7 +194,7 @@ def learned_candidates(scene: ReorientScene, pose_params, waypoint_params, heigh
         pg = gr.pile_grasps(depth, mask, K, T_wc, rng, gr.GraspParams(n_max=p.n_pile_grasps), class_id=task.thesis_id)
         gg = gr.goal_grasps(scene.obj, task.goal_pose, task.preplace_pose, rng,
                             dataclasses.replace(gr.GOAL_PARAMS, n_max=p.n_goal_grasps))
-        poses = lb.reorient_candidates(task, scene.oset, scene.params, 10**9, rng)
+        poses = lb.reorient_candidates(task, scene.oset, scene.params, p.max_poses or 10**9, rng)
     info = {"n_pile_grasps": len(pg), "n_goal_grasps": len(gg), "n_poses": len(poses)}
     if len(pg) == 0 or len(gg) == 0 or len(poses) == 0:
         return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 7)), info
@@ -200,29 +202,42 @@ def learned_candidates(scene: ReorientScene, pose_params, waypoint_params, heigh
         return _learned_order(scene, pose_params, waypoint_params, heightmap, p, rng, pg, gg, poses, info)
 
 
+def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
+    """``x`` (m, ...) float32 with its first row repeated up to ``n`` rows (n >= m)."""
+    x = np.asarray(x, np.float32)
+    return np.concatenate([x, np.repeat(x[:1], n - len(x), 0)]) if n > len(x) else x
+
+
 def _learned_order(scene, pose_params, waypoint_params, heightmap, p, rng, pg, gg, poses, info):
-    """learned_candidates after sampling: both scorers, pose selection, top poses per grasp, planning order."""
+    """learned_candidates after sampling: both scorers, pose selection, top poses per grasp, planning order.
+
+    The scorers' inputs have fixed shapes across tasks (one compile each): the poses padded to a multiple of
+    ``pose_bucket`` (padding never selected), the waypoint model on every slot of ``select_poses`` (padding slots
+    scored -inf) and the pile grasps padded to ``n_pile_grasps`` (padding rows dropped)."""
     task = scene.task
     onehot = sc.class_one_hot(task.thesis_id)
     init = np.asarray(scene.init_pose, np.float32)
+    n = len(poses)
+    padded = _pad_rows(poses, -(-n // p.pose_bucket) * p.pose_bucket)
     s_pose = sc.score_reorient_poses(pose_params, heightmap, onehot, init, _grasp_feature(gg.points, gg.normals),
-                                     poses.astype(np.float32))
-    idx, ok = sc.select_poses(s_pose, jax.random.PRNGKey(int(rng.integers(2**31))))
-    sel = np.asarray(idx)[np.asarray(ok)]
+                                     padded)
+    idx, ok = sc.select_poses(s_pose, jax.random.PRNGKey(int(rng.integers(2**31))), valid=np.arange(len(padded)) < n)
+    idx, ok = np.asarray(idx), np.asarray(ok)
     Tinv = np.linalg.inv(gr.pose_matrix(scene.init_pose))
     gp_o = pg.points @ Tinv[:3, :3].T + Tinv[:3, 3]
     gn_o = pg.normals @ Tinv[:3, :3].T
-    score, _, _ = sc.score_waypoints(waypoint_params, heightmap, onehot, init, _grasp_feature(gp_o, gn_o),
-                                     poses[sel].astype(np.float32))
-    score = np.asarray(score)  # (G, n)
-    k = min(p.top_per_grasp, score.shape[1])
+    G = len(pg)
+    score, _, _ = sc.score_waypoints(waypoint_params, heightmap, onehot, init,
+                                     _pad_rows(_grasp_feature(gp_o, gn_o), p.n_pile_grasps), padded[idx])
+    score = np.where(ok[None], np.asarray(score)[:G], -np.inf)  # (G, slots)
+    k = min(p.top_per_grasp, int(ok.sum()))
     top = np.argsort(-score, axis=1)[:, :k]  # (G, k)
-    gi = np.repeat(np.arange(len(pg)), k)
+    gi = np.repeat(np.arange(G), k)
     pi = top.reshape(-1)
     s = score[gi, pi]
     order = np.argsort(-s, kind="stable")[: p.max_plans]
-    info.update(n_selected=int(len(sel)), best_score=float(s.max()) if len(s) else 0.0)
-    return pg.points[gi[order]], pg.normals[gi[order]], poses[sel][pi[order]], info
+    info.update(n_selected=int(ok.sum()), best_score=float(s.max()) if len(s) else 0.0)
+    return pg.points[gi[order]], pg.normals[gi[order]], poses[idx[pi[order]]], info
 
 
 def heuristic_goal_grasp(gg: gr.GraspSet) -> tuple[np.ndarray, np.ndarray]:
@@ -537,7 +552,8 @@ def plan_task(task: tk.Task, oset, tparams: tk.TaskParams, method: str, p: Plann
         from skills.reorientbot import train as T
 
         with scene.timed("heightmap"):
-            hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset, table_z=tparams.table_z)[0]
+            hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset, table_z=tparams.table_z,
+                                    chunk=1)[0]
         P, N, R, info = learned_candidates(scene, pose_params, waypoint_params, hm, p, rng)
     else:
         P, N, R, info = heuristic_candidates(scene, p, rng)

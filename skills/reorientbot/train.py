@@ -126,13 +126,8 @@ def scene_heightmaps(pile_class_ids: np.ndarray, pile_poses: np.ndarray, oset, c
     ids = np.asarray(table.class_ids).tolist()
     rows = np.vectorize(lambda c: ids.index(int(c)) if c >= 0 else 0, otypes=[np.int32])(cls) if cls.size else cls
     planes = jnp.asarray(table.planes)
-
-    def one(r, poses, valid):
-        h, _ = hm.heightmap_from_hulls(planes[r], poses, -1, jnp.asarray(center_xy, jnp.float32), valid,
-                                       z_window=(0.0, 10.0), offset=0.0, floor=False)
-        return jnp.maximum(h, table_z)
-
-    f = jax.jit(jax.vmap(one))
+    center, tz = jnp.asarray(center_xy, jnp.float32), jnp.float32(table_z)
+    f = lambda r, p, v: _heightmaps(planes, r, p, v, center, tz)  # noqa: E731
     out = []
     for a in range(0, len(cls), chunk):
         b = min(len(cls), a + chunk)
@@ -142,6 +137,19 @@ def scene_heightmaps(pile_class_ids: np.ndarray, pile_poses: np.ndarray, oset, c
             r, p, v = (np.concatenate([x, np.repeat(x[:1], pad, 0)]) for x in (r, p, v))
         out.append(np.asarray(f(r, p, v))[: b - a])
     return np.concatenate(out) if out else np.zeros((0, 128, 128), np.float32)
+
+
+@jax.jit
+def _heightmaps(planes, rows, poses, valid, center_xy, table_z):
+    """scene_heightmaps of one chunk, compiled once per shape (not per call): planes (C, ...) of the hull table,
+    rows (T, N) class rows, poses (T, N, 7), valid (T, N) -> (T, 128, 128)."""
+    from skills.safepicking import heightmap as hm
+
+    def one(r, p, v):
+        h, _ = hm.heightmap_from_hulls(planes[r], p, -1, center_xy, v, z_window=(0.0, 10.0), offset=0.0, floor=False)
+        return jnp.maximum(h, table_z)
+
+    return jax.vmap(one)(rows, poses, valid)
 
 
 @dataclasses.dataclass(frozen=True)
