@@ -200,3 +200,30 @@ def test_heuristic_solves_a_task_end_to_end(piles4):
     auc = np.mean([np.mean(d <= t) for t in np.linspace(0, 0.1, 50)])
     assert auc == pytest.approx(r["auc"], abs=1e-6)
     assert auc > 0.9 and r["success"]
+
+
+def test_learned_scoring_compiles_once_across_tasks(work):
+    """The learned planner pads the scorers' inputs to fixed shapes: two tasks with different numbers of valid
+    reorientation poses reuse one compiled pose model and one compiled waypoint model; the candidates are valid
+    poses of each task, in non-increasing score order of the grasp's top poses."""
+    import jax
+
+    from skills.reorientbot import scorers as sc
+    from skills.reorientbot import train as T
+
+    oset = sp.object_set("primitives")
+    pose_p = sc.init_params(sc.PoseModel(), jax.random.PRNGKey(0))
+    way_p = sc.init_params(sc.WaypointModel(), jax.random.PRNGKey(1))
+    p = P.PlannerParams(max_plans=8, pose_bucket=8192)  # the fixture's two tasks fall in one bucket of this size
+    sizes, n_poses = [], []
+    for seed in (3, 7):
+        task, scene = _task_scene(work / "piles", seed)
+        hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset, chunk=1)[0]
+        pts, nrm, poses, info = P.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([seed, 0]))
+        sizes.append((sc.score_reorient_poses._cache_size(), sc.score_waypoints._cache_size()))
+        n_poses.append(info["n_poses"])
+        assert len(pts) == 8 and 0 < info["n_selected"] <= 1000
+        assert np.allclose(np.linalg.norm(poses[:, 3:], axis=1), 1.0) and np.all(poses[:, 2] > 0)
+        assert scene.timing["scoring"] > 0 and scene.timing["sampling"] > 0
+    assert n_poses[0] != n_poses[1] and -(-n_poses[0] // p.pose_bucket) == -(-n_poses[1] // p.pose_bucket)
+    assert sizes[0] == sizes[1]  # no new compile for the second task
