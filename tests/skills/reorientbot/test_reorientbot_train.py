@@ -139,3 +139,32 @@ def test_user_mistakes_are_one_paragraph(work, tmp_path):
     # unknown tool
     r = run_script("train_reorientbot", *args(work, tmp_path / "x", "tool=q"), cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "unknown suction tool 'q'" in " ".join(r.stderr.split())
+
+
+def test_scene_heightmaps_analytic_and_compiled_once():
+    """One object at the heightmap centre: the centre cell reads its top (highest hull vertex, world z), a far cell
+    the table; an absent slot (-1) adds nothing; other chunk sizes give the same maps, and a second call with the
+    same shapes does not compile again."""
+    oset = sp.object_set("primitives")
+    c = oset.classes[0]
+    top = max(float(np.asarray(h)[:, 2].max()) for h in c.hulls)  # hull vertices (object frame)
+    cls = np.array([[c.class_id, -1], [c.class_id, c.class_id]])
+    poses = np.zeros((2, 2, 7))
+    poses[..., 3] = 1.0
+    poses[:, 0, :3] = (0.5, 0.0, 0.2)
+    poses[1, 1, :3] = (0.5 + 0.1, 0.1, 0.1)  # a second object 10 cm off in x and y
+    hm1 = T.scene_heightmaps(cls, poses, oset, chunk=1)
+    n = T._heightmaps._cache_size()
+    hm2 = T.scene_heightmaps(cls, poses, oset, chunk=1)
+    assert T._heightmaps._cache_size() == n
+    hm3 = T.scene_heightmaps(cls, poses, oset, chunk=4)
+    np.testing.assert_allclose(hm1, hm2)
+    np.testing.assert_allclose(hm1, hm3, atol=1e-6)
+    assert hm1.shape == (2, 128, 128)
+    assert hm1[0, 63:65, 63:65].max() == pytest.approx(0.2 + top, abs=2e-3)
+    assert hm1[0, 0, 0] == pytest.approx(0.025) and hm1[0].min() == pytest.approx(0.025)
+    # the second map adds the second object: its cells centred 0.1 * sqrt(2) m (35.4 cells) from the centre
+    diff = np.argwhere(np.abs(hm1[1] - hm1[0]) > 1e-6)
+    assert len(diff) and np.linalg.norm(diff.mean(0) - 63.5) == pytest.approx(0.1 * np.sqrt(2) / 0.004, abs=2.0)
+    assert hm1[1].max() == pytest.approx(0.2 + top, abs=2e-3) and hm1[1][tuple(diff.T)].max() == pytest.approx(
+        0.1 + top, abs=2e-3)
