@@ -372,11 +372,7 @@ def run(cfg) -> dict:
     text = harness.table(rows, cols)
     summary = {"rows": rows, "hardware": harness.hardware(), "config": cfg.to_dict(),
                "seconds": time.perf_counter() - t_start}
-    harness.write_json(out / "summary.json", summary)
-    from sim import io as sio
-
-    sio.atomic_write_bytes(out / "table.md", (text + "\n").encode())
-    print(text)
+    harness.write_bench(out, summary, text)
     return summary
 
 

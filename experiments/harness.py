@@ -22,7 +22,8 @@ Called with a list (tests, other scripts) it raises instead. Rendering: importin
 ``MUJOCO_GL=egl`` unless it is set (:func:`setup_rendering`); on a machine without EGL (no GPU driver) it falls
 back to ``osmesa`` (software, slow; needs libOSMesa); set ``MUJOCO_GL=osmesa`` (or ``glfw`` with a display)
 yourself to choose. Helpers for the outputs: :func:`hardware` (the record every benchmark stores),
-:func:`table` (markdown with sensibly rounded floats), :func:`write_json`.
+:func:`table` (markdown with sensibly rounded floats), :func:`write_json`, :func:`write_bench` (a benchmark's
+``summary.json`` + ``table.md`` naming the hardware).
 """
 
 from __future__ import annotations
@@ -294,6 +295,20 @@ def write_json(path, obj: Any) -> None:
 
     pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
     atomic_write_json(path, obj)
+
+
+def write_bench(out, summary: Mapping[str, Any], text: str) -> None:
+    """A benchmark's outputs in folder ``out``: ``summary.json`` (``summary``, which holds the :func:`hardware` record
+    under "hardware") and ``table.md`` (a line naming that hardware, then ``text``), both atomic; ``text`` printed."""
+    import pathlib
+
+    from sim.io import atomic_write_bytes
+
+    hw = summary["hardware"]
+    write_json(pathlib.Path(out) / "summary.json", summary)
+    head = f"hardware: {hw['device']} x{hw.get('n_devices', 1)}, {hw['cpu']} ({hw['cpu_cores']} cores), {hw['date']}"
+    atomic_write_bytes(pathlib.Path(out) / "table.md", (head + "\n\n" + text + "\n").encode())
+    print(text)
 
 
 def as_dict(cfg: Any) -> dict[str, Any]:

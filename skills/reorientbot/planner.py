@@ -9,7 +9,9 @@ Learned (:func:`learned_candidates`, design section 3 "Inference"): pile grasps 
 goal-side grasps (32); the pose model scores every valid reorientation candidate (10 x 8 x 512, pre-checked) x goal
 grasp in one batched call (``scorers.score_reorient_poses``); ``scorers.select_poses`` keeps <= 1000 above the first
 threshold leaving > 100; the waypoint model scores pile grasps x those poses; the top ``top_per_grasp`` (3) poses per
-grasp (96 candidates) are planned in score order (product of the three probabilities).
+grasp (96 candidates) are planned in score order (product of the three probabilities). The scorers' inputs keep
+fixed shapes across tasks (poses padded to a multiple of ``pose_bucket``, every ``select_poses`` slot and
+``n_pile_grasps`` pile grasps scored, padding masked), so a long evaluation compiles each scorer a few times at most.
 
 Heuristic (:func:`heuristic_candidates`, design section 5): the goal grasp nearest the centroid of the goal-visible
 points; one spot (0.5, -0.5) with the canonical orientation at 16 yaws resting 1 mm above the table; a pose is kept if
@@ -27,6 +29,10 @@ Pick-and-place (:func:`pick_and_place`, ``plan_place``): per goal grasp on the s
 (10 cm back) / lift IK at ``place_yaws`` (6) cup yaws, the tip at the goal with the object and the straight
 insertion from pre-place as ``insertion_steps`` (5) IK'd poses along the line (joint steps <= ``max_insertion_step``),
 densely checked; RRT to pre-grasp and for the transport; wait 1 s, release, retreat along the insertion.
+
+Tasks (:func:`run_task`): :func:`plan_task` (scene, candidates, reorientation plan; the planning time, with the wall
+time of each stage of ``STAGES`` accumulated on ``ReorientScene.timing``), then the execution, the pick-and-place
+and the success check.
 
 Success (:func:`adds_auc`): nearest-neighbour distances between the class's surface points at the goal and at the
 achieved pose (symmetric, ADD-S style); AUC over thresholds 0-10 cm in 50 steps > 0.9.
