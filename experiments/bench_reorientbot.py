@@ -16,9 +16,10 @@ The scorers are untrained (``scorers.init_params``): the same work as trained on
   target, after one untimed warm-up task (the next seed: compilation of IK and scorers). Per method: median and 90th
   percentile of the planning time and the median of each stage of ``planner.STAGES`` (scene, heightmap, sampling:
   wrist depth + grasps + candidate poses, scoring: both scorers and the selection, ik: IK and forward kinematics,
-  collision: configuration checks, ompl: RRT-Connect + simplification; other: the rest); ``planned`` = tasks with
-  a plan. ``planning.max_plans``, ``planning.max_poses`` (learned: reorientation poses scored, a random subset;
-  0 = all, the design) and ``planning.rrt_timeout`` bound the work per task.
+  collision: configuration checks, ompl: RRT-Connect + simplification; other: the rest); ``candidates`` planned
+  from, ``ik_solved`` of them with every IK solved and ``planned`` = tasks with a plan, summed over the tasks.
+  ``planning.max_plans``, ``planning.max_poses`` (learned: reorientation poses scored, a random subset; 0 = all, the
+  design) and ``planning.rrt_timeout`` bound the work per task.
 * ``labels``: labels/s of ``labels.pose_labels`` for each drop backend of ``labels.backends`` (mujoco: native
   MuJoCo on every core; mjx: MJX-JAX; warp: MJX with MuJoCo Warp; one batched call for all ``labels.seeds`` tasks,
   as a ``gen_reorient_labels`` shard; an untimed call first compiles) and of ``labels.waypoint_labels`` in
@@ -142,7 +143,8 @@ def bench_planning(cfg, tasks, oset, tparams) -> list[dict]:
             planned, recs = planned + (plan is not None), recs + [rec]
         pt = [r["planning_time"] for r in recs]
         row = {"task": "planning", "impl": m, "tasks": len(recs), "planned": planned,
-               "s_median": float(np.median(pt)), "s_p90": float(np.percentile(pt, 90))}
+               "candidates": sum(r["counts"]["candidates"] for r in recs),
+               "ik_solved": sum(r["counts"]["solved"] for r in recs), "s_median": float(np.median(pt)), "s_p90": float(np.percentile(pt, 90))}
         for k in (*P.STAGES, "other"):
             row[f"{k}_s"] = float(np.median([r["timing"][k] for r in recs]))
         row["task_seeds"] = [int(r["seed"]) for r in recs]
@@ -280,7 +282,7 @@ def _load(cfg):
 
 COLS = {  # table columns per task
     "scoring": ["task", "impl", "poses", "grasps", "ms_median", "ms_p90", "queries_per_s", "compile_s", "target_ms"],
-    "planning": ["task", "impl", "tasks", "planned", "s_median", "s_p90", "scene_s", "heightmap_s", "sampling_s",
+    "planning": ["task", "impl", "tasks", "candidates", "ik_solved", "planned", "s_median", "s_p90", "scene_s", "heightmap_s", "sampling_s",
                  "scoring_s", "ik_s", "collision_s", "ompl_s", "other_s"],
     "labels": ["task", "impl", "workers", "seeds", "samples", "positives", "wall_s", "labels_per_s", "compile_s",
                "status"],

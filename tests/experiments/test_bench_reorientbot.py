@@ -40,6 +40,8 @@ def test_bench_reorientbot_default_end_to_end(tmp_path):
     for m in ("learned", "heuristic"):
         r = rows[("planning", m)]
         assert r["tasks"] == 1 and 0 <= r["planned"] <= 1 and len(r["task_seeds"]) == 1
+        assert 0 <= r["ik_solved"] <= r["candidates"] <= cfg["planning"]["max_plans"]
+        assert r["planned"] == 0 or r["ik_solved"] > 0
         assert _positive(r["s_median"], r["s_p90"], r["scene_s"], r["sampling_s"], r["ik_s"])
         assert all(r[f"{k}_s"] >= 0 for k in stages)
         # one task: the stage medians are that task's stages, which add up to its planning time
