@@ -144,7 +144,8 @@ def bench_planning(cfg, tasks, oset, tparams) -> list[dict]:
         pt = [r["planning_time"] for r in recs]
         row = {"task": "planning", "impl": m, "tasks": len(recs), "planned": planned,
                "candidates": sum(r["counts"]["candidates"] for r in recs),
-               "ik_solved": sum(r["counts"]["solved"] for r in recs), "s_median": float(np.median(pt)), "s_p90": float(np.percentile(pt, 90))}
+               "ik_solved": sum(r["counts"]["solved"] for r in recs), "s_median": float(np.median(pt)),
+               "s_p90": float(np.percentile(pt, 90))}
         for k in (*P.STAGES, "other"):
             row[f"{k}_s"] = float(np.median([r["timing"][k] for r in recs]))
         row["task_seeds"] = [int(r["seed"]) for r in recs]
@@ -282,8 +283,8 @@ def _load(cfg):
 
 COLS = {  # table columns per task
     "scoring": ["task", "impl", "poses", "grasps", "ms_median", "ms_p90", "queries_per_s", "compile_s", "target_ms"],
-    "planning": ["task", "impl", "tasks", "candidates", "ik_solved", "planned", "s_median", "s_p90", "scene_s", "heightmap_s", "sampling_s",
-                 "scoring_s", "ik_s", "collision_s", "ompl_s", "other_s"],
+    "planning": ["task", "impl", "tasks", "candidates", "ik_solved", "planned", "s_median", "s_p90", "scene_s",
+                 "heightmap_s", "sampling_s", "scoring_s", "ik_s", "collision_s", "ompl_s", "other_s"],
     "labels": ["task", "impl", "workers", "seeds", "samples", "positives", "wall_s", "labels_per_s", "compile_s",
                "status"],
 }
