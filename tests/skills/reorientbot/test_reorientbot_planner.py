@@ -1,6 +1,7 @@
 """ReorientBot planners: the ADD-S AUC success criterion (analytic cases), the heuristic's reorientation poses on a
 real task scene (spot, resting height, grasp-normal rule recomputed), and experiments.eval_reorientbot end to end at
-tiny size (per-task JSON, summary recomputed from them, resume skips finished tasks, one-paragraph errors)."""
+tiny size (per-task JSON, summary recomputed from them, the side-by-side GIF, resume skips finished tasks,
+one-paragraph errors)."""
 
 import json
 
@@ -73,7 +74,7 @@ def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
 def test_eval_cli_end_to_end_resume_and_errors(work):
     out = work / "ev"
     args = [f"out={out}", f"piles={work / 'piles'}", "tools=[i]", "scorers_i=null", "n_tasks=1", "max_seeds=6",
-            "max_plans=4", "n_resamples=50"]
+            "max_plans=4", "n_resamples=50", "gif_tasks=1", "gif_size=[48,36]", "gif_frames=3"]
     s = ev.main(args)
     tasks = json.loads((out / "tasks_i.json").read_text())
     assert len(tasks["seeds"]) == 1 and tasks["scanned"] == 1 + sum(tasks["rejected"].values())
@@ -89,6 +90,15 @@ def test_eval_cli_end_to_end_resume_and_errors(work):
         assert got["success"]["mean"] == pytest.approx(np.mean([x["success"] for x in recs[m]]))
         assert got["success_reorient"]["mean"] == pytest.approx(np.mean([x["success_reorient"] for x in recs[m]]))
     assert (out / "tables.md").read_text().count("| i |") == 2
+    # the task's GIF: both methods' executed runs side by side, gif_frames frames of 2 x 48 by 36 px
+    import imageio.v2 as imageio
+
+    gif = out / "gifs" / f"i_{tasks['seeds'][0]:06d}.gif"
+    assert s["gifs"] == [str(gif)]
+    frames = imageio.mimread(gif)
+    executed = any(r[0]["execution_time"] is not None for r in recs.values())  # else only the start state
+    assert len(frames) == (3 if executed else 1) and frames[0].shape[:2] == (36, 96)
+    assert all(np.asarray(f)[..., :3].std() > 1 for f in frames)  # rendered scenes, not blank tiles
     # rerun: every task is finished, nothing is rewritten
     mt = {f: f.stat().st_mtime_ns for f in out.glob("i/*/*.json")}
     ev.main(args)
@@ -190,3 +200,30 @@ def test_heuristic_solves_a_task_end_to_end(piles4):
     auc = np.mean([np.mean(d <= t) for t in np.linspace(0, 0.1, 50)])
     assert auc == pytest.approx(r["auc"], abs=1e-6)
     assert auc > 0.9 and r["success"]
+
+
+def test_learned_scoring_compiles_once_across_tasks(work):
+    """The learned planner pads the scorers' inputs to fixed shapes: two tasks with different numbers of valid
+    reorientation poses reuse one compiled pose model and one compiled waypoint model; the candidates are valid
+    poses of each task, in non-increasing score order of the grasp's top poses."""
+    import jax
+
+    from skills.reorientbot import scorers as sc
+    from skills.reorientbot import train as T
+
+    oset = sp.object_set("primitives")
+    pose_p = sc.init_params(sc.PoseModel(), jax.random.PRNGKey(0))
+    way_p = sc.init_params(sc.WaypointModel(), jax.random.PRNGKey(1))
+    p = P.PlannerParams(max_plans=8, pose_bucket=8192)  # the fixture's two tasks fall in one bucket of this size
+    sizes, n_poses = [], []
+    for seed in (3, 7):
+        task, scene = _task_scene(work / "piles", seed)
+        hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset, chunk=1)[0]
+        pts, nrm, poses, info = P.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([seed, 0]))
+        sizes.append((sc.score_reorient_poses._cache_size(), sc.score_waypoints._cache_size()))
+        n_poses.append(info["n_poses"])
+        assert len(pts) == 8 and 0 < info["n_selected"] <= 1000
+        assert np.allclose(np.linalg.norm(poses[:, 3:], axis=1), 1.0) and np.all(poses[:, 2] > 0)
+        assert scene.timing["scoring"] > 0 and scene.timing["sampling"] > 0
+    assert n_poses[0] != n_poses[1] and -(-n_poses[0] // p.pose_bucket) == -(-n_poses[1] // p.pose_bucket)
+    assert sizes[0] == sizes[1]  # no new compile for the second task
