@@ -22,8 +22,11 @@ the two sides and the back (no front). The top compartment is the placement regi
 Orientation of the copies: ``q_shelf = Rz(face) * q_canonical`` (face about the shelf's vertical axis applied in the
 shelf frame), world ``q = q_world_shelf * q_shelf``. Canonical orientations (the design's table, in the YCB-Video
 class ids): cracker (2) yaw 0, sugar (3) yaw 5 deg, mustard (5) yaw -65 deg, pitcher (11) yaw 47 deg, bleach (12)
-yaw 90 deg, drill (15) roll-pitch-yaw (0, 90, 90) deg. The table assumes the YCB model frames (z up through the
-standing object); ``sim.objects`` keeps those frames for both the ``ycb`` and the ``primitives`` set.
+yaw 90 deg, drill (15) roll-pitch-yaw (0, 90, 90) deg. The table assumes the YCB model frames: a standing object
+has z up, the drill lies on its side with its barrel along x, chuck toward -x, handle toward -y, so the table's
+drill stands on the back of its barrel, chuck up, handle toward the opening. ``sim.objects`` keeps the YCB frames
+for both the ``ycb`` and the ``primitives`` set, except that the primitive drill's chuck points to +x: it is turned
+180 deg about its y axis first (detected from its vertices, :func:`canonical_quaternion`).
 
 Tiling: the object's axis-aligned bounding box (AABB, from its collision-hull vertices, in the shelf frame at that
 orientation) is put in the back (-x) right (-y) corner of the region, copies follow at a pitch of the AABB extent +
@@ -41,10 +44,10 @@ Where this differs from the design (on purpose)
 * "Inside the region" means inside the free space between the board faces shrunk by ``clearance`` (the design tests
   against the compartment box through the board centre planes, so a copy could touch the far side board). Every copy
   and the goal are therefore collision-free by construction (the hull lies in its AABB).
-* Classes outside the design's table (substitutes such as 002, 010, 061, and the distractor 016, which the design
-  leaves at identity): :func:`canonical_quaternion` computes one from the object-frame AABB: longest axis up (z),
-  middle axis along the shelf width (y), shortest axis toward the opening (x), so the largest face looks out of the
-  opening (a proper rotation: the x axis is flipped when the permutation is odd).
+* Classes outside the design's table (substitutes such as 002, 010, 025, 061, and the distractor 016, which the
+  design leaves at identity): :func:`canonical_quaternion` keeps the object z axis up (the YCB frame's standing
+  pose, so a mug stands on its base, not on the side its handle makes longest) and turns the object about z so that
+  the shorter horizontal AABB axis points toward the opening (x), the larger side face looking out.
 * ``face="back"`` (180 deg, unused in the design's tasks) is not offered.
 * The goal ghost is a visual-only copy of the collision hulls scaled by 0.99 about the object origin (the design uses
   the 0.99-scaled visual mesh).
@@ -74,6 +77,8 @@ CANONICAL_RPY: dict[int, tuple[float, float, float]] = {  # YCB-Video class id -
     12: (0.0, 0.0, math.radians(90.0)),
     15: (0.0, math.radians(90.0), math.radians(90.0)),
 }
+DRILL_ID = 15
+DRILL_SLAB = 0.1  # fraction of the drill's x extent compared at each end to find its chuck
 BOARD_NAMES = ("bottom", "top", "side_neg", "side_pos", "back")
 
 
@@ -165,27 +170,47 @@ def _mat_of_quat(q: np.ndarray) -> np.ndarray:
     return np.asarray(geo.quat_to_mat(np.asarray(q, np.float32)), np.float64)
 
 
-def canonical_quaternion(class_id: int, vertices: np.ndarray | None = None) -> np.ndarray:
-    """Upright orientation (4,) wxyz of a class, in the shelf frame before the face rotation.
+def _drill_chuck_plus_x(v: np.ndarray) -> bool:
+    """Whether a drill's chuck (the barrel end with the smaller y-z cross-section) lies toward object +x: the end
+    slabs (``DRILL_SLAB`` of the x extent) of the vertices (V, 3) are compared by their y-z bounding-box area."""
+    x = v[:, 0]
+    w = DRILL_SLAB * np.ptp(x)
 
-    The design's table (``CANONICAL_RPY``) for the ReorientBot targets; any other class needs ``vertices`` (V, 3)
-    (object frame) and gets longest AABB axis -> z, middle -> y, shortest -> x (largest face toward the opening)."""
-    if int(class_id) in CANONICAL_RPY:
-        return _quat_of_mat(np.asarray(geo.euler_to_mat(np.asarray(CANONICAL_RPY[int(class_id)], np.float32))))
-    if vertices is None:
+    def area(sel):
+        s = v[sel]
+        return float(np.ptp(s[:, 1]) * np.ptp(s[:, 2])) if len(s) else 0.0
+
+    return area(x >= x.max() - w) < area(x <= x.min() + w)
+
+
+def canonical_quaternion(class_id: int, vertices: np.ndarray | None = None) -> np.ndarray:
+    """Upright orientation (4,) wxyz of a class, in the shelf frame before the face rotation (module doc).
+
+    The design's table (``CANONICAL_RPY``) for the ReorientBot targets, in YCB model frames; for the drill,
+    ``vertices`` (V, 3) (object frame) tell where its chuck is: a model with the chuck toward +x instead of the YCB
+    frame's -x (the ``primitives`` stand-in) is first turned 180 deg about its y axis, so the chuck ends up and the
+    handle toward the opening either way. Any other class needs ``vertices``: object z up (the YCB frame of a
+    standing object) and the shorter horizontal AABB axis toward the opening (x)."""
+    cid = int(class_id)
+    v = None
+    if vertices is not None:
+        v = np.asarray(vertices, np.float64)
+        if v.ndim != 2 or v.shape[1] != 3 or len(v) < 4:
+            raise ValueError(f"vertices must be (V >= 4, 3), got {v.shape}")
+    if cid in CANONICAL_RPY:
+        R = np.asarray(geo.euler_to_mat(np.asarray(CANONICAL_RPY[cid], np.float32)), np.float64)
+        if cid == DRILL_ID and v is not None and _drill_chuck_plus_x(v):
+            R = R @ np.diag([-1.0, 1.0, -1.0])  # 180 deg about object y: chuck -> -x as in the YCB frame
+        return _quat_of_mat(R)
+    if v is None:
         raise ValueError(
             f"class {class_id} has no canonical orientation in the design's table (ids {sorted(CANONICAL_RPY)}); "
-            "pass its vertices to derive one from its bounding box"
+            "pass its vertices to derive one (object z up, yaw from its bounding box)"
         )
-    v = np.asarray(vertices, np.float64)
-    if v.ndim != 2 or v.shape[1] != 3 or len(v) < 4:
-        raise ValueError(f"vertices must be (V >= 4, 3), got {v.shape}")
-    small, mid, long = np.argsort(np.ptp(v, axis=0), kind="stable")
-    R = np.zeros((3, 3))
-    R[0, small] = R[1, mid] = R[2, long] = 1.0  # rows: object axes that go to shelf x, y, z
-    if np.linalg.det(R) < 0:
-        R[0] *= -1.0
-    return _quat_of_mat(R)
+    ext = np.ptp(v[:, :2], axis=0)
+    if ext[0] <= ext[1]:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    return np.array([math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)])  # 90 deg about z: object y -> -x
 
 
 def _board_boxes(p: ShelfParams) -> tuple[np.ndarray, np.ndarray, tuple]:

@@ -10,6 +10,8 @@ import pytest
 from mf import geometry as geo
 from sim import objects, scene
 from skills.reorientbot import shelf
+from skills.reorientbot import tasks as tk
+from skills.safepicking import piles as sp
 
 CLASSES = (2, 3, 5, 15, 9)  # cracker, sugar, mustard, drill (design table) + potted meat can (derived orientation)
 
@@ -85,18 +87,79 @@ def test_shelf_geometry_and_frame(oset):
 def test_canonical_orientations(oset):
     q = shelf.canonical_quaternion(3)
     np.testing.assert_allclose(q, [math.cos(math.radians(2.5)), 0, 0, math.sin(math.radians(2.5))], atol=1e-6)
-    # drill: roll-pitch-yaw (0, 90, 90) deg -> object x axis points down (-z)
+    # drill: roll-pitch-yaw (0, 90, 90) deg -> object x axis points down (-z): the YCB frame's chuck (-x) up
     R = np.asarray(geo.quat_to_mat(shelf.canonical_quaternion(15)))
     np.testing.assert_allclose(R[:, 0], [0, 0, -1], atol=1e-6)
-    # derived: potted meat can (extents 0.097, 0.05, 0.082): longest (object x) up, shortest (y) toward +x
-    v = shelf.object_vertices(oset.by_id(9))
-    R = np.asarray(geo.quat_to_mat(shelf.canonical_quaternion(9, v)), np.float64)
-    assert abs(np.linalg.det(R) - 1) < 1e-5
-    ext = np.ptp(v @ R.T, axis=0)
-    assert ext[2] == pytest.approx(np.ptp(v, 0).max(), abs=1e-6)
-    assert ext[0] == pytest.approx(np.ptp(v, 0).min(), abs=1e-6)
+    # the primitive drill's chuck is toward +x: turned 180 deg about y first, so its +x goes up, -y (handle) to +x
+    R = np.asarray(geo.quat_to_mat(shelf.canonical_quaternion(15, shelf.object_vertices(oset.by_id(15)))))
+    np.testing.assert_allclose(R[:, 0], [0, 0, 1], atol=1e-6)
+    np.testing.assert_allclose(R[:, 1], [-1, 0, 0], atol=1e-6)
+    # derived: potted meat can (extents 0.097, 0.05, 0.082): object z stays up, the shorter horizontal axis (y)
+    # toward the opening (+x); the mug (handle along x: x extent 0.1125 > y 0.08 > z 0.095) also stands on its base
+    for cid in (9, 14):
+        v = shelf.object_vertices(oset.by_id(cid))
+        R = np.asarray(geo.quat_to_mat(shelf.canonical_quaternion(cid, v)), np.float64)
+        assert abs(np.linalg.det(R) - 1) < 1e-5
+        np.testing.assert_allclose(R[:, 2], [0, 0, 1], atol=1e-6)
+        ext = np.ptp(v @ R.T, axis=0)
+        assert ext[0] == pytest.approx(np.ptp(v[:, :2], 0).min(), abs=1e-6)
+        assert ext[2] == pytest.approx(np.ptp(v[:, 2]), abs=1e-6)
     with pytest.raises(ValueError, match="canonical orientation"):
         shelf.canonical_quaternion(9)
+
+
+def _settle_on_plane(obj, quat, seconds=1.5):
+    """Native MuJoCo, independent of the module: the class's hulls as one free body dropped 1 mm above a plane at
+    ``quat``; returns (settled quaternion, linear speed m/s, angular speed rad/s)."""
+    spec = mujoco.MjSpec()
+    spec.option.timestep = 0.002
+    g = spec.worldbody.add_geom()
+    g.type, g.size, g.friction = mujoco.mjtGeom.mjGEOM_PLANE, [1.0, 1.0, 0.1], [0.7, 0.005, 0.0001]
+    b = spec.worldbody.add_body()
+    b.add_freejoint()
+    for k, h in enumerate(obj.hulls):
+        m = spec.add_mesh()
+        m.name, m.uservert = f"h{k}", np.asarray(h, np.float64).reshape(-1).tolist()
+        gg = b.add_geom()
+        gg.type, gg.meshname, gg.friction = mujoco.mjtGeom.mjGEOM_MESH, m.name, [0.7, 0.005, 0.0001]
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(quat, np.float64))
+    low = (np.concatenate(obj.hulls) @ R.reshape(3, 3).T)[:, 2].min()
+    data.qpos[:3], data.qpos[3:7] = [0.0, 0.0, 0.001 - low], quat
+    for _ in range(int(seconds / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    return data.qpos[3:7].copy(), float(np.linalg.norm(data.qvel[:3])), float(np.linalg.norm(data.qvel[3:]))
+
+
+def _check_canonical_rests_upright(oset, set_name, chuck_axis):
+    """Every class's canonical pose rests (settled, slow) with its designated up axis within 15 deg of world z:
+    object z (YCB frames), the drill's chuck axis ``chuck_axis`` (object frame). The design's target classes and
+    their stand-ins move by less than 10 deg."""
+    targets = {sp.CLASS_MAP[set_name][t] for t in tk.TARGET_THESIS_IDS}
+    for obj in oset:
+        q0 = shelf.canonical_quaternion(obj.class_id, shelf.object_vertices(obj))
+        q1, v, w = _settle_on_plane(obj, q0)
+        assert v < 0.01 and w < 0.1, (obj.name, v, w)
+        up = np.asarray(chuck_axis if obj.class_id == 15 else (0.0, 0.0, 1.0), np.float64)
+        R0, R1 = np.zeros(9), np.zeros(9)
+        mujoco.mju_quat2Mat(R0, q0)
+        mujoco.mju_quat2Mat(R1, q1)
+        for R in (R0, R1):
+            z = R.reshape(3, 3) @ up
+            assert z[2] > math.cos(math.radians(15)), (obj.name, z)
+        tilt = math.degrees(2 * math.acos(min(1.0, abs(float(np.dot(q0, q1))))))
+        if obj.class_id in targets:
+            assert tilt < 10, (obj.name, tilt)
+
+
+def test_canonical_rests_upright_primitives(oset):
+    _check_canonical_rests_upright(oset, "primitives", (1.0, 0.0, 0.0))  # the primitive drill's chuck is toward +x
+
+
+def test_canonical_rests_upright_ycb(ycb_dir):
+    _check_canonical_rests_upright(objects.load_object_set("ycb", str(ycb_dir)), "ycb", (-1.0, 0.0, 0.0))
 
 
 def test_bad_face_and_too_large(oset):
