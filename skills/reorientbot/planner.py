@@ -19,12 +19,15 @@ up to 3 random pile grasps (of 100) per kept pose.
 Reorientation plan (:func:`plan_reorient`, the design's ``plan_reorient``; batched IK over all candidates, then OMPL in
 order): grasp IK (yaw free) and a 1 cm press, pre-grasp ``pregrasp`` back along the normal, the attached-object IK
 at the reorientation pose (for candidates whose place IK fails with the cup yaw the grasp IK chose, the place IK is
-solved with the yaw free and the grasp re-solved with the yaw it chose), lift ``lift`` (world z) and pre-place ``preplace_height`` above it; RRT-Connect home ->
+solved with the yaw free and the grasp re-solved with the yaw it chose), lift ``lift`` (world z; where its IK fails, the
+design's fallback: ``lift`` back along the cup axis and 2 cm up) and pre-place ``preplace_height`` above it; RRT-Connect home ->
 pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place configuration.
 Execution (:func:`execute_reorient`): free motion at ``free_speed`` (2.175 rad/s), approach until suction engages,
 lift, transport + place at ``transport_speed`` (1.2 rad/s), release, settle ``settle`` (2 s), retreat.
 Pick-and-place (:func:`pick_and_place`, ``plan_place``): per goal grasp on the settled object: grasp / pre-grasp
-(10 cm back) / lift IK at ``place_yaws`` (6) cup yaws, the tip at the goal with the object and the straight
+(10 cm back) / post-grasp IK (the lift, or ``lift`` back along the cup axis, as the design's ``plan_place`` does, and 2 cm up:
+a horizontal cup beside the object at the reorientation spot often cannot lift it straight up) at ``place_yaws``
+(6) cup yaws, the tip at the goal with the object and the straight
 insertion from pre-place as ``insertion_steps`` (5) IK'd poses along the line (joint steps <= ``max_insertion_step``),
 densely checked; RRT to pre-grasp and for the transport; wait 1 s, release, retreat along the insertion.
 
@@ -74,6 +77,7 @@ class PlannerParams:
     pregrasp: float = 0.10
     press: float = 0.01
     lift: float = 0.2
+    retreat_clearance: float = 0.02  # the lift's fallback: back ``lift`` along the cup axis and this up (m)
     preplace_height: float = 0.1
     free_speed: float = 2.175  # the design runs 2.4 rad/s; the Franka limit of joints 1-4 caps it here
     transport_speed: float = 1.2
@@ -263,18 +267,21 @@ def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: P
     configurations ``q_g`` (n, 7) of the object at ``T_init`` (4, 4), the cup yaw fixed by ``q_g``; "T_obj_tip"
     (n, 4, 4) and "ok" (n,) bool: every IK succeeded."""
     B = p.ik_batch
-    T_tip, q_press, q_pre, q_post, ok1 = _grasp_approach(scene, q_g, p)
+    T_tip, q_press, q_pre, q_post, retreat, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_init)[None] @ T_tip
     T_place = T_R @ T_obj_tip
     q_pl, ok3 = scene.ik(T_place, q_place_seed, False, B)
     q_pp, ok5 = scene.ik(_up(T_place, p.preplace_height), q_pl, False, B)
-    return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "preplace": q_pp, "T_obj_tip": T_obj_tip,
+    return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "retreat": retreat, "preplace": q_pp, "T_obj_tip": T_obj_tip,
             "ok": ok1 & ok3 & ok5}
 
 
 def _grasp_approach(scene: ReorientScene, q_g, p: PlannerParams):
-    """(T_tip (n, 4, 4), q_press, q_pre, q_post (n, 7), ok (n,)) for grasp configurations ``q_g`` (n, 7): the tip
-    pose, the ``press`` along the cup axis, the pre-grasp ``pregrasp`` back along it and the lift ``lift`` up."""
+    """(T_tip (n, 4, 4), q_press, q_pre, q_post (n, 7), retreat (n,) bool, ok (n,)) for grasp configurations ``q_g``
+    (n, 7): the tip pose, the ``press`` along the cup axis, the pre-grasp ``pregrasp`` back along it and the
+    post-grasp: the lift ``lift`` up (world z) or, where that IK fails (e.g. a horizontal cup low beside the object),
+    the design's fallback ``lift`` back along the cup axis, here also ``retreat_clearance`` up so that the held object
+    leaves the table (``retreat`` True; only where the tip does not end lower than it started)."""
     B = p.ik_batch
     T_tip = scene.tip_of(q_g)
     T_press, T_pre = T_tip.copy(), T_tip.copy()
@@ -283,7 +290,15 @@ def _grasp_approach(scene: ReorientScene, q_g, p: PlannerParams):
     q_press, ok1 = scene.ik(T_press, q_g, False, B)
     q_pre, ok2 = scene.ik(T_pre, q_g, False, B)
     q_post, ok3 = scene.ik(_up(T_tip, p.lift), q_g, False, B)
-    return T_tip, q_press, q_pre, q_post, ok1 & ok2 & ok3
+    q_post, ok3, retreat = np.array(q_post), np.array(ok3), np.zeros(len(q_g), bool)
+    back = np.flatnonzero(~ok3 & (p.lift * T_tip[:, 2, 2] <= p.retreat_clearance))
+    if len(back):
+        T_back = _up(T_tip[back], p.retreat_clearance)
+        T_back[:, :3, 3] -= p.lift * T_tip[back, :3, 2]
+        q_b, ok_b = scene.ik(T_back, q_g[back], False, B)
+        q_post[back[ok_b]] = q_b[ok_b]
+        ok3[back[ok_b]] = retreat[back[ok_b]] = True
+    return T_tip, q_press, q_pre, q_post, retreat, ok1 & ok2 & ok3
 
 
 # ---------------------------------------------------------------------------------------------------- planning
@@ -427,7 +442,7 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
     B = p.ik_batch
     yaw = np.tile(2 * np.pi * np.arange(Y) / Y, len(gg))
     q_g, ok = scene.ik(gr.tip_poses(pw, nw, yaw), q0, False, B)
-    T_tip, q_press, q_pre, q_post, ok1 = _grasp_approach(scene, q_g, p)
+    T_tip, q_press, q_pre, q_post, retreat, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_wo)[None] @ T_tip
     q_goal, ok4 = scene.ik(gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_g, False, B)
     insertion, ok5 = _insertion_paths(scene, gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_goal,

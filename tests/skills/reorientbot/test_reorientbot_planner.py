@@ -190,3 +190,40 @@ def test_heuristic_solves_a_task_end_to_end(piles4):
     auc = np.mean([np.mean(d <= t) for t in np.linspace(0, 0.1, 50)])
     assert auc == pytest.approx(r["auc"], abs=1e-6)
     assert auc > 0.9 and r["success"]
+
+
+def _frame(pos, z):
+    """(4, 4) tip pose at ``pos`` with its +z along ``z`` (x horizontal)."""
+    z = np.asarray(z, np.float64) / np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, 1.0], z) if abs(z[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, np.cross(z, x), z, pos
+    return T
+
+
+def test_post_grasp_lifts_or_retreats_along_the_cup(piles4):
+    """The post-grasp: a cup pointing down lifts 20 cm straight up; a horizontal cup low beside an object at the
+    reorientation spot (pointing away from the base), whose straight lift has no IK, backs 20 cm out along its axis
+    and 2 cm up (the design's fallback, clear of the table); a cup tilted up is never backed out (that would push the object into the table).
+    Checked by forward kinematics of the returned configurations."""
+    task, scene = _task_scene(piles4, 7)
+    p = P.PlannerParams()
+    T = np.stack([_frame([0.5, -0.4, 0.25], [0, 0, -1]), _frame([0.471, -0.464, 0.05], [0.71, -0.7, 0.0]),
+                  _frame([0.471, -0.464, 0.05], [0.66, -0.66, 0.35])])
+    q_g, ok_g = scene.ik(T, rb.Q_HOME, False, p.ik_batch)
+    assert ok_g.all()
+    T_g = scene.tip_of(q_g)
+    _, _, _, q_post, retreat, ok = P._grasp_approach(scene, q_g, p)
+    T_post = scene.tip_of(q_post)
+    np.testing.assert_array_equal(retreat, [False, True, False])
+    assert ok[0] and ok[1]
+    up = [0] + [2] * bool(ok[2])  # the tilted cup: lifted straight up if at all
+    np.testing.assert_allclose(T_post[up, :3, 3], T_g[up, :3, 3] + [0, 0, p.lift], atol=2e-3)
+    back = T_g[1, :3, 3] - p.lift * T_g[1, :3, 2] + [0, 0, p.retreat_clearance]
+    np.testing.assert_allclose(T_post[1, :3, 3], back, atol=2e-3)
+    for i in [1, *up]:
+        np.testing.assert_allclose(T_post[i, :3, :3], T_g[i, :3, :3], atol=0.03)
+    # the world-z lift of the horizontal cup really has no IK (so the fallback was needed)
+    _, ok_up = scene.ik(P._up(T_g[1:2], p.lift), q_g[1:2], False, p.ik_batch)
+    assert not ok_up[0]
