@@ -13,7 +13,7 @@ from skills.reorientbot import shelf
 from skills.reorientbot import tasks as tk
 from skills.safepicking import piles as sp
 
-CLASSES = (2, 3, 5, 15, 9)  # cracker, sugar, mustard, drill (design table) + potted meat can (derived orientation)
+CLASSES = (2, 3, 5, 15, 9, 14)  # cracker, sugar, mustard, drill (design table) + potted meat can, mug (derived)
 
 
 @pytest.fixture(scope="module")
