@@ -19,17 +19,17 @@ up to 3 random pile grasps (of 100) per kept pose.
 Reorientation plan (:func:`plan_reorient`, the design's ``plan_reorient``; batched IK over all candidates, then OMPL in
 order): grasp IK (yaw free) and a 1 cm press, pre-grasp ``pregrasp`` back along the normal, the attached-object IK
 at the reorientation pose (for candidates whose place IK fails with the cup yaw the grasp IK chose, the place IK is
-solved with the yaw free and the grasp re-solved with the yaw it chose), lift ``lift`` (world z; where its IK fails, the
-design's fallback: ``lift`` back along the cup axis and 2 cm up) and pre-place ``preplace_height`` above it; RRT-Connect home ->
-pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place configuration.
+solved with the yaw free and the grasp re-solved with the yaw it chose), lift ``lift`` (world z; where its IK fails,
+the design's fallback: ``lift`` back along the cup axis and 2 cm up) and pre-place ``preplace_height`` above it;
+RRT-Connect home -> pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place
+configuration.
 Execution (:func:`execute_reorient`): free motion at ``free_speed`` (2.175 rad/s), approach until suction engages,
 lift, transport + place at ``transport_speed`` (1.2 rad/s), release, settle ``settle`` (2 s), retreat.
 Pick-and-place (:func:`pick_and_place`, ``plan_place``): per goal grasp on the settled object: grasp / pre-grasp
-(10 cm back) / post-grasp IK (the lift, or ``lift`` back along the cup axis, as the design's ``plan_place`` does, and 2 cm up:
-a horizontal cup beside the object at the reorientation spot often cannot lift it straight up) at ``place_yaws``
-(6) cup yaws, the tip at the goal with the object and the straight
-insertion from pre-place as ``insertion_steps`` (5) IK'd poses along the line (joint steps <= ``max_insertion_step``),
-densely checked; RRT to pre-grasp and for the transport; wait 1 s, release, retreat along the insertion.
+(10 cm back) / post-grasp IK (the lift, or ``lift`` back along the cup axis as the design's ``plan_place`` does,
+and 2 cm up: a horizontal cup beside the object at the reorientation spot often cannot lift it straight up) at
+``place_yaws`` (6) cup yaws, the tip at the goal with the object and the straight insertion from pre-place as
+``insertion_steps`` (5) IK'd poses along the line (joint steps <= ``max_insertion_step``), densely checked; RRT to pre-grasp and for the transport; wait 1 s, release, retreat along the insertion.
 
 Success (:func:`adds_auc`): nearest-neighbour distances between the class's surface points at the goal and at the
 achieved pose (symmetric, ADD-S style); AUC over thresholds 0-10 cm in 50 steps > 0.9.
@@ -267,12 +267,12 @@ def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: P
     configurations ``q_g`` (n, 7) of the object at ``T_init`` (4, 4), the cup yaw fixed by ``q_g``; "T_obj_tip"
     (n, 4, 4) and "ok" (n,) bool: every IK succeeded."""
     B = p.ik_batch
-    T_tip, q_press, q_pre, q_post, retreat, ok1 = _grasp_approach(scene, q_g, p)
+    T_tip, q_press, q_pre, q_post, _, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_init)[None] @ T_tip
     T_place = T_R @ T_obj_tip
     q_pl, ok3 = scene.ik(T_place, q_place_seed, False, B)
     q_pp, ok5 = scene.ik(_up(T_place, p.preplace_height), q_pl, False, B)
-    return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "retreat": retreat, "preplace": q_pp, "T_obj_tip": T_obj_tip,
+    return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "preplace": q_pp, "T_obj_tip": T_obj_tip,
             "ok": ok1 & ok3 & ok5}
 
 
@@ -442,7 +442,7 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
     B = p.ik_batch
     yaw = np.tile(2 * np.pi * np.arange(Y) / Y, len(gg))
     q_g, ok = scene.ik(gr.tip_poses(pw, nw, yaw), q0, False, B)
-    T_tip, q_press, q_pre, q_post, retreat, ok1 = _grasp_approach(scene, q_g, p)
+    T_tip, q_press, q_pre, q_post, _, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_wo)[None] @ T_tip
     q_goal, ok4 = scene.ik(gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_g, False, B)
     insertion, ok5 = _insertion_paths(scene, gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_goal,

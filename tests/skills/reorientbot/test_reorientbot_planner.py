@@ -205,12 +205,12 @@ def _frame(pos, z):
 def test_post_grasp_lifts_or_retreats_along_the_cup(piles4):
     """The post-grasp: a cup pointing down lifts 20 cm straight up; a horizontal cup low beside an object at the
     reorientation spot (pointing away from the base), whose straight lift has no IK, backs 20 cm out along its axis
-    and 2 cm up (the design's fallback, clear of the table); a cup tilted up is never backed out (that would push the object into the table).
-    Checked by forward kinematics of the returned configurations."""
+    and 2 cm up (the design's fallback, clear of the table); a cup tilted up is never backed out (that would push
+    the object into the table). Checked by forward kinematics of the returned configurations."""
     task, scene = _task_scene(piles4, 7)
     p = P.PlannerParams()
     T = np.stack([_frame([0.5, -0.4, 0.25], [0, 0, -1]), _frame([0.471, -0.464, 0.05], [0.71, -0.7, 0.0]),
-                  _frame([0.471, -0.464, 0.05], [0.66, -0.66, 0.35])])
+                  _frame([0.471, -0.464, 0.05], [0.66, -0.66, 0.35])])  # down, horizontal, tilted up
     q_g, ok_g = scene.ik(T, rb.Q_HOME, False, p.ik_batch)
     assert ok_g.all()
     T_g = scene.tip_of(q_g)
