@@ -12,9 +12,10 @@ Output folder ``out``:
   arrays (one row per sample; fields in ``skills.reorientbot.labels``: the shared ``seed, pile_id, target, class_id,
   thesis_id, face, init_pose, reorient_pose, grasp, grasp_point, grasp_normal``; pose: ``label, settled, ik_ok,
   collision_free, settled_pose, q``; waypoint: ``graspable, placable, reorientable, length, planning_time, q_grasp,
-  q_place, transport, path_offset``) and task arrays (one row per seed: ``task_seed, task_status`` (index into
-  ``tasks.STATUS``: ok, no_target, no_goal_grasp, no_pile_grasp, no_reorient_pose), ``task_pile_id, task_target,
-  task_face, task_class_id, task_pile_class_ids (T, N), task_pile_poses (T, N, 7)`` world, for the heightmaps).
+  q_place, q_post, post_ok, retreat, transport, path_offset``) and task arrays (one row per seed: ``task_seed,
+  task_status`` (index into ``tasks.STATUS``: ok, no_target, no_goal_grasp, no_pile_grasp, no_reorient_pose),
+  ``task_pile_id, task_target, task_face, task_class_id, task_pile_class_ids (T, N), task_pile_poses (T, N, 7)``
+  world, for the heightmaps).
 * ``manifest.json`` (``sim.io.ShardedOutput``): the job's config + finished shards with a summary each (samples,
   positives, tasks by status, compute seconds (summed over worker processes), wall seconds, labels/s per process).
   Shards are written atomically and recorded when complete, so a rerun with the same arguments continues with the

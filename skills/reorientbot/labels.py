@@ -28,12 +28,15 @@ Waypoint labels (:func:`waypoint_labels`, one task; run in worker processes by t
 (``grasps.pile_grasps`` on the wrist depth image, 100 per task, one drawn per sample) goes through the design's
 ``plan_reorient`` steps: ``graspable`` = collision-checked grasp IK (yaw free; cup-target contact allowed);
 ``placable`` = the IK of the tip holding the object at the reorient pose, collision-free with the attached object
-(object-table contact allowed); ``reorientable`` = both lift IKs (post-grasp ``lift`` 20 cm up, pre-place
-``preplace_height`` 10 cm above the place pose, collision-free with the object) and an OMPL RRT-Connect path
-between them within ``rrt_timeout`` (1 s) found (``skills.planning.plan``, densely re-checked); ``length`` (rad) =
-joint-space length of that path plus the final segment to the place configuration (NaN unless reorientable). The
-three flags are cumulative as in the design's sequential planner. Extra fields: ``q_grasp``, ``q_place`` (7) and
-the transport paths ragged as ``transport`` (P, 7) with ``path_offset`` (n + 1,).
+(object-table contact allowed); ``reorientable`` = both lift IKs (the post-grasp of the planner,
+``reorient_ik.post_grasp``: ``lift`` 20 cm up or, where that has no IK, 20 cm back along the cup axis and
+``retreat_clearance`` 2 cm up; pre-place ``preplace_height`` 10 cm above the place pose; both collision-free with
+the object) and an OMPL RRT-Connect path between them within ``rrt_timeout`` (1 s) found (``skills.planning.plan``,
+densely re-checked); ``length`` (rad) = joint-space length of that path plus the final segment to the place
+configuration (NaN unless reorientable). The three flags are cumulative as in the design's sequential planner.
+Extra fields: ``q_grasp``, ``q_place``, ``q_post`` (7), ``post_ok`` (post-grasp IK solved) and ``retreat`` (solved
+by the fallback) of the grasp configuration, graspable or not, and the transport paths ragged as ``transport``
+(P, 7) with ``path_offset`` (n + 1,).
 
 Where this differs from the design: the design's pose labels check 10 sampled mesh vertices per pose; here each
 sample pairs the pose with one goal-side grasp of the virtual camera (the scorer's inference input), and IK is the
@@ -57,6 +60,7 @@ from sim import robot as rb
 from skills import kinematics as kin
 from skills import planning as pl
 from skills.reorientbot import grasps as gr
+from skills.reorientbot import reorient_ik as rik
 from skills.reorientbot import reorient_poses as rp
 from skills.reorientbot import shelf
 from skills.reorientbot import tasks as tk
@@ -75,7 +79,8 @@ class LabelParams:
     pregrasp: float = 0.10  # pre-grasp distance along the normal
     approach_steps: int = 5  # straight approach in equal steps from pre-grasp to contact
     max_joint_step: float = 0.5  # largest joint change between consecutive approach configurations
-    lift: float = 0.2  # post-grasp lift (world z)
+    lift: float = 0.2  # post-grasp lift (world z; fallback: back along the cup axis, reorient_ik.post_grasp)
+    retreat_clearance: float = rik.RETREAT_CLEARANCE  # the fallback's rise after backing out (m)
     preplace_height: float = 0.1  # pre-place above the reorientation pose (world z)
     rrt_timeout: float = 1.0
     simplify_time: float = 0.5
@@ -279,11 +284,10 @@ def waypoint_labels(task: tk.Task, oset, tparams: tk.TaskParams, params: LabelPa
     T_place = gr.pose_matrix(poses) @ T_obj_tip
     r = _ik(kp, T_place, q_grasp, k2, B, free_axis=False)
     q_place, placable = np.asarray(r.q, np.float64), graspable & np.asarray(r.success)
-    up = lambda h: np.array([0.0, 0.0, h])  # noqa: E731
-    r_post = _ik(kp, _translate(T_tip, up(params.lift)), q_grasp, k3, B, False)
-    r_pre = _ik(kp, _translate(T_place, up(params.preplace_height)), q_place, k4, B, False)
-    q_post, q_pre = np.asarray(r_post.q, np.float64), np.asarray(r_pre.q, np.float64)
-    lifts_ok = np.asarray(r_post.success) & np.asarray(r_pre.success)
+    q_post, ok_post, retreat = rik.post_grasp(kp, T_tip, q_grasp, k3, params.lift, params.retreat_clearance, B)
+    r_pre = _ik(kp, _translate(T_place, np.array([0.0, 0.0, params.preplace_height])), q_place, k4, B, False)
+    q_pre = np.asarray(r_pre.q, np.float64)
+    lifts_ok = ok_post & np.asarray(r_pre.success)
     reorientable = np.zeros(n, bool)
     length = np.full(n, np.nan)
     plan_time = np.zeros(n)
@@ -309,6 +313,7 @@ def waypoint_labels(task: tk.Task, oset, tparams: tk.TaskParams, params: LabelPa
     d.update(graspable=graspable.astype(np.uint8), placable=placable.astype(np.uint8),
              reorientable=reorientable.astype(np.uint8), length=length.astype(np.float32),
              planning_time=plan_time.astype(np.float32), q_grasp=q_grasp.astype(np.float32),
-             q_place=q_place.astype(np.float32), transport=np.concatenate(paths).astype(np.float32),
+             q_place=q_place.astype(np.float32), q_post=q_post.astype(np.float32),
+             post_ok=ok_post.astype(np.uint8), retreat=retreat.astype(np.uint8), transport=np.concatenate(paths).astype(np.float32),
              path_offset=np.concatenate([[0], np.cumsum([len(p) for p in paths])]).astype(np.int64))
     return d, 0

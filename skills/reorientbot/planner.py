@@ -62,6 +62,7 @@ from skills import kinematics as kin
 from skills import planning as pl
 from skills.execution import Executor
 from skills.reorientbot import grasps as gr
+from skills.reorientbot import reorient_ik as rik
 from skills.reorientbot import reorient_poses as rp
 from skills.reorientbot import scorers as sc
 from skills.reorientbot import shelf
@@ -88,7 +89,7 @@ class PlannerParams:
     pregrasp: float = 0.10
     press: float = 0.01
     lift: float = 0.2
-    retreat_clearance: float = 0.02  # the lift's fallback: back ``lift`` along the cup axis and this up (m)
+    retreat_clearance: float = rik.RETREAT_CLEARANCE  # lift fallback: back ``lift`` along the cup axis, this up (m)
     preplace_height: float = 0.1
     free_speed: float = 2.175  # the design runs 2.4 rad/s; the Franka limit of joints 1-4 caps it here
     transport_speed: float = 1.2
@@ -315,7 +316,7 @@ def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: P
     configurations ``q_g`` (n, 7) of the object at ``T_init`` (4, 4), the cup yaw fixed by ``q_g``; "T_obj_tip"
     (n, 4, 4) and "ok" (n,) bool: every IK succeeded."""
     B = p.ik_batch
-    T_tip, q_press, q_pre, q_post, _, ok1 = _grasp_approach(scene, q_g, p)
+    T_tip, q_press, q_pre, q_post, _, _, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_init)[None] @ T_tip
     T_place = T_R @ T_obj_tip
     q_pl, ok3 = scene.ik(T_place, q_place_seed, False, B)
@@ -325,11 +326,11 @@ def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: P
 
 
 def _grasp_approach(scene: ReorientScene, q_g, p: PlannerParams):
-    """(T_tip (n, 4, 4), q_press, q_pre, q_post (n, 7), retreat (n,) bool, ok (n,)) for grasp configurations ``q_g``
-    (n, 7): the tip pose, the ``press`` along the cup axis, the pre-grasp ``pregrasp`` back along it and the
-    post-grasp: the lift ``lift`` up (world z) or, where that IK fails (e.g. a horizontal cup low beside the object),
-    the design's fallback ``lift`` back along the cup axis, here also ``retreat_clearance`` up so that the held object
-    leaves the table (``retreat`` True; only where the tip does not end lower than it started)."""
+    """(T_tip (n, 4, 4), q_press, q_pre, q_post (n, 7), post_ok, retreat, ok (n,) bool) for grasp configurations
+    ``q_g`` (n, 7): the tip pose, the ``press`` along the cup axis, the pre-grasp ``pregrasp`` back along it and the
+    post-grasp of ``reorient_ik.post_grasp`` (shared with the waypoint labels; ``post_ok``: solved): the lift
+    ``lift`` up (world z) or, where that IK fails, ``lift`` back along the cup axis and ``retreat_clearance`` up
+    (``retreat`` True); ``ok``: all three solved."""
     B = p.ik_batch
     T_tip = scene.tip_of(q_g)
     T_press, T_pre = T_tip.copy(), T_tip.copy()
@@ -337,16 +338,9 @@ def _grasp_approach(scene: ReorientScene, q_g, p: PlannerParams):
     T_pre[:, :3, 3] -= p.pregrasp * T_tip[:, :3, 2]
     q_press, ok1 = scene.ik(T_press, q_g, False, B)
     q_pre, ok2 = scene.ik(T_pre, q_g, False, B)
-    q_post, ok3 = scene.ik(_up(T_tip, p.lift), q_g, False, B)
-    q_post, ok3, retreat = np.array(q_post), np.array(ok3), np.zeros(len(q_g), bool)
-    back = np.flatnonzero(~ok3 & (p.lift * T_tip[:, 2, 2] <= p.retreat_clearance))
-    if len(back):
-        T_back = _up(T_tip[back], p.retreat_clearance)
-        T_back[:, :3, 3] -= p.lift * T_tip[back, :3, 2]
-        q_b, ok_b = scene.ik(T_back, q_g[back], False, B)
-        q_post[back[ok_b]] = q_b[ok_b]
-        ok3[back[ok_b]] = retreat[back[ok_b]] = True
-    return T_tip, q_press, q_pre, q_post, retreat, ok1 & ok2 & ok3
+    with scene.timed("ik"):
+        q_post, ok3, retreat = rik.post_grasp(scene.kp, T_tip, q_g, scene.next_key(), p.lift, p.retreat_clearance, B)
+    return T_tip, q_press, q_pre, q_post, ok3, retreat, ok1 & ok2 & ok3
 
 
 # ---------------------------------------------------------------------------------------------------- planning
@@ -494,7 +488,7 @@ def plan_place(scene: ReorientScene, p: PlannerParams, rng: np.random.Generator,
     B = p.ik_batch
     yaw = np.tile(2 * np.pi * np.arange(Y) / Y, len(gg))
     q_g, ok = scene.ik(gr.tip_poses(pw, nw, yaw), q0, False, B)
-    T_tip, q_press, q_pre, q_post, _, ok1 = _grasp_approach(scene, q_g, p)
+    T_tip, q_press, q_pre, q_post, _, _, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_wo)[None] @ T_tip
     q_goal, ok4 = scene.ik(gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_g, False, B)
     insertion, ok5 = _insertion_paths(scene, gr.pose_matrix(task.goal_pose) @ T_obj_tip, q_goal,

@@ -9,6 +9,7 @@ import pytest
 import jax
 from sim import drops as sdrops
 from sim import objects
+from sim import robot as rb
 from skills import planning as pl
 from skills.reorientbot import grasps as gr
 from skills.reorientbot import labels as lb
@@ -166,8 +167,15 @@ def test_waypoint_labels_recomputed(setup):
         want = gr.pose_matrix(wp["reorient_pose"][s].astype(np.float64))
         assert np.linalg.norm(T_obj[:3, 3] - want[:3, 3]) < 3e-3
         assert np.arccos(np.clip((np.trace(want[:3, :3].T @ T_obj[:3, :3]) - 1) / 2, -1, 1)) < np.deg2rad(2.0)
-        # the first waypoint is the lifted grasp
-        np.testing.assert_allclose(_fk_tip(sc, path[0])[:3, 3], Tg[:3, 3] + [0, 0, LP.lift], atol=1.5e-3)
+        # the first waypoint is the post-grasp: the grasp lifted straight up or (retreat) backed out along the cup
+        # and raised, the latter only where the tip does not end lower than it started
+        np.testing.assert_allclose(path[0], wp["q_post"][s], atol=1e-6)
+        if wp["retreat"][s]:
+            assert LP.retreat_clearance - LP.lift * Tg[2, 2] >= 0.0
+            want = Tg[:3, 3] - LP.lift * Tg[:3, 2] + [0, 0, LP.retreat_clearance]
+        else:
+            want = Tg[:3, 3] + [0, 0, LP.lift]
+        np.testing.assert_allclose(_fk_tip(sc, path[0])[:3, 3], want, atol=1.5e-3)
         # dense re-check (5 mrad) with the attached object; the held object may touch the table only at the end
         att = pl.Attachment(sc.target_body, np.linalg.inv(Tg) @ T_init)
         fresh = pl.CollisionChecker(sc.model, sc.data)
@@ -176,6 +184,45 @@ def test_waypoint_labels_recomputed(setup):
         ok, _ = fresh.motion_valid(path[-2:], att, allowed=[(sc.target_body, 0)], resolution=0.005)
         assert ok
         np.testing.assert_allclose(wp["length"][s], np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)), rtol=1e-5)
+
+
+def test_waypoint_post_grasp_is_the_planners(setup):
+    """The labels' post-grasp is the planner's: the labels' grasp configurations, and three hand-made ones at the
+    reorientation spot (cup down, horizontal low beside an object: no straight lift, tilted up), go through the
+    planner's grasp approach (``planner._grasp_approach`` on the task's planning scene, its own PRNG keys) and give
+    the labels' post-grasp feasibility and fallback flags; where solved, both post-grasp tips (MuJoCo forward
+    kinematics) agree within the IK tolerance. The hand-made ones take the labels' call with their parameters."""
+    from skills import kinematics as kin
+    from skills.reorientbot import planner as P
+    from skills.reorientbot import reorient_ik as rik
+    from tests.skills.reorientbot.test_reorientbot_planner import _frame
+
+    oset, _, tasks, _, _, wp, _ = setup
+    task = tasks[1]
+    scene = P.ReorientScene(task, oset, TP)
+    sc = tk.TaskScene(task, oset, TP)
+    p = P.PlannerParams()
+    assert (p.lift, p.retreat_clearance) == (LP.lift, LP.retreat_clearance)
+    T = np.stack([_frame([0.5, -0.4, 0.25], [0, 0, -1]), _frame([0.471, -0.464, 0.05], [0.71, -0.7, 0.0]),
+                  _frame([0.471, -0.464, 0.05], [0.66, -0.66, 0.35])])
+    q_hand, ok_hand = scene.ik(T, rb.Q_HOME, False, p.ik_batch)
+    assert ok_hand.all()
+    kp = kin.make_params(TP.tool, range_fraction=pl.PLANNING_RANGE_FRACTION)
+    T_hand = np.asarray(kin.tip_pose(kp, q_hand.astype(np.float32)), np.float64)
+    q_l, ok_l, re_l = rik.post_grasp(kp, T_hand, q_hand, jax.random.PRNGKey(5), LP.lift, LP.retreat_clearance,
+                                     LP.ik_batch)
+    q_g = np.concatenate([wp["q_grasp"].astype(np.float64), q_hand])
+    label_ok = np.concatenate([wp["post_ok"].astype(bool), ok_l])
+    label_re = np.concatenate([wp["retreat"].astype(bool), re_l])
+    label_q = np.concatenate([wp["q_post"].astype(np.float64), q_l])
+    _, _, _, q_post, post_ok, retreat, _ = P._grasp_approach(scene, q_g, p)
+    np.testing.assert_array_equal(post_ok, label_ok)
+    np.testing.assert_array_equal(retreat, label_re)
+    assert label_re[-2] and not label_re[-3] and not label_re[-1]  # the fallback happened where it should
+    for s in np.flatnonzero(label_ok):
+        a, b = _fk_tip(sc, q_post[s]), _fk_tip(sc, label_q[s])
+        assert np.linalg.norm(a[:3, 3] - b[:3, 3]) < 2.5e-3, s
+        assert np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1, 1)) < np.deg2rad(2.5), s
 
 
 def test_pose_labels_on_mjx_rest_on_the_table(setup):

@@ -251,7 +251,7 @@ def test_post_grasp_lifts_or_retreats_along_the_cup(piles4):
     q_g, ok_g = scene.ik(T, rb.Q_HOME, False, p.ik_batch)
     assert ok_g.all()
     T_g = scene.tip_of(q_g)
-    _, _, _, q_post, retreat, ok = P._grasp_approach(scene, q_g, p)
+    _, _, _, q_post, _, retreat, ok = P._grasp_approach(scene, q_g, p)
     T_post = scene.tip_of(q_post)
     np.testing.assert_array_equal(retreat, [False, True, False])
     assert ok[0] and ok[1]
