@@ -27,10 +27,11 @@ table; the cup may touch the target at contact). Extra fields: ``label``, ``sett
 Waypoint labels (:func:`waypoint_labels`, one task; run in worker processes by the caller): a pile grasp
 (``grasps.pile_grasps`` on the wrist depth image, 100 per task, one drawn per sample) goes through the design's
 ``plan_reorient`` steps: ``graspable`` = collision-checked grasp IK (yaw free; cup-target contact allowed);
-``placable`` = the IK of the tip holding the object at the reorient pose, collision-free with the attached object
-(object-table contact allowed); ``reorientable`` = both lift IKs (the post-grasp of the planner,
+``placable`` = the IK of the tip holding the object at the reorient pose (the planner's, ``reorient_ik.place``:
+within the design's ``place_tolerance`` 5 cm), collision-free with the attached object (object-table contact
+allowed, at most ``max_penetration`` 2 cm deep); ``reorientable`` = both lift IKs (the post-grasp of the planner,
 ``reorient_ik.post_grasp``: ``lift`` 20 cm up or, where that has no IK, 20 cm back along the cup axis and
-``retreat_clearance`` 2 cm up; pre-place ``preplace_height`` 10 cm above the place pose; both collision-free with
+``retreat_clearance`` 2 cm up; pre-place ``preplace_height`` 10 cm above the place reached; both collision-free with
 the object) and an OMPL RRT-Connect path between them within ``rrt_timeout`` (1 s) found (``skills.planning.plan``,
 densely re-checked); ``length`` (rad) = joint-space length of that path plus the final segment to the place
 configuration (NaN unless reorientable). The three flags are cumulative as in the design's sequential planner.
@@ -40,12 +41,13 @@ by the fallback) of the grasp configuration, graspable or not, and the transport
 
 Where this differs from the design: the design's pose labels check 10 sampled mesh vertices per pose; here each
 sample pairs the pose with one goal-side grasp of the virtual camera (the scorer's inference input), and IK is the
-project's damped least squares with random restarts (1 mm / 1 deg) instead of scikit-robot's; collision checks
-use MuJoCo contacts with zero clearance instead of PyBullet's per-pair distance thresholds (contacts the design
-tolerates are allowed by body pair: cup-target at contact, held object-table at the place pose). Grasp IKs leave
-the yaw about the cup axis free instead of trying 8 random yaws. ``reorientable`` covers the design's transport
-segment (post-grasp to pre-place, then the place configuration); its free motion to the pre-grasp and the retreat
-are not planned (the arm starts from home in an open workspace).
+project's damped least squares with random restarts (1 mm / 1 deg; the place 5 cm / 1 deg) instead of
+scikit-robot's; collision checks use MuJoCo contacts with zero clearance instead of PyBullet's per-pair distance
+thresholds (contacts the design tolerates are allowed by body pair: cup-target at contact, held object-table at
+the place pose, there at most 2 cm deep where the design lets the robot, not the held object, come 2 cm close).
+Grasp IKs leave the yaw about the cup axis free instead of trying 8 random yaws. ``reorientable`` covers the
+design's transport segment (post-grasp to pre-place, then the place configuration); its free motion to the
+pre-grasp and the retreat are not planned (the arm starts from home in an open workspace).
 """
 
 from __future__ import annotations
@@ -81,7 +83,9 @@ class LabelParams:
     max_joint_step: float = 0.5  # largest joint change between consecutive approach configurations
     lift: float = 0.2  # post-grasp lift (world z; fallback: back along the cup axis, reorient_ik.post_grasp)
     retreat_clearance: float = rik.RETREAT_CLEARANCE  # the fallback's rise after backing out (m)
-    preplace_height: float = 0.1  # pre-place above the reorientation pose (world z)
+    preplace_height: float = 0.1  # pre-place above the place reached (world z)
+    place_tolerance: float = rik.PLACE_TOLERANCE  # tip position error accepted at the place (design)
+    max_penetration: float = rik.MAX_PENETRATION  # deepest held-object-table contact accepted there (design)
     rrt_timeout: float = 1.0
     simplify_time: float = 0.5
     ik_batch: int = 64  # targets per compiled IK call
@@ -282,10 +286,11 @@ def waypoint_labels(task: tk.Task, oset, tparams: tk.TaskParams, params: LabelPa
     T_obj_tip = Tinv[None] @ T_tip
     # place: the tip holding the object at the reorientation pose
     T_place = gr.pose_matrix(poses) @ T_obj_tip
-    r = _ik(kp, T_place, q_grasp, k2, B, free_axis=False)
-    q_place, placable = np.asarray(r.q, np.float64), graspable & np.asarray(r.success)
+    q_place, ok_place, _ = rik.place(kp, T_place, q_grasp, k2, params.place_tolerance, B)
+    placable = graspable & ok_place
+    T_placed = np.asarray(kin.tip_pose(kp, q_place.astype(np.float32)), np.float64)  # the place reached
     q_post, ok_post, retreat = rik.post_grasp(kp, T_tip, q_grasp, k3, params.lift, params.retreat_clearance, B)
-    r_pre = _ik(kp, _translate(T_place, np.array([0.0, 0.0, params.preplace_height])), q_place, k4, B, False)
+    r_pre = _ik(kp, _translate(T_placed, np.array([0.0, 0.0, params.preplace_height])), q_place, k4, B, False)
     q_pre = np.asarray(r_pre.q, np.float64)
     lifts_ok = ok_post & np.asarray(r_pre.success)
     reorientable = np.zeros(n, bool)
@@ -297,7 +302,8 @@ def waypoint_labels(task: tk.Task, oset, tparams: tk.TaskParams, params: LabelPa
         path = np.zeros((0, 7))
         if placable[s]:
             att = pl.Attachment(scene.target_body, np.linalg.inv(T_obj_tip[s]))
-            placable[s] = scene.collision_free(q_place[s], att, table)
+            placable[s] = (scene.collision_free(q_place[s], att, table)
+                           and rik.table_penetration(scene.checker, q_place[s], att) <= params.max_penetration)
             if placable[s] and lifts_ok[s] and scene.collision_free(q_post[s], att) and scene.collision_free(q_pre[s], att):
                 res = pl.plan(scene.checker, q_post[s], q_pre[s], att, timeout=params.rrt_timeout,
                               simplify_time=params.simplify_time)
@@ -314,6 +320,7 @@ def waypoint_labels(task: tk.Task, oset, tparams: tk.TaskParams, params: LabelPa
              reorientable=reorientable.astype(np.uint8), length=length.astype(np.float32),
              planning_time=plan_time.astype(np.float32), q_grasp=q_grasp.astype(np.float32),
              q_place=q_place.astype(np.float32), q_post=q_post.astype(np.float32),
-             post_ok=ok_post.astype(np.uint8), retreat=retreat.astype(np.uint8), transport=np.concatenate(paths).astype(np.float32),
+             post_ok=ok_post.astype(np.uint8), retreat=retreat.astype(np.uint8),
+             transport=np.concatenate(paths).astype(np.float32),
              path_offset=np.concatenate([[0], np.cumsum([len(p) for p in paths])]).astype(np.int64))
     return d, 0

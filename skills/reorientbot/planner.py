@@ -20,11 +20,12 @@ up to 3 random pile grasps (of 100) per kept pose.
 
 Reorientation plan (:func:`plan_reorient`, the design's ``plan_reorient``; batched IK over all candidates, then OMPL in
 order): grasp IK (yaw free) and a 1 cm press, pre-grasp ``pregrasp`` back along the normal, the attached-object IK
-at the reorientation pose (for candidates whose place IK fails with the cup yaw the grasp IK chose, the place IK is
-solved with the yaw free and the grasp re-solved with the yaw it chose), lift ``lift`` (world z; where its IK fails,
-the design's fallback: ``lift`` back along the cup axis and 2 cm up) and pre-place ``preplace_height`` above it;
-RRT-Connect home -> pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place
-configuration.
+at the reorientation pose (the design's ``place_tolerance`` 5 cm, the held object at most ``max_penetration`` 2 cm
+into the table; for candidates whose place IK fails with the cup yaw the grasp IK chose, the place IK is solved
+with the yaw free and the grasp re-solved with the yaw it chose), lift ``lift`` (world z; where its IK fails, the
+design's fallback: ``lift`` back along the cup axis and 2 cm up) and pre-place ``preplace_height`` above the place
+reached (the place and post-grasp IKs are ``reorient_ik``'s, shared with the waypoint labels); RRT-Connect home ->
+pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place configuration.
 Execution (:func:`execute_reorient`): free motion at ``free_speed`` (2.175 rad/s), approach until suction engages,
 lift, transport + place at ``transport_speed`` (1.2 rad/s), release, settle ``settle`` (2 s), retreat.
 Pick-and-place (:func:`pick_and_place`, ``plan_place``): per goal grasp on the settled object: grasp / pre-grasp
@@ -42,8 +43,10 @@ achieved pose (symmetric, ADD-S style); AUC over thresholds 0-10 cm in 50 steps 
 
 Where this differs from the design: the cup's 1 mm creep is a straight approach stopped when suction engages;
 collision checks use MuJoCo contacts (``skills.planning``) rather than PyBullet's per-pair distances, with no
-penetration allowance at the insertion (the shelf layout leaves 2 mm to the boards and 1 cm to the copies); the
-reorientation place also tries the place-first cup yaw; the robot retreats to home before the pick-and-place.
+penetration allowance at the insertion (the shelf layout leaves 2 mm to the boards and 1 cm to the copies); at the
+reorientation place the robot may touch nothing and the held object sink at most 2 cm into the table, where the
+design lets the robot penetrate obstacles 2 cm and leaves the held object unchecked; the reorientation place also
+tries the place-first cup yaw; the robot retreats to home before the pick-and-place.
 """
 
 from __future__ import annotations
@@ -91,6 +94,8 @@ class PlannerParams:
     lift: float = 0.2
     retreat_clearance: float = rik.RETREAT_CLEARANCE  # lift fallback: back ``lift`` along the cup axis, this up (m)
     preplace_height: float = 0.1
+    place_tolerance: float = rik.PLACE_TOLERANCE  # m, reorientation place: tip position error accepted (design)
+    max_penetration: float = rik.MAX_PENETRATION  # m, there: deepest held-object-table contact accepted (design)
     free_speed: float = 2.175  # the design runs 2.4 rad/s; the Franka limit of joints 1-4 caps it here
     transport_speed: float = 1.2
     approach_speed: float = 0.3
@@ -319,8 +324,9 @@ def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: P
     T_tip, q_press, q_pre, q_post, _, _, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_init)[None] @ T_tip
     T_place = T_R @ T_obj_tip
-    q_pl, ok3 = scene.ik(T_place, q_place_seed, False, B)
-    q_pp, ok5 = scene.ik(_up(T_place, p.preplace_height), q_pl, False, B)
+    with scene.timed("ik"):
+        q_pl, ok3, _ = rik.place(scene.kp, T_place, q_place_seed, scene.next_key(), p.place_tolerance, B)
+    q_pp, ok5 = scene.ik(_up(scene.tip_of(q_pl), p.preplace_height), q_pl, False, B)
     return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "preplace": q_pp, "T_obj_tip": T_obj_tip,
             "ok": ok1 & ok3 & ok5}
 
@@ -386,6 +392,7 @@ def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams
         att = pl.Attachment(scene.target_body, np.linalg.inv(T_obj_tip[s]))
         with scene.timed("collision"):
             valid = (ck.is_valid(q_g[s], None, contact) and ck.is_valid(q_pre[s]) and ck.is_valid(q_pl[s], att, table)
+                     and rik.table_penetration(ck, q_pl[s], att) <= p.max_penetration
                      and ck.is_valid(q_post[s], att) and ck.is_valid(q_pp[s], att))
         if not valid:
             continue

@@ -150,6 +150,8 @@ def test_waypoint_labels_recomputed(setup):
     off = wp["path_offset"]
     assert off[0] == 0 and off[-1] == len(wp["transport"]) and len(off) == n + 1
     T_init = gr.pose_matrix(t.init_pose)
+    verts = shelf.object_vertices(oset.by_id(t.class_id))
+    placed = 0
     for s in range(n):
         qg = wp["q_grasp"][s].astype(np.float64)
         Tg = _fk_tip(sc, qg)
@@ -158,15 +160,23 @@ def test_waypoint_labels_recomputed(setup):
         if g[s]:  # grasp IK by forward kinematics, collision-free (cup on the target allowed)
             assert np.linalg.norm(Tg[:3, 3] - pw) < 1.5e-3 and np.arccos(np.clip(Tg[:3, 2] @ -nw, -1, 1)) < np.deg2rad(1.5)
             assert sc.checker.is_valid(qg, allowed=[(sc.robot.cup_body, sc.target_body)])
+        if p[s]:  # the object held at the grasp lands within the place tolerance of the reorientation pose, upright
+            # as planned (1 deg), its lowest hull vertex at most max_penetration into the table
+            T_obj = _fk_tip(sc, wp["q_place"][s].astype(np.float64)) @ np.linalg.inv(Tg) @ T_init
+            want = gr.pose_matrix(wp["reorient_pose"][s].astype(np.float64))
+            assert np.linalg.norm(T_obj[:3, 3] - want[:3, 3]) < LP.place_tolerance + 3e-3
+            assert np.arccos(np.clip((np.trace(want[:3, :3].T @ T_obj[:3, :3]) - 1) / 2, -1, 1)) < np.deg2rad(2.0)
+            low = np.min(verts @ T_obj[:3, :3].T + T_obj[:3, 3], axis=0)[2]
+            assert TP.table_z - low < LP.max_penetration + 1e-3
+            placed += 1
         if not r[s]:
             assert off[s + 1] == off[s]
             continue
         path = wp["transport"][off[s] : off[s + 1]].astype(np.float64)
-        # the object held at the grasp lands on the reorientation pose at the place configuration
-        T_obj = _fk_tip(sc, path[-1]) @ np.linalg.inv(Tg) @ T_init
-        want = gr.pose_matrix(wp["reorient_pose"][s].astype(np.float64))
-        assert np.linalg.norm(T_obj[:3, 3] - want[:3, 3]) < 3e-3
-        assert np.arccos(np.clip((np.trace(want[:3, :3].T @ T_obj[:3, :3]) - 1) / 2, -1, 1)) < np.deg2rad(2.0)
+        np.testing.assert_allclose(path[-1], wp["q_place"][s], atol=1e-6)
+        # the pre-place (end of the RRT path) is preplace_height above the place reached
+        np.testing.assert_allclose(_fk_tip(sc, path[-2])[:3, 3], _fk_tip(sc, path[-1])[:3, 3] + [0, 0, LP.preplace_height],
+                                   atol=1.5e-3)
         # the first waypoint is the post-grasp: the grasp lifted straight up or (retreat) backed out along the cup
         # and raised, the latter only where the tip does not end lower than it started
         np.testing.assert_allclose(path[0], wp["q_post"][s], atol=1e-6)
@@ -184,6 +194,7 @@ def test_waypoint_labels_recomputed(setup):
         ok, _ = fresh.motion_valid(path[-2:], att, allowed=[(sc.target_body, 0)], resolution=0.005)
         assert ok
         np.testing.assert_allclose(wp["length"][s], np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)), rtol=1e-5)
+    assert placed >= r.sum()
 
 
 def test_waypoint_post_grasp_is_the_planners(setup):

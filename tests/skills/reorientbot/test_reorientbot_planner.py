@@ -129,11 +129,14 @@ def test_learned_plan_rechecked_and_executed_in_physics(work):
     plan, counts = P.plan_reorient(scene, pts, nrm, poses, p)
     if plan is None:
         pytest.skip(f"no reorientation plan found this time ({counts}); RRT-Connect is randomised")
-    # forward kinematics: the tip at the place configuration holds the object at the reorientation pose
+    # forward kinematics: the tip at the place configuration holds the object at the reorientation pose (within
+    # the design's place tolerance), at most max_penetration into the table (lowest hull vertex)
     T_tip_g = scene.tip_of(plan["q_grasp"][None])[0]
     T_obj_tip = np.linalg.inv(gr.pose_matrix(scene.init_pose)) @ T_tip_g
     T_obj_place = scene.tip_of(plan["q_place"][None])[0] @ np.linalg.inv(T_obj_tip)
-    assert np.linalg.norm(T_obj_place[:3, 3] - plan["reorient_pose"][:3]) < 0.005
+    assert np.linalg.norm(T_obj_place[:3, 3] - plan["reorient_pose"][:3]) < p.place_tolerance + 0.003
+    low = np.min(shelf.object_vertices(scene.obj) @ T_obj_place[:3, :3].T + T_obj_place[:3, 3], axis=0)[2]
+    assert tk.TaskParams().table_z - low < p.max_penetration + 1e-3
     np.testing.assert_allclose(plan["transport"][0], plan["q_post"], atol=1e-6)
     np.testing.assert_allclose(plan["transport"][-1], plan["q_place"], atol=1e-6)
     assert plan["length"] == pytest.approx(np.sum(np.linalg.norm(np.diff(plan["transport"], axis=0), axis=1)))
