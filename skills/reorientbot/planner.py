@@ -21,8 +21,9 @@ up to 3 random pile grasps (of 100) per kept pose.
 Reorientation plan (:func:`plan_reorient`, the design's ``plan_reorient``; batched IK over all candidates, then OMPL in
 order): grasp IK (yaw free) and a 1 cm press, pre-grasp ``pregrasp`` back along the normal, the attached-object IK
 at the reorientation pose (the design's ``place_tolerance`` 5 cm, the held object at most ``max_penetration`` 2 cm
-into the table; for candidates whose place IK fails with the cup yaw the grasp IK chose, the place IK is solved
-with the yaw free and the grasp re-solved with the yaw it chose), lift ``lift`` (world z; where its IK fails, the
+into the table; for candidates whose place IK misses 1 mm with the cup yaw the grasp IK chose, the place IK is
+solved with the yaw free and the grasp re-solved with the yaw it chose, kept where it is within 1 mm or the first
+failed), lift ``lift`` (world z; where its IK fails, the
 design's fallback: ``lift`` back along the cup axis and 2 cm up) and pre-place ``preplace_height`` above the place
 reached (the place and post-grasp IKs are ``reorient_ik``'s, shared with the waypoint labels); RRT-Connect home ->
 pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place configuration.
@@ -319,16 +320,16 @@ def heuristic_candidates(scene: ReorientScene, p: PlannerParams, rng: np.random.
 def _reorient_configs(scene: ReorientScene, q_g, T_init, T_R, q_place_seed, p: PlannerParams) -> dict:
     """Press, pre-grasp, place (object at ``T_R`` (n, 4, 4)), lift and pre-place configurations (n, 7) for grasp
     configurations ``q_g`` (n, 7) of the object at ``T_init`` (4, 4), the cup yaw fixed by ``q_g``; "T_obj_tip"
-    (n, 4, 4) and "ok" (n,) bool: every IK succeeded."""
+    (n, 4, 4), "ok" (n,) bool: every IK succeeded, "exact" (n,) bool: the place IK within 1 mm."""
     B = p.ik_batch
     T_tip, q_press, q_pre, q_post, _, _, ok1 = _grasp_approach(scene, q_g, p)
     T_obj_tip = np.linalg.inv(T_init)[None] @ T_tip
     T_place = T_R @ T_obj_tip
     with scene.timed("ik"):
-        q_pl, ok3, _ = rik.place(scene.kp, T_place, q_place_seed, scene.next_key(), p.place_tolerance, B)
+        q_pl, ok3, exact = rik.place(scene.kp, T_place, q_place_seed, scene.next_key(), p.place_tolerance, B)
     q_pp, ok5 = scene.ik(_up(scene.tip_of(q_pl), p.preplace_height), q_pl, False, B)
     return {"press": q_press, "pre": q_pre, "place": q_pl, "post": q_post, "preplace": q_pp, "T_obj_tip": T_obj_tip,
-            "ok": ok1 & ok3 & ok5}
+            "ok": ok1 & ok3 & ok5, "exact": exact}
 
 
 def _grasp_approach(scene: ReorientScene, q_g, p: PlannerParams):
@@ -354,9 +355,9 @@ def _grasp_approach(scene: ReorientScene, q_g, p: PlannerParams):
 
 def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams) -> tuple[dict | None, dict]:
     """The first candidate (in the given order) with a full reorientation plan (module doc). Returns (plan or None,
-    counts {"candidates", "solved": candidates with every IK solved, "place_first": of them, solved only with
-    the cup yaw chosen at the place, "ik": candidates passing the IK and collision checks, "rrt": RRT-Connect
-    queries})."""
+    counts {"candidates", "solved": candidates with every IK solved, "place_first": of them, solved with the cup
+    yaw chosen at the place (tried where the grasp's yaw gives no place within 1 mm), "ik": candidates passing
+    the IK and collision checks, "rrt": RRT-Connect queries})."""
     n = len(points)
     counts = {"candidates": n, "solved": 0, "place_first": 0, "ik": 0, "rrt": 0}
     if n == 0:
@@ -369,7 +370,7 @@ def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams
     q_g, ok = scene.ik(T_g, rb.Q_HOME, True, B)
     c = _reorient_configs(scene, q_g, T_init, T_R, q_g, p)
     ok = ok & c.pop("ok")
-    bad = np.flatnonzero(~ok)
+    bad = np.flatnonzero(~(ok & c.pop("exact")))  # a place within the tolerance only: place first may do better
     if len(bad):  # place first: the yaw that the free-axis place IK picks, then the grasp with that yaw
         T_pl0 = T_R[bad] @ np.linalg.inv(T_init)[None] @ T_g[bad]
         q_pl0, ok_pl0 = scene.ik(T_pl0, rb.Q_HOME, True, B)
@@ -377,6 +378,7 @@ def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams
         q_g2, ok_g2 = scene.ik(T_g2, rb.Q_HOME, False, B)
         c2 = _reorient_configs(scene, q_g2, T_init, T_R[bad], q_pl0, p)
         ok2 = ok_pl0 & ok_g2 & c2.pop("ok")
+        ok2 &= c2.pop("exact") | ~ok[bad]  # a place within the tolerance only is replaced by one within 1 mm
         take = bad[ok2]
         q_g[take] = q_g2[ok2]
         for k in c:

@@ -7,10 +7,10 @@ motion the planner executes (authors' design, section 4 "Reorient plan").
   back along the cup axis, here also ``clearance`` up so that the held object leaves the table, only where the tip
   does not end lower than it started (a cup tilted up would push the object into the table).
 * :func:`place`: the configuration holding the object at its reorientation pose, accepted as the design's
-  ``plan_reorient`` does within ``tol`` (5 cm) of the tip position and the default 1 deg of orientation; the best
-  of the IK's restarts (the 1 mm solution where there is one). The reorientation pose is an intermediate: where
-  the place lands up to 5 cm off it, the object settles there and the pick-and-place plans from the settled pose;
-  the final shelf placement keeps the 1 mm IK.
+  ``plan_reorient`` does within ``tol`` (5 cm) of the tip position and the default 1 deg of orientation: the IK's
+  best restart (a 1 mm solution where there is one, flagged ``exact``; the planner prefers those). The
+  reorientation pose is an intermediate: where the place lands up to 5 cm off it, the object settles there and the
+  pick-and-place plans from the settled pose; the final shelf placement keeps the 1 mm IK.
 * :func:`table_penetration`: how deep the held object sinks into the table (world body) at a configuration; the
   callers accept a place with at most ``MAX_PENETRATION`` (the design's 2 cm), so a place that lands low does not
   push the object far into the table (every other contact of the held object, the shelf's included, stays
@@ -71,11 +71,11 @@ def place(kp: kin.KinParams, T_place: np.ndarray, q_seed: np.ndarray, key: jax.A
     reorientation pose, seeded by ``q_seed`` (7,) or (n, 7), orientation fixed.
 
     Returns (q (n, 7) float64, ok (n,) bool: tip within ``tol`` m and ``PLACE_ROT_TOLERANCE`` of the target,
-    pos_err (n,) m)."""
+    exact (n,) bool: within the IK's own 1 mm / 1 deg)."""
     r = kin.ik_keyed_batch(kp, np.asarray(T_place, np.float64), key, q_seed, batch_size=batch)
     pe, re = np.asarray(r.pos_err, np.float64), np.asarray(r.rot_err, np.float64)
-    ok = np.asarray(r.success, bool) | ((pe <= tol) & (re <= PLACE_ROT_TOLERANCE))
-    return np.asarray(r.q, np.float64), ok, pe
+    exact = np.asarray(r.success, bool)
+    return np.asarray(r.q, np.float64), exact | ((pe <= tol) & (re <= PLACE_ROT_TOLERANCE)), exact
 
 
 def table_penetration(checker: pl.CollisionChecker, q: np.ndarray, attached: pl.Attachment) -> float:

@@ -175,8 +175,8 @@ def test_waypoint_labels_recomputed(setup):
         path = wp["transport"][off[s] : off[s + 1]].astype(np.float64)
         np.testing.assert_allclose(path[-1], wp["q_place"][s], atol=1e-6)
         # the pre-place (end of the RRT path) is preplace_height above the place reached
-        np.testing.assert_allclose(_fk_tip(sc, path[-2])[:3, 3], _fk_tip(sc, path[-1])[:3, 3] + [0, 0, LP.preplace_height],
-                                   atol=1.5e-3)
+        above = _fk_tip(sc, path[-1])[:3, 3] + [0, 0, LP.preplace_height]
+        np.testing.assert_allclose(_fk_tip(sc, path[-2])[:3, 3], above, atol=1.5e-3)
         # the first waypoint is the post-grasp: the grasp lifted straight up or (retreat) backed out along the cup
         # and raised, the latter only where the tip does not end lower than it started
         np.testing.assert_allclose(path[0], wp["q_post"][s], atol=1e-6)

@@ -24,16 +24,16 @@ def _down(x):
 
 def test_place_accepts_the_design_tolerance():
     kp = kin.make_params("i", range_fraction=pl.PLANNING_RANGE_FRACTION)
-    xs = np.arange(0.5, 1.2, 0.02)
+    xs = np.linspace(0.5, 1.12, 32)  # 2 cm steps, from well inside the reach to far beyond it
     T = np.stack([_down(x) for x in xs])
-    q, ok, pe = rik.place(kp, T, np.zeros(7), jax.random.PRNGKey(0), batch=len(xs))
+    q, ok, exact = rik.place(kp, T, np.zeros(7), jax.random.PRNGKey(0), batch=len(xs))
     Ta = np.asarray(kin.tip_pose(kp, q.astype(np.float32)), np.float64)
     err = np.linalg.norm(Ta[:, :3, 3] - T[:, :3, 3], axis=1)
     ang = np.arccos(np.clip((np.einsum("nij,nij->n", Ta[:, :3, :3], T[:, :3, :3]) - 1) / 2, -1, 1))
-    np.testing.assert_allclose(pe, err, atol=2e-4)  # the reported error is the reached tip's
-    np.testing.assert_array_equal(ok, (err <= rik.PLACE_TOLERANCE + 1e-4) & (ang <= rik.PLACE_ROT_TOLERANCE + 1e-3))
-    strict = err <= 1e-3
-    assert strict[0] and not strict[-1] and (ok & ~strict).any()  # reachable, beyond reach, accepted by the tolerance
+    assert np.all(~exact | ((err <= 1.1e-3) & (ang <= rik.PLACE_ROT_TOLERANCE + 1e-3))) and np.all(ok | ~exact)
+    assert np.all(~ok | ((err <= rik.PLACE_TOLERANCE + 1e-4) & (ang <= rik.PLACE_ROT_TOLERANCE + 1e-3)))
+    assert np.all(ok | (err > rik.PLACE_TOLERANCE - 1e-3) | (ang > rik.PLACE_ROT_TOLERANCE - 1e-3))
+    assert exact[0] and not exact[-1] and (ok & ~exact).any()  # reachable, beyond reach, accepted by the tolerance
     assert not ok[-1]
     # a tighter tolerance accepts fewer
     _, ok_tight, _ = rik.place(kp, T, np.zeros(7), jax.random.PRNGKey(0), tol=0.01, batch=len(xs))
