@@ -9,6 +9,9 @@ Modules (imported lazily):
   grasps          -- suction grasps: pile grasps from the wrist depth image (organised normals, edge removal), goal-side
                      grasps from a virtual camera at the pre-place pose (ray-cast)
   tasks           -- label-generation tasks: seed -> pile, visible target, goal face; the task's MuJoCo scene
+  reorient_ik     -- the reorientation's waypoint IKs shared by the planner and the waypoint labels: post-grasp
+                     (lift, or back along the cup), the place within the design's 5 cm, the held object's table
+                     penetration
   labels          -- training labels of the two scorers: pose labels from batched drops + IK, waypoint labels from IK +
                      OMPL RRT-Connect, per seed (task), in worker processes
   train           -- training of the two scorers from a label folder: seed split, heightmaps, checkpoints, best-F1
@@ -19,7 +22,7 @@ Modules (imported lazily):
 
 import importlib
 
-_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "tasks", "labels", "train", "planner")
+_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "tasks", "reorient_ik", "labels", "train", "planner")
 __all__ = list(_MODULES)
 
 
