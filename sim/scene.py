@@ -78,6 +78,7 @@ class SceneOptions:
     ls_iterations: int = 10
     impratio: float = 1.0
     tolerance: float = 1e-8
+    noslip_iterations: int = 0  # noslip solver passes after the main solver (0: off); stops soft-contact creep
     friction: tuple[float, float, float] = (0.8, 0.005, 1e-4)  # sliding, torsional, rolling
     condim: int = 3
     joint_damping: float = 0.0  # N s / m (and N m s / rad) on each free joint
@@ -100,6 +101,8 @@ class SceneOptions:
             if key not in enum.__members__:
                 valid = [k.split("_", 1)[1].lower() for k in enum.__members__]
                 raise ValueError(f"SceneOptions.{name}={val!r} unknown; valid: {valid}")
+        if self.noslip_iterations < 0:
+            raise ValueError(f"SceneOptions.noslip_iterations must be >= 0 (0: off), got {self.noslip_iterations}")
         if self.condim not in (1, 3, 4, 6):
             raise ValueError(f"SceneOptions.condim must be 1, 3, 4 or 6, got {self.condim}")
 
@@ -238,6 +241,7 @@ def scene_spec(
     o.ls_iterations = options.ls_iterations
     o.impratio = options.impratio
     o.tolerance = options.tolerance
+    o.noslip_iterations = options.noslip_iterations
     spec.visual.global_.offwidth = int(options.offscreen[0])
     spec.visual.global_.offheight = int(options.offscreen[1])
     spec.visual.headlight.ambient = [0.3, 0.3, 0.3]

@@ -1,6 +1,8 @@
 """SafePicking planned baselines (design section 3) on the same episodes as the learned policy: start from the
 ``State`` that ``PickingEnv.reset`` returned (same pile, target and grasp) and extract the target.
 
+* :func:`idle`: no motion: the robot holds the grasped target still for ``IDLE_SECONDS`` (the control that measures
+  the background, what the pile does by itself over an episode's duration; it extracts nothing).
 * :func:`naive`: one movej straight to the home joints (5 s timeout).
 * :func:`heuristic`: 5 IK waypoints of +0.05 m world z (orientation held, IK seeded from the current q, failures
   skipped), each a movej, then home.
@@ -16,7 +18,8 @@
 
 Each returns a dict: ``metrics`` {translation (m), max_speed (m/s)} of the non-target objects over the whole
 motion (``motion.extraction_metrics``), ``trajectory`` (T, N, 3), ``reached`` (home reached), ``extracted``
-(target above 0.2 m at the end), ``penetrations`` (``ContactMonitor``), ``dt`` and method-specific keys.
+(target above 0.2 m at the end), ``penetrations`` (``ContactMonitor``), ``dt``, ``duration`` (s of physics) and
+method-specific keys.
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from skills.safepicking import observation as ob
 from skills.safepicking.env import Q_HOME, PickingEnv, State
 
 NAIVE_TIMEOUT = 5.0  # s
+IDLE_SECONDS = 3.0  # s held by ``idle``: about a heuristic extraction's duration (5 lifts and home)
 RRT_TOLERANCES = (0.0, 0.01, 0.02, 0.03, 0.04, 0.05)  # m of penetration allowed to the attached object
 
 
@@ -39,7 +43,15 @@ def _finish(env: PickingEnv, state: State, moves: list, **extra) -> dict:
     z = float(env.data.xpos[env.info.body_ids[state.target]][2])
     return {"metrics": mo.extraction_metrics(traj, env.dt, state.target), "trajectory": traj,
             "reached": bool(moves[-1].reached), "extracted": z > 0.2, "penetrations": env.monitor.summary(),
-            "dt": env.dt, **extra}
+            "dt": env.dt, "duration": (len(traj) - 1) * env.dt, **extra}
+
+
+def idle(env: PickingEnv, state: State, duration: float = IDLE_SECONDS) -> dict:
+    """The robot holds still ``duration`` s (``motion.hold``): the background of the metrics."""
+    env.restore(state)
+    env.monitor.reset()
+    return _finish(env, state, [mo.hold(env.model, env.data, env.robot, env.info.qpos_adr, duration,
+                                        callbacks=(env.suction, env.monitor))])
 
 
 def naive(env: PickingEnv, state: State) -> dict:
@@ -138,4 +150,4 @@ def rrt_connect(env: PickingEnv, state: State, timeout: float = 1.0, seed: int =
                    planning_time=res.planning_time, **info)
 
 
-METHODS = {"naive": naive, "heuristic": heuristic, "rrt_connect": rrt_connect}
+METHODS = {"idle": idle, "naive": naive, "heuristic": heuristic, "rrt_connect": rrt_connect}

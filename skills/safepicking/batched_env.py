@@ -170,7 +170,7 @@ class BatchedPickingEnv:
         for s, c in enumerate(slot_class):
             self.class_first.setdefault(c, s)
         classes = [self.object_set.by_id(c) for c in slot_class]
-        spec, slot_ids = scn.scene_spec(classes, options=scn.SceneOptions(timestep=self.cfg.timestep), visual=False)
+        spec, slot_ids = scn.scene_spec(classes, options=self.cfg.scene_options(), visual=False)
         rb.add_robot(spec, tool="i")
         rb.add_suction_welds(spec, [f"obj_{s}" for s in range(len(classes))])
         self.model, self.info = scn.compile_scene(spec, slot_ids)

@@ -92,6 +92,7 @@ class EnvConfig:
     """Environment settings (SI units, design section 1)."""
 
     timestep: float = 0.004  # s, physics step (the scene default, as the piles were settled with)
+    noslip_iterations: int = 10  # noslip passes (sim.scene.SceneOptions): saved piles stay at rest (module doc)
     joint_speed: float = 1.2  # rad/s (joint-space norm) of every movej
     step_timeout: float = 4.0  # s per motion step
     lift_timeout: float = 6.0  # s per lift waypoint and for homing
@@ -113,6 +114,10 @@ class EnvConfig:
     range_fraction: float = 0.96  # joint ranges used by IK
     noise_scale: float = 0.0  # pose noise of the *_init arrays (observation.detect)
     miss_threshold: float = 0.0
+
+    def scene_options(self, **kw) -> scn.SceneOptions:
+        """The physics options of the episode scene (timestep, noslip; ``kw``: more SceneOptions fields)."""
+        return scn.SceneOptions(timestep=self.timestep, noslip_iterations=self.noslip_iterations, **kw)
 
     def __post_init__(self):
         lo, hi = self.visibility_range
@@ -201,7 +206,7 @@ class PickingEnv:
         """Make the model of a pile with these classes (slot order) current (cached per class tuple)."""
         if class_ids not in self._models:
             classes = [self.object_set.by_id(int(c)) for c in class_ids]
-            spec, slot_ids = scn.scene_spec(classes, options=scn.SceneOptions(timestep=self.cfg.timestep, offscreen=(640, 480)))
+            spec, slot_ids = scn.scene_spec(classes, options=self.cfg.scene_options(offscreen=(640, 480)))
             rb.add_robot(spec, tool="i")
             rb.add_suction_welds(spec, [f"obj_{s}" for s in range(len(classes))])
             model, info = scn.compile_scene(spec, slot_ids)

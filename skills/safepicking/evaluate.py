@@ -113,7 +113,8 @@ def run_episode(env: PickingEnv, pile, method: Method, noise: float, miss: float
             out = run_learned(env, state, obs, policy, max_steps)
         else:
             res = bl.METHODS[method.kind](env, state)
-            out = {"metrics": res["metrics"], "extracted": bool(res["extracted"]), "reached": bool(res["reached"])}
+            out = {"metrics": res["metrics"], "extracted": bool(res["extracted"]), "reached": bool(res["reached"]),
+                   "duration": float(res["duration"])}
     finally:
         env.extra_callbacks = ()
     return {**rec, "target": int(state.target), "skipped": None, **out["metrics"],

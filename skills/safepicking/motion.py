@@ -78,6 +78,26 @@ def movej(model: mujoco.MjModel, data: mujoco.MjData, robot, q_goal, qpos_adr: n
     return MoveResult(reached, n, n * dt, np.stack(traj), err)
 
 
+def hold(model: mujoco.MjModel, data: mujoco.MjData, robot, qpos_adr: np.ndarray, duration: float,
+         callbacks: Sequence[Callable] = ()) -> MoveResult:
+    """The robot holds still (servo references at the current joints) for ``duration`` s of physics; same record
+    as :func:`movej` (reached = True, error = max |q - q_start| rad at the end): what the objects do with no robot
+    motion (the evaluation's background, ``baselines.idle``)."""
+    if not duration > 0:
+        raise ValueError(f"duration must be > 0 s, got {duration}")
+    q0 = robot.arm_q(data).copy()
+    data.ctrl[robot.actuator_ids] = q0
+    traj = [object_positions(data, qpos_adr)]
+    n = int(np.ceil(duration / model.opt.timestep - 1e-9))
+    for _ in range(n):
+        mujoco.mj_step(model, data)
+        for cb in callbacks:
+            cb(model, data)
+        traj.append(object_positions(data, qpos_adr))
+    mujoco.mj_forward(model, data)
+    return MoveResult(True, n, n * model.opt.timestep, np.stack(traj), float(np.max(np.abs(robot.arm_q(data) - q0))))
+
+
 def path_lengths(trajectory: np.ndarray) -> np.ndarray:
     """(S,) summed per-step translation (m) of each object along ``trajectory`` (T, S, 3)."""
     t = np.asarray(trajectory)
