@@ -7,11 +7,14 @@ API (Playground-like, with an explicit state record)::
     state, obs, reward, done, info = env.step(state, action_index, terminate)
 
 ``reset`` raises a :class:`ResetError` subclass that callers count and skip: :class:`NoValidTarget` (no object with
-0.2 < visibility < 0.9), :class:`RobotInCollision` (the pile touches the robot at home), :class:`GraspFailed` (no
-camera pose, no reachable collision-free grasp among 10 tries, or suction did not engage).
+0.2 < visibility < 0.9), :class:`RobotInCollision` (the pile touches the robot at home), :class:`PileNotAtRest` (the
+placed pile moves by itself: the at-rest check below), :class:`GraspFailed` (no camera pose, no reachable
+collision-free grasp among 10 tries, or suction did not engage).
 
 Reset: target uniform among objects with 0.2 < visibility < 0.9; the pile is placed at its saved poses + (0.5, 0, 0)
-(no settling); a top camera at (0.5, 0, 0.7) (60 deg) gives the centroid of the target's visible points; IK puts the
+(no settling); the at-rest check of pile generation (``sim.piles.rest.rest_motion``) runs in this model, robot at
+home: ``rest_seconds`` (1 s) of physics from the placed pile, rejected if an object moved 2 mm or turned 2 deg, else
+the physics goes back to the placed state; a top camera at (0.5, 0, 0.7) (60 deg) gives the centroid of the target's visible points; IK puts the
 wrist camera (on the tip at (0, -0.05, -0.1) in the tip frame, looking along tip z; 320 x 240, vertical fov 42 deg)
 at (centroid x, y, 0.7) looking down (teleport; out of reach: yaw-free tip IK, which puts the camera within 5 cm
 of that point, then 5 cm lower, down to 0.5 m); that one RGB-D-segmentation capture gives the point cloud for the
@@ -39,7 +42,10 @@ PRNG key. ``step`` restores the physics from the state, so a state can be steppe
 Differences from the authors (PyBullet): renders use the visual meshes (primitives: equal to their hulls; YCB:
 the scans), not convex collision copies; robot pixels are dropped from the point cloud; the helper camera renders
 at the wrist size 320 x 240 (its field of view is 60 deg vertically) instead of 128 x 128; grasp approach is a
-straight joint move stopped by the suction instead of 1 mm steps; timestep 4 ms (``EnvConfig.timestep``) with the
+straight joint move stopped by the suction instead of 1 mm steps; the at-rest check at reset (the authors load
+the saved poses unchecked); noslip solver passes (``piles.NOSLIP_ITERATIONS``, as the piles were generated:
+MuJoCo's soft contacts otherwise let resting objects creep, a background in every method's metrics; the
+``baselines.idle`` control measures what remains); timestep 4 ms (``EnvConfig.timestep``) with the
 per-step joint increment scaled to 1.2 rad/s. The heightmap is ``skills.safepicking.heightmap.heightmap_from_points``
 on the wrist capture's organised world points (NaN = missing / robot pixels) and slot labels.
 Units: m, rad, s; quaternions (w, x, y, z).
@@ -58,6 +64,7 @@ from sim import cameras
 from sim import render as srender
 from sim import robot as rb
 from sim import scene as scn
+from sim.piles.rest import rest_motion
 from skills import kinematics as kin
 from skills import planning as pl
 from skills.execution import ContactMonitor
@@ -87,12 +94,19 @@ class GraspFailed(ResetError):
     """No camera pose, no valid grasp candidate, or the suction did not engage."""
 
 
+class PileNotAtRest(ResetError):
+    """The pile, placed at its saved poses, moves by itself in the episode's model (the reset's at-rest check)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class EnvConfig:
     """Environment settings (SI units, design section 1)."""
 
     timestep: float = 0.004  # s, physics step (the scene default, as the piles were settled with)
-    noslip_iterations: int = 10  # noslip passes (sim.scene.SceneOptions): saved piles stay at rest (module doc)
+    noslip_iterations: int = sp.NOSLIP_ITERATIONS  # noslip passes (sim.scene.SceneOptions), as the piles were made
+    rest_seconds: float = sp.DEFAULT_PARAMS.rest_seconds  # s of the reset's at-rest check (0: none)
+    rest_translation: float = sp.DEFAULT_PARAMS.rest_translation  # m, max object motion over rest_seconds
+    rest_rotation_deg: float = sp.DEFAULT_PARAMS.rest_rotation_deg  # deg, max object rotation over rest_seconds
     joint_speed: float = 1.2  # rad/s (joint-space norm) of every movej
     step_timeout: float = 4.0  # s per motion step
     lift_timeout: float = 6.0  # s per lift waypoint and for homing
@@ -123,6 +137,10 @@ class EnvConfig:
         lo, hi = self.visibility_range
         if not 0 <= lo < hi <= 1:
             raise ValueError(f"visibility_range must satisfy 0 <= lo < hi <= 1, got {self.visibility_range}")
+        if self.rest_seconds < 0 or not (self.rest_translation > 0 and self.rest_rotation_deg > 0):
+            raise ValueError(f"rest_seconds must be >= 0 s (0: no at-rest check), rest_translation > 0 m and "
+                             f"rest_rotation_deg > 0 deg; got {self.rest_seconds}, {self.rest_translation}, "
+                             f"{self.rest_rotation_deg}")
         if self.max_steps < 1 or self.grasp_tries < 1 or not self.timestep > 0:
             raise ValueError("max_steps and grasp_tries must be >= 1 and timestep > 0")
 
@@ -288,6 +306,27 @@ class PickingEnv:
         P[lab == -2] = np.nan
         return P, lab
 
+    def _check_at_rest(self, pile: sp.Pile) -> None:
+        """The at-rest check of ``sim.piles.rest`` in this model: from the placed pile (zero velocity, robot holding
+        at home) simulate ``rest_seconds``; raise PileNotAtRest if an object moved ``rest_translation`` or turned
+        ``rest_rotation_deg``, else put the physics back to the placed state (the episode starts from the saved
+        poses: no settling)."""
+        cfg = self.cfg
+        if not cfg.rest_seconds:
+            return
+        m, d, N = self.model, self.data, len(pile.class_ids)
+        start = self._snapshot()
+        p0, q0 = self._poses()
+        mo.hold(m, d, self.robot, self.info.qpos_adr, cfg.rest_seconds)
+        p1, q1 = self._poses()
+        mujoco.mj_setState(m, d, start, self._SPEC)
+        mujoco.mj_forward(m, d)
+        t, r, ok = rest_motion(q0[:N], p0[:N], q1[:N], p1[:N], cfg.rest_translation, cfg.rest_rotation_deg)
+        if not ok:
+            raise PileNotAtRest(f"pile {pile.index}: not at rest in the episode's model: over {cfg.rest_seconds:g} s "
+                                f"an object moved {1e3 * t.max():.1f} mm / turned {r.max():.1f} deg (limits "
+                                f"{1e3 * cfg.rest_translation:g} mm, {cfg.rest_rotation_deg:g} deg)")
+
     def reset(self, pile: sp.Pile, key: jax.Array) -> tuple[State, ob.Observation]:
         """Start an episode on ``pile`` (module doc); raises a ResetError subclass for unusable piles."""
         cfg = self.cfg
@@ -315,6 +354,7 @@ class PickingEnv:
             b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
             if (np.isin(b1, robot.body_ids) or np.isin(b2, robot.body_ids)) and c.dist < 0:
                 raise RobotInCollision(f"pile {pile.index}: the robot at home touches the pile")
+        self._check_at_rest(pile)
         # helper camera: centroid of the target's visible points
         eye = np.asarray(cfg.helper_eye)
         T_help = cameras.look_at(eye, eye - [0, 0, 1.0], up=(1.0, 0, 0))

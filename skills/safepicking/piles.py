@@ -30,7 +30,11 @@ measures. Saved class ids are the object-class ids (copies folded back).
 Storage (CLI: ``experiments/gen_safepicking_piles.py``): the gen_piles layout (``piles_{k:05d}.npz`` shards of ``PileResult`` arrays + ``manifest.json`` via
 ``sim.io.ShardedOutput``), written by :func:`generate_to_folder` (resumable: finished shards are skipped) and read
 by :func:`load_piles` (folder -> {pile id: Pile}). Split: ids 0-8999 train, 9000-9999 test (``TRAIN_IDS``,
-``TEST_IDS``). Poses are world poses of the bin frame (bin centred at the origin); the environment adds
+``TEST_IDS``). Physics: the scene defaults plus ``NOSLIP_ITERATIONS`` noslip solver passes, in the generator and in
+``skills.safepicking.env.PickingEnv`` alike, so a pile that passed the at-rest check (``stable``) is at rest in the
+episode's model too; without noslip, soft contacts let resting objects creep, so many piles failed the at-rest check and
+kept creeping during the episodes. The manifest records the passes (a folder made
+with other physics is not resumed into). Poses are world poses of the bin frame (bin centred at the origin); the environment adds
 ``PILE_OFFSET`` (0.5, 0, 0) m, in front of the robot, as the design does.
 """
 
@@ -58,7 +62,9 @@ OBJECTS_PER_PILE = 8
 TRAIN_IDS = range(0, 9000)
 TEST_IDS = range(9000, 10000)
 PILE_OFFSET = np.array([0.5, 0.0, 0.0])  # m, world position of the pile frame's origin in the environment
-DEFAULT_PARAMS = piles.PileParams(objects_per_pile=OBJECTS_PER_PILE, bin=scene.BinSpec(half_size=(0.2, 0.2), height=0.25))
+NOSLIP_ITERATIONS = 10  # noslip solver passes of the piles' physics and the picking env (module doc)
+DEFAULT_PARAMS = piles.PileParams(objects_per_pile=OBJECTS_PER_PILE, bin=scene.BinSpec(half_size=(0.2, 0.2), height=0.25),
+                                  options=scene.SceneOptions(noslip_iterations=NOSLIP_ITERATIONS))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,7 +154,8 @@ def generate_to_folder(out, n: int, set_name: str = "primitives", objects_dir: s
     oset = object_set(set_name, objects_dir)
     meta = {"kind": "safepicking_piles", "set": set_name, "ids": list(oset.ids), "seed": int(seed), "batch": int(batch),
             "objects_per_pile": params.objects_per_pile, "bin_half_size": list(params.bin.half_size),
-            "bin_height": params.bin.height, "speed_threshold": params.speed_threshold}
+            "bin_height": params.bin.height, "speed_threshold": params.speed_threshold,
+            "noslip_iterations": params.options.noslip_iterations}
     shards = sio.ShardedOutput(out, meta)
     gen, resolved = None, None
     if not 0 <= first < n:
