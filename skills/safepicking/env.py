@@ -315,11 +315,13 @@ class PickingEnv:
         if not cfg.rest_seconds:
             return
         m, d, N = self.model, self.data, len(pile.class_ids)
-        start = self._snapshot()
+        spec = self._SPEC | mujoco.mjtState.mjSTATE_WARMSTART  # the solver's warm start too: undone exactly
+        start = np.empty(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, start, spec)
         p0, q0 = self._poses()
         mo.hold(m, d, self.robot, self.info.qpos_adr, cfg.rest_seconds)
         p1, q1 = self._poses()
-        mujoco.mj_setState(m, d, start, self._SPEC)
+        mujoco.mj_setState(m, d, start, spec)
         mujoco.mj_forward(m, d)
         t, r, ok = rest_motion(q0[:N], p0[:N], q1[:N], p1[:N], cfg.rest_translation, cfg.rest_rotation_deg)
         if not ok:

@@ -5,11 +5,14 @@ same (the reset's target / grasp keys do not depend on the noise; only the obser
 Settings: ``clean`` (noise 0) and, for the pose-error table, noise scale 0.3 with each miss threshold in
 0.2 ... 0.5 (:data:`NOISE_SCALE`, :data:`MISS_THRESHOLDS`). A pile whose reset fails is skipped and counted.
 
-Methods: ``naive`` / ``heuristic`` / ``rrt_connect`` (``skills.safepicking.baselines``, run from the reset state)
+Methods: ``idle`` / ``naive`` / ``heuristic`` / ``rrt_connect`` (``skills.safepicking.baselines``, run from the
+reset state; ``idle`` moves nothing for ``baselines.IDLE_SECONDS``: the control whose metrics are the background,
+what the pile does by itself over an episode's duration, outside the thesis orderings)
 and learned policies ``variant:path`` (a ``train_safepicking`` run folder or its ``params.npz``; greedy over the
 IK-valid motions, epsilon 0, flag forced at the last step). Learned policies and ``rrt_connect`` (which plans
 against the observation's estimated poses) run in every setting; ``naive`` and ``heuristic`` do not read the
-observation, so they run in the ``clean`` setting only (:func:`runs_in`).
+observation, so they run in the ``clean`` setting only (:func:`runs_in`), as ``idle`` does. Baseline records also
+hold ``duration`` (s of physics of the extraction).
 
 Metrics per episode (over the whole extraction, non-target objects): ``translation`` (m, summed path length of
 their positions) and ``max_speed`` (m/s, summed per-object peak speed). Summaries keep the piles every method

@@ -186,3 +186,36 @@ def test_texture_orientation():
     assert np.all(bottom[..., 2] > bottom[..., 0] + 60), bottom.mean((0, 1))
     left = rgb[28:36, lo : lo + 2]
     assert np.all(left[..., 1] > left[..., 0] + 60) and np.all(left[..., 1] > left[..., 2] + 60), left.mean((0, 1))
+
+
+def _creep_on_slope(cls, noslip: int, slope_deg: float = 15.0) -> float:
+    """m the box ``cls`` moves over 2 s resting on a slope (gravity tilted), after 0.4 s to load the contacts."""
+    m, info = scene.build_scene([cls], options=scene.SceneOptions(noslip_iterations=noslip), visual=False)
+    assert m.opt.noslip_iterations == noslip
+    a = np.deg2rad(slope_deg)
+    m.opt.gravity[:] = 9.81 * np.array([np.sin(a), 0.0, -np.cos(a)])
+    d = mujoco.MjData(m)
+    hull = np.concatenate(cls.hulls)
+    scene.set_object_poses(m, d, info, np.array([[1.0, 0, 0, 0]]), np.array([[0.0, 0.0, -hull[:, 2].min()]]))
+    for _ in range(100):
+        mujoco.mj_step(m, d)
+    x0 = d.qpos[:3].copy()
+    for _ in range(500):
+        mujoco.mj_step(m, d)
+    return float(np.linalg.norm(d.qpos[:2] - x0[:2]))
+
+
+def test_noslip_stops_creep_on_a_slope(prims):
+    """A box resting on a 15 deg slope (tan 15 deg < friction 0.8) should not move: soft contacts let it creep,
+    the noslip passes (``SceneOptions.noslip_iterations``) hold it; a 45 deg slope (tan > 0.8) still slides."""
+    box = prims.by_id(16)  # 036_wood_block
+    soft, held = _creep_on_slope(box, 0), _creep_on_slope(box, 10)
+    assert held < 1e-4 and held < 0.1 * soft, (soft, held)
+    a = np.deg2rad(45.0)
+    slide = 0.5 * 9.81 * (np.sin(a) - 0.8 * np.cos(a)) * (2.4**2 - 0.4**2)  # m, Coulomb sliding from t = 0.4 to 2.4 s
+    assert 0.5 * slide < _creep_on_slope(box, 10, 45.0) < 2 * slide  # friction still lets it slide
+
+
+def test_noslip_option_errors():
+    with pytest.raises(ValueError, match="noslip_iterations"):
+        scene.SceneOptions(noslip_iterations=-1)

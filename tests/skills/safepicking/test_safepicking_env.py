@@ -192,6 +192,51 @@ def test_same_seed_same_episode(env, episode):
     np.testing.assert_allclose(rewards[0], rewards[1], rtol=1e-9, atol=1e-12)
 
 
+IDLE_BOUND = 0.05  # m, summed path of the 3 non-target objects over IDLE_SECONDS with the robot still
+
+
+def test_idle_background_below_bound_and_recomputed(env, episode):
+    """The background (no robot motion) over an episode's duration, recomputed step by step from the trajectory;
+    the robot holds its joints and the target stays in the suction."""
+    _, _, state, _ = episode
+    out = bl.idle(env, state)
+    traj, keep = out["trajectory"], np.arange(N_OBJ) != state.target
+    n = int(np.ceil(bl.IDLE_SECONDS / env.dt - 1e-9))
+    assert traj.shape == (n + 1, N_OBJ, 3) and out["duration"] == pytest.approx(bl.IDLE_SECONDS, abs=env.dt)
+    np.testing.assert_allclose(out["metrics"]["translation"], _path(traj)[keep].sum(), rtol=1e-9)
+    assert 0 <= out["metrics"]["translation"] < IDLE_BOUND
+    assert out["reached"] and not out["extracted"] and env.suction.attached == int(env.info.body_ids[state.target])
+    assert np.max(np.abs(env.robot.arm_q(env.data) - env.robot.arm_q(_restored(env, state)))) < 0.01
+    # the same state stepped again gives the same background (restore + deterministic physics)
+    assert bl.idle(env, state)["metrics"]["translation"] == pytest.approx(out["metrics"]["translation"], rel=1e-9)
+    # robot motion disturbs the pile more than holding still (the control's meaning)
+    assert bl.naive(env, state)["metrics"]["translation"] > out["metrics"]["translation"]
+
+
+def _restored(env, state):
+    env.restore(state)
+    return env.data
+
+
+def test_reset_at_rest_check(oset, env, episode):
+    """A pile placed in mid-air is rejected; a resting one passes and the episode starts from its saved poses (the
+    check's physics is undone: the same reset with the check off gives the same observation)."""
+    pile, key, state, obs = episode
+    assert env.model.opt.noslip_iterations == sp.NOSLIP_ITERATIONS == sp.DEFAULT_PARAMS.options.noslip_iterations
+    up = dataclasses.replace(pile, pos=pile.pos + [0.0, 0.0, 0.03])
+    with pytest.raises(E.PileNotAtRest, match="not at rest"):
+        env.reset(up, key)
+    off = E.PickingEnv(oset, cfg=dataclasses.replace(env.cfg, rest_seconds=0.0))
+    try:
+        _, obs_off = off.reset(pile, key)
+    finally:
+        off.close()
+    for a, b in zip(jax.tree_util.tree_leaves(obs), jax.tree_util.tree_leaves(obs_off)):
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), atol=1e-6)
+    with pytest.raises(ValueError, match="rest_seconds"):
+        E.EnvConfig(rest_seconds=-1.0)
+
+
 @pytest.mark.parametrize("method", ["naive", "heuristic", "rrt_connect"])
 def test_baselines_finite_metrics(env, episode, method):
     _, _, state, _ = episode
