@@ -8,13 +8,14 @@ API (Playground-like, with an explicit state record)::
 
 ``reset`` raises a :class:`ResetError` subclass that callers count and skip: :class:`NoValidTarget` (no object with
 0.2 < visibility < 0.9), :class:`RobotInCollision` (the pile touches the robot at home), :class:`PileNotAtRest` (the
-placed pile moves by itself: the at-rest check below), :class:`GraspFailed` (no camera pose, no reachable
+placed or grasped pile moves by itself: the at-rest checks below), :class:`GraspFailed` (no camera pose, no reachable
 collision-free grasp among 10 tries, or suction did not engage).
 
 Reset: target uniform among objects with 0.2 < visibility < 0.9; the pile is placed at its saved poses + (0.5, 0, 0)
 (no settling); the at-rest check of pile generation (``sim.piles.rest.rest_motion``) runs in this model, robot at
 home: ``rest_seconds`` (1 s) of physics from the placed pile, rejected if an object moved 2 mm or turned 2 deg, else
-the physics goes back to the placed state; a top camera at (0.5, 0, 0.7) (60 deg) gives the centroid of the target's visible points; IK puts the
+the physics goes back to the placed state (the same check runs again once the target is grasped, on the other
+objects, so the episode starts from a pile at rest); a top camera at (0.5, 0, 0.7) (60 deg) gives the centroid of the target's visible points; IK puts the
 wrist camera (on the tip at (0, -0.05, -0.1) in the tip frame, looking along tip z; 320 x 240, vertical fov 42 deg)
 at (centroid x, y, 0.7) looking down (teleport; out of reach: yaw-free tip IK, which puts the camera within 5 cm
 of that point, then 5 cm lower, down to 0.5 m); that one RGB-D-segmentation capture gives the point cloud for the
@@ -42,7 +43,7 @@ PRNG key. ``step`` restores the physics from the state, so a state can be steppe
 Differences from the authors (PyBullet): renders use the visual meshes (primitives: equal to their hulls; YCB:
 the scans), not convex collision copies; robot pixels are dropped from the point cloud; the helper camera renders
 at the wrist size 320 x 240 (its field of view is 60 deg vertically) instead of 128 x 128; grasp approach is a
-straight joint move stopped by the suction instead of 1 mm steps; the at-rest check at reset (the authors load
+straight joint move stopped by the suction instead of 1 mm steps; the at-rest checks at reset (the authors load
 the saved poses unchecked); noslip solver passes (``piles.NOSLIP_ITERATIONS``, as the piles were generated:
 MuJoCo's soft contacts otherwise let resting objects creep, a background in every method's metrics; the
 ``baselines.idle`` control measures what remains); timestep 4 ms (``EnvConfig.timestep``) with the
@@ -95,7 +96,8 @@ class GraspFailed(ResetError):
 
 
 class PileNotAtRest(ResetError):
-    """The pile, placed at its saved poses, moves by itself in the episode's model (the reset's at-rest check)."""
+    """The pile moves by itself in the episode's model, placed at its saved poses or once the target is grasped
+    (the reset's at-rest checks)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -306,11 +308,11 @@ class PickingEnv:
         P[lab == -2] = np.nan
         return P, lab
 
-    def _check_at_rest(self, pile: sp.Pile) -> None:
-        """The at-rest check of ``sim.piles.rest`` in this model: from the placed pile (zero velocity, robot holding
-        at home) simulate ``rest_seconds``; raise PileNotAtRest if an object moved ``rest_translation`` or turned
-        ``rest_rotation_deg``, else put the physics back to the placed state (the episode starts from the saved
-        poses: no settling)."""
+    def _check_at_rest(self, pile: sp.Pile, when: str, skip: int = -1) -> None:
+        """The at-rest check of ``sim.piles.rest`` in this model from the current state (``when``: for the message):
+        simulate ``rest_seconds`` with the robot holding still; raise PileNotAtRest if an object (but slot ``skip``)
+        moved ``rest_translation`` or turned ``rest_rotation_deg``, else put the physics back exactly as it was
+        (the episode starts from that state: no settling)."""
         cfg = self.cfg
         if not cfg.rest_seconds:
             return
@@ -323,11 +325,13 @@ class PickingEnv:
         p1, q1 = self._poses()
         mujoco.mj_setState(m, d, start, spec)
         mujoco.mj_forward(m, d)
-        t, r, ok = rest_motion(q0[:N], p0[:N], q1[:N], p1[:N], cfg.rest_translation, cfg.rest_rotation_deg)
+        keep = np.arange(N) != skip
+        t, r, ok = rest_motion(q0[:N][keep], p0[:N][keep], q1[:N][keep], p1[:N][keep], cfg.rest_translation,
+                               cfg.rest_rotation_deg)
         if not ok:
-            raise PileNotAtRest(f"pile {pile.index}: not at rest in the episode's model: over {cfg.rest_seconds:g} s "
-                                f"an object moved {1e3 * t.max():.1f} mm / turned {r.max():.1f} deg (limits "
-                                f"{1e3 * cfg.rest_translation:g} mm, {cfg.rest_rotation_deg:g} deg)")
+            raise PileNotAtRest(f"pile {pile.index}: not at rest {when} in the episode's model: over "
+                                f"{cfg.rest_seconds:g} s an object moved {1e3 * t.max():.1f} mm / turned {r.max():.1f} "
+                                f"deg (limits {1e3 * cfg.rest_translation:g} mm, {cfg.rest_rotation_deg:g} deg)")
 
     def reset(self, pile: sp.Pile, key: jax.Array) -> tuple[State, ob.Observation]:
         """Start an episode on ``pile`` (module doc); raises a ResetError subclass for unusable piles."""
@@ -356,7 +360,7 @@ class PickingEnv:
             b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
             if (np.isin(b1, robot.body_ids) or np.isin(b2, robot.body_ids)) and c.dist < 0:
                 raise RobotInCollision(f"pile {pile.index}: the robot at home touches the pile")
-        self._check_at_rest(pile)
+        self._check_at_rest(pile, "at its saved poses")
         # helper camera: centroid of the target's visible points
         eye = np.asarray(cfg.helper_eye)
         T_help = cameras.look_at(eye, eye - [0, 0, 1.0], up=(1.0, 0, 0))
@@ -426,6 +430,7 @@ class PickingEnv:
         self.suction.armed = False
         self.data.ctrl[robot.actuator_ids] = robot.arm_q(d)  # hold here
         mujoco.mj_forward(m, d)
+        self._check_at_rest(pile, "after the grasp", skip=target)
         tip_pos, tip_quat = self._tip()
         hm, mask = _heightmap(P, lab.astype(np.int32), target, tip_pos[:2], cells=ob.HEIGHTMAP_SIZE,
                               cell=ob.HEIGHTMAP_RESOLUTION)

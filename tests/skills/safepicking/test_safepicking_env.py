@@ -88,6 +88,11 @@ def test_pile_folder_roundtrip_and_errors(oset, tmp_path):
         np.testing.assert_allclose(got[i].pos, loaded[i].pos, atol=1e-6)
     with pytest.raises(ValueError, match="first"):
         sp.generate_to_folder(tmp_path / "r", 3, params=params, first=3)
+    # the physics (noslip passes) is part of the job: a folder made with other physics is not resumed into
+    assert sp.manifest(out)["meta"]["noslip_iterations"] == sp.NOSLIP_ITERATIONS > 0
+    soft = dataclasses.replace(params, options=dataclasses.replace(params.options, noslip_iterations=0))
+    with pytest.raises(ValueError, match="noslip_iterations"):
+        sp.generate_to_folder(out, 4, batch=2, params=soft)
 
 
 def test_no_valid_target_is_counted(env, pile_set):
@@ -211,6 +216,18 @@ def test_idle_background_below_bound_and_recomputed(env, episode):
     assert bl.idle(env, state)["metrics"]["translation"] == pytest.approx(out["metrics"]["translation"], rel=1e-9)
     # robot motion disturbs the pile more than holding still (the control's meaning)
     assert bl.naive(env, state)["metrics"]["translation"] > out["metrics"]["translation"]
+
+
+def test_idle_episode_record(env, pile_set):
+    from skills.safepicking import evaluate as ev
+
+    idle = ev.parse_methods(["idle"])[0]
+    assert idle.kind == "idle" and ev.runs_in(idle, "clean") and not ev.runs_in(idle, ev.settings()[1][0])
+    assert ev.thesis_claims(ev.parse_methods(["idle", "naive", "heuristic"])) == [("clean", "naive", "heuristic")]
+    recs = [ev.run_episode(env, p, idle, 0.0, 0.0, None, 5) for p in pile_set.values()]
+    done = [r for r in recs if not r["skipped"]]
+    assert done and all(r["duration"] == pytest.approx(bl.IDLE_SECONDS, abs=env.dt) for r in done)
+    assert all(0 <= r["translation"] < IDLE_BOUND and np.isfinite(r["max_speed"]) and not r["extracted"] for r in done)
 
 
 def _restored(env, state):
