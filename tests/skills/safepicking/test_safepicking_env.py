@@ -197,7 +197,7 @@ def test_same_seed_same_episode(env, episode):
     np.testing.assert_allclose(rewards[0], rewards[1], rtol=1e-9, atol=1e-12)
 
 
-IDLE_BOUND = 0.05  # m, summed path of the 3 non-target objects over IDLE_SECONDS with the robot still
+IDLE_BOUND = 0.005  # m, summed path of the 3 non-target objects over IDLE_SECONDS with the robot still
 
 
 def test_idle_background_below_bound_and_recomputed(env, episode):
