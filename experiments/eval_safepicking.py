@@ -5,7 +5,8 @@ Every method on the same test episodes (``skills.safepicking.evaluate``: same pi
 and with pose errors (noise 0.3, miss 0.2-0.5); piles with no valid target are skipped and counted. Output in
 ``out``: ``episodes/`` (one JSON per episode, resumable: rerunning skips finished ones), ``tables.md`` (methods
 table and observation-ablation table: mean [95 % bootstrap interval] of translation (m) and max_speed (m/s); the
-thesis orderings, each a paired bootstrap interval of the per-pile difference with a verdict),
+thesis orderings, each a paired bootstrap interval of the per-pile difference with a verdict; the skipped piles
+by reason, e.g. PileNotAtRest), ``idle`` (in the default methods) gives the background,
 ``summary.json`` and ``gifs/pile_<id>.gif`` (the methods side by side).
 """
 
@@ -14,6 +15,7 @@ from __future__ import annotations
 import json
 import pathlib
 import time
+from collections import Counter
 
 from experiments import harness
 
@@ -94,7 +96,9 @@ def run(cfg) -> dict:
             + "\n\n## Observation ablation (learned policies)\n\n" + _table(summ["rows"], learned)
             + "\n\n## Thesis orderings (paired per-pile difference worse - better, 95 % bootstrap interval)\n\n"
             + _orderings_table(orders)
-            + f"\n\npaired piles: {len(summ['piles'])}; skipped piles (reset failed): {len(summ['skipped'])}\n")
+            + f"\n\npaired piles: {len(summ['piles'])}; skipped piles (reset failed): {len(summ['skipped'])}"
+            + (f" ({', '.join(f'{k}: {v}' for k, v in sorted(Counter(summ['skipped'].values()).items()))})"
+               if summ["skipped"] else "") + "\n")
     sio.atomic_write_bytes(out / "tables.md", text.encode())
     result = {**summ, "orderings": orders, "episodes": len(records), "seconds": time.perf_counter() - t0, "config": cfg.to_dict(),
               "gifs": sorted(str(p) for p in (out / "gifs").glob("*.gif"))}

@@ -14,7 +14,8 @@ API (Playground-like: a pytree state, a pure jit-able step)::
 Model: ONE MuJoCo model for every row of the batch (MJX needs fixed shapes). It holds ``copies[c]`` object slots of
 each class c of the 7-class set (:func:`slot_copies`: the most of that class any pile needs), the robot with the
 suction tool and one inactive weld per slot (``sim.robot.add_suction_welds``), with the native env's scene options
-(timestep 4 ms, physics-only geoms). A pile row's objects take the first free slots of their classes; unused slots are
+(``EnvConfig.scene_options``: timestep 4 ms, the noslip passes, physics-only geoms; MuJoCo Warp runs the noslip
+solver, MJX-JAX has none and leaves it out). A pile row's objects take the first free slots of their classes; unused slots are
 parked on the floor 3 m away (never near the robot or the pile; left out of every metric).
 
 Reset: the native env's reset (host: target choice, helper + wrist renders, heightmap, grasp sampling, suction
