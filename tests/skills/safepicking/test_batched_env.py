@@ -38,7 +38,7 @@ def oset():
 @pytest.fixture(scope="module")
 def piles(oset):
     params = dataclasses.replace(sp.DEFAULT_PARAMS, objects_per_pile=N_OBJ)
-    return sp.from_result(sp.generate(oset, range(6), seed=0, params=params, nthread=1))
+    return sp.from_result(sp.generate(oset, range(8), seed=0, params=params, nthread=1))  # two of them reset
 
 
 @pytest.fixture(scope="module")
