@@ -28,7 +28,9 @@ design's fallback: ``lift`` back along the cup axis and 2 cm up) and pre-place `
 reached (the place and post-grasp IKs are ``reorient_ik``'s, shared with the waypoint labels); RRT-Connect home ->
 pre-grasp and post-grasp -> pre-place with the object (``rrt_timeout`` 1 s each), then the place configuration.
 Execution (:func:`execute_reorient`): free motion at ``free_speed`` (2.175 rad/s), approach until suction engages,
-lift, transport + place at ``transport_speed`` (1.2 rad/s), release, settle ``settle`` (2 s), retreat.
+lift, transport + place at ``transport_speed`` (1.2 rad/s), release, settle ``settle`` (2 s), retreat. A planned
+motion whose start the arm did not reach (held back by contact by more than :data:`START_TOL`) ends the task as a
+failure with that message (:class:`Blocked`), not as an error.
 Pick-and-place (:func:`pick_and_place`, ``plan_place``): per goal grasp on the settled object: grasp / pre-grasp
 (10 cm back) / post-grasp IK (the lift, or ``lift`` back along the cup axis as the design's ``plan_place`` does,
 and 2 cm up: a horizontal cup beside the object at the reorientation spot often cannot lift it straight up) at
@@ -419,9 +421,21 @@ def plan_reorient(scene: ReorientScene, points, normals, poses, p: PlannerParams
     return None, counts
 
 
+START_TOL = 0.1  # rad, largest joint deviation from a planned motion's start at which it is still executed
+
+
+class Blocked(RuntimeError):
+    """The arm is not at the start of its next planned motion (contact held it back on the previous one, e.g. the
+    held object dragging on the table): the task fails there, recorded with this message."""
+
+
 def _run(scene: ReorientScene, path, speed, stop=None) -> pl.ExecResult:
-    return pl.execute(scene.model, scene.data, pl.time_parameterize(np.asarray(path), speed),
-                      callbacks=scene.exec.callbacks, stop=stop, start_tol=0.1)
+    path = np.asarray(path)
+    dev = float(np.max(np.abs(scene.exec.q() - path[0])))
+    if dev > START_TOL:
+        raise Blocked(f"arm blocked: {dev:.3f} rad from the start of the next motion (tolerance {START_TOL} rad)")
+    return pl.execute(scene.model, scene.data, pl.time_parameterize(path, speed),
+                      callbacks=scene.exec.callbacks, stop=stop, start_tol=START_TOL)
 
 
 def _line(scene, q, speed, stop=None):
@@ -606,13 +620,21 @@ def run_task(task: tk.Task, oset, tparams: tk.TaskParams, method: str, p: Planne
     if plan is None:
         rec["message"] = "no reorientation plan"
         return rec
-    ex = execute_reorient(scene, plan, p)
+    try:
+        ex = execute_reorient(scene, plan, p)
+    except Blocked as e:
+        rec.update(trajectory_length=plan["length"], reorient_pose=np.asarray(plan["reorient_pose"]).tolist(),
+                   message=f"reorientation: {e}")
+        return rec
     rec.update(success_reorient=bool(ex["held"]), execution_time=ex["execution_time"], trajectory_length=plan["length"],
                reorient_pose=np.asarray(plan["reorient_pose"]).tolist(), settled_pose=ex["settled_pose"])
     if not ex["held"]:
         rec["message"] = "reorientation grasp or transport failed"
         return rec
-    pp = pick_and_place(scene, p, rng)
+    try:
+        pp = pick_and_place(scene, p, rng)
+    except Blocked as e:  # the object is judged where it ended
+        pp = {"planned": True, "held": False, "message": f"placement: {e}"}
     auc = adds_auc(np.asarray(scene.obj.surface_points, np.float64), task.goal_pose, scene.target_pose())
     rec.update(place=pp, auc=auc, final_pose=scene.target_pose().tolist(), success_place=bool(auc > p.auc_threshold))
     rec["success"] = rec["success_reorient"] and rec["success_place"]

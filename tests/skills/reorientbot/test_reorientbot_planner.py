@@ -48,6 +48,22 @@ def work(tmp_path_factory):
     return d
 
 
+def test_blocked_arm_is_a_failure_not_an_error(work):
+    """A planned motion whose start the arm is not at (held back by contact) raises Blocked with the deviation,
+    before any physics step; within START_TOL it runs."""
+    task, scene = _task_scene(work / "piles", next(s for s in range(8) if tk.make_task(
+        s, sp.load_piles(work / "piles"), sp.object_set("primitives"), tk.TaskParams()).status == 0))
+    q = scene.exec.q()
+    t0 = scene.data.time
+    far = np.stack([q + 0.3, q + 0.4])
+    plan = {"free_path": far, "q_grasp": q, "q_press": q, "q_post": q, "transport": far, "q_preplace": q}
+    with pytest.raises(P.Blocked, match=r"0\.300 rad from the start"):
+        P.execute_reorient(scene, plan, P.PlannerParams())
+    assert scene.data.time == t0
+    res = P._run(scene, np.stack([q + 0.5 * P.START_TOL, q]), 1.0)
+    assert res.duration > 0 and np.abs(scene.exec.q() - q).max() < 0.02
+
+
 def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
     piles = sp.load_piles(work / "piles")
     oset = sp.object_set("primitives")
