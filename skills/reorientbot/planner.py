@@ -429,8 +429,14 @@ class Blocked(RuntimeError):
     held object dragging on the table): the task fails there, recorded with this message."""
 
 
+LIMIT_SLACK = 0.02  # rad: the physics' soft joint limits let the arm overshoot a limit slightly; such waypoints are clipped
+
+
 def _run(scene: ReorientScene, path, speed, stop=None) -> pl.ExecResult:
-    path = np.asarray(path)
+    path = np.asarray(path, np.float64)
+    over = float(np.max(np.maximum(rb.JOINT_LOWER - path, path - rb.JOINT_UPPER)))
+    if 0 < over <= LIMIT_SLACK:  # e.g. a motion from the current joints, pressed a few mrad past a limit
+        path = np.clip(path, rb.JOINT_LOWER, rb.JOINT_UPPER)
     dev = float(np.max(np.abs(scene.exec.q() - path[0])))
     if dev > START_TOL:
         raise Blocked(f"arm blocked: {dev:.3f} rad from the start of the next motion (tolerance {START_TOL} rad)")

@@ -48,9 +48,10 @@ def work(tmp_path_factory):
     return d
 
 
-def test_blocked_arm_is_a_failure_not_an_error(work):
+def test_execution_blocked_arm_and_limit_overshoot(work):
     """A planned motion whose start the arm is not at (held back by contact) raises Blocked with the deviation,
-    before any physics step; within START_TOL it runs."""
+    before any physics step; within START_TOL it runs. A waypoint within LIMIT_SLACK past a joint limit is clipped,
+    one further out is refused."""
     task, scene = _task_scene(work / "piles", next(s for s in range(8) if tk.make_task(
         s, sp.load_piles(work / "piles"), sp.object_set("primitives"), tk.TaskParams()).status == 0))
     q = scene.exec.q()
@@ -62,6 +63,15 @@ def test_blocked_arm_is_a_failure_not_an_error(work):
     assert scene.data.time == t0
     res = P._run(scene, np.stack([q + 0.5 * P.START_TOL, q]), 1.0)
     assert res.duration > 0 and np.abs(scene.exec.q() - q).max() < 0.02
+    # a waypoint a few mrad past a joint limit (the soft limits let the physics overshoot) is clipped, not refused
+    edge = q.copy()
+    edge[4] = rb.JOINT_UPPER[4] + 0.5 * P.LIMIT_SLACK
+    path = np.stack([q, edge])
+    P._run(scene, path, 1.0)
+    assert scene.exec.q()[4] == pytest.approx(rb.JOINT_UPPER[4], abs=0.02)
+    edge[4] = rb.JOINT_UPPER[4] + 2 * P.LIMIT_SLACK  # beyond the slack: a planning error, refused
+    with pytest.raises(ValueError, match="violates its limits"):
+        P._run(scene, np.stack([scene.exec.q(), edge]), 1.0)
 
 
 def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
