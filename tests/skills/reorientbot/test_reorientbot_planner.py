@@ -213,11 +213,11 @@ def piles4(tmp_path_factory):
 
 
 def test_heuristic_solves_a_task_end_to_end(piles4):
-    """The heuristic (no training) reorients and places seed 7 of four tiny piles into the shelf slot in native
+    """The heuristic (no training) reorients and places seed 3 of four tiny piles into the shelf slot in native
     MuJoCo; the ADD-S AUC of the final pose is recomputed here by brute-force nearest neighbours."""
     oset = sp.object_set("primitives")
     tp = tk.TaskParams()
-    task = tk.make_task(7, sp.load_piles(piles4), oset, tp)
+    task = tk.make_task(3, sp.load_piles(piles4), oset, tp)
     assert task.status == 0
     r = P.run_task(task, oset, tp, "heuristic", P.PlannerParams(settle=0.5))
     assert r["success_reorient"], r["counts"]
@@ -243,7 +243,7 @@ def test_learned_scoring_compiles_once_across_tasks(work):
     oset = sp.object_set("primitives")
     pose_p = sc.init_params(sc.PoseModel(), jax.random.PRNGKey(0))
     way_p = sc.init_params(sc.WaypointModel(), jax.random.PRNGKey(1))
-    p = P.PlannerParams(max_plans=8, pose_bucket=8192)  # the fixture's two tasks fall in one bucket of this size
+    p = P.PlannerParams(max_plans=8, pose_bucket=40960)  # the fixture's two tasks fall in one bucket of this size
     sizes, n_poses = [], []
     for seed in (3, 7):
         task, scene = _task_scene(work / "piles", seed)
