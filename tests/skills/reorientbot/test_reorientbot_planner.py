@@ -136,7 +136,7 @@ def test_eval_cli_end_to_end_resume_and_errors(work):
 
 
 def test_learned_plan_rechecked_and_executed_in_physics(work):
-    """Seed 7 of the fixture's piles has a reorientation plan among the (untrained) learned planner's candidates:
+    """Seed 0 of the fixture's piles has a reorientation plan among the (untrained) learned planner's candidates:
     the plan is re-checked independently (forward kinematics at the place configuration, dense path checks) and
     executed in native MuJoCo; the object ends near the planned reorientation pose."""
     import jax
@@ -145,12 +145,12 @@ def test_learned_plan_rechecked_and_executed_in_physics(work):
     from skills.reorientbot import scorers as sc
     from skills.reorientbot import train as T
 
-    task, scene = _task_scene(work / "piles", 7)
+    task, scene = _task_scene(work / "piles", 0)
     p = P.PlannerParams(settle=0.5, max_plans=48)
     pose_p = sc.init_params(sc.PoseModel(), jax.random.PRNGKey(0))
     way_p = sc.init_params(sc.WaypointModel(), jax.random.PRNGKey(1))
     hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], sp.object_set("primitives"))[0]
-    pts, nrm, poses, info = P.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([7, 0]))
+    pts, nrm, poses, info = P.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([0, 0]))
     assert len(pts) == 48 and info["n_selected"] <= 1000 and np.all(np.isfinite(poses))
     plan, counts = P.plan_reorient(scene, pts, nrm, poses, p)
     if plan is None:
