@@ -16,13 +16,16 @@ Modules (imported lazily):
                      OMPL RRT-Connect, per seed (task), in worker processes
   train           -- training of the two scorers from a label folder: seed split, heightmaps, checkpoints, best-F1
                      parameter files
-  planner         -- the learned planner and the heuristic baseline: candidate scoring / selection, reorientation
-                     plan (batched IK + RRT-Connect), native MuJoCo execution, pick-and-place into the shelf, success
+  candidates      -- which (pile grasp, reorientation pose) pairs are planned, in which order: the learned scorers'
+                     selection and the heuristic baseline's
+  planner         -- the reorientation plan (batched IK + RRT-Connect) of those candidates, native MuJoCo execution,
+                     pick-and-place into the shelf, success
 """
 
 import importlib
 
-_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "tasks", "reorient_ik", "labels", "train", "planner")
+_MODULES = ("shelf", "reorient_poses", "scorers", "grasps", "tasks", "reorient_ik", "labels", "train", "candidates",
+            "planner")
 __all__ = list(_MODULES)
 
 

@@ -10,6 +10,7 @@ import pytest
 
 from experiments import eval_reorientbot as ev
 from sim import robot as rb
+from skills.reorientbot import candidates as C
 from skills.reorientbot import grasps as gr
 from skills.reorientbot import planner as P
 from skills.reorientbot import shelf
@@ -84,7 +85,7 @@ def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
     verts = shelf.object_vertices(scene.obj)
     kept_any = False
     for n_obj in (np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0])):
-        poses, tried = P.heuristic_poses(scene, n_obj, p)
+        poses, tried = C.heuristic_poses(scene, n_obj, p)
         assert tried == 16 and len(poses) <= 16
         for pose in poses:
             T = gr.pose_matrix(pose)
@@ -150,7 +151,7 @@ def test_learned_plan_rechecked_and_executed_in_physics(work):
     pose_p = sc.init_params(sc.PoseModel(), jax.random.PRNGKey(0))
     way_p = sc.init_params(sc.WaypointModel(), jax.random.PRNGKey(1))
     hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], sp.object_set("primitives"))[0]
-    pts, nrm, poses, info = P.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([0, 0]))
+    pts, nrm, poses, info = C.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([0, 0]))
     assert len(pts) == 48 and info["n_selected"] <= 1000 and np.all(np.isfinite(poses))
     plan, counts = P.plan_reorient(scene, pts, nrm, poses, p)
     if plan is None:
@@ -248,7 +249,7 @@ def test_learned_scoring_compiles_once_across_tasks(work):
     for seed in (3, 7):
         task, scene = _task_scene(work / "piles", seed)
         hm = T.scene_heightmaps(task.pile_class_ids[None], task.pile_poses[None], oset, chunk=1)[0]
-        pts, nrm, poses, info = P.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([seed, 0]))
+        pts, nrm, poses, info = C.learned_candidates(scene, pose_p, way_p, hm, p, np.random.default_rng([seed, 0]))
         sizes.append((sc.score_reorient_poses._cache_size(), sc.score_waypoints._cache_size()))
         n_poses.append(info["n_poses"])
         assert len(pts) == 8 and 0 < info["n_selected"] <= 1000

@@ -2,7 +2,6 @@
 actions give the same IK outcomes and matching rewards / metrics; jit and no-jit agree; invalid IK; no NaNs;
 determinism; the batched actors play the native actors' episodes. Tiny: 2 piles of 3 primitives, batch 2."""
 
-import dataclasses
 
 import jax
 import numpy as np
@@ -13,7 +12,6 @@ from skills.safepicking import actions as act
 from skills.safepicking import batched_actors as ba
 from skills.safepicking import batched_env as be
 from skills.safepicking import env as E
-from skills.safepicking import piles as sp
 from skills.safepicking import train as tr
 
 pytestmark = pytest.mark.skipif(not backends.warp_available(), reason="needs warp-lang (MuJoCo Warp)")
@@ -31,14 +29,8 @@ UP = int(act.motion_index(np.array([0.0, 0.0, 0.05, 0.0, 0.0, 0.0])))
 
 
 @pytest.fixture(scope="module")
-def oset():
-    return sp.object_set("primitives")
-
-
-@pytest.fixture(scope="module")
-def piles(oset):
-    params = dataclasses.replace(sp.DEFAULT_PARAMS, objects_per_pile=N_OBJ)
-    return sp.from_result(sp.generate(oset, range(8), seed=0, params=params, nthread=1))  # two of them reset
+def piles(tiny_piles):
+    return tiny_piles(8, N_OBJ)  # two of them reset
 
 
 @pytest.fixture(scope="module")

@@ -19,14 +19,8 @@ N_PILES = 6
 
 
 @pytest.fixture(scope="module")
-def oset():
-    return sp.object_set("primitives")
-
-
-@pytest.fixture(scope="module")
-def pile_set(oset):
-    params = dataclasses.replace(sp.DEFAULT_PARAMS, objects_per_pile=N_OBJ)
-    return sp.from_result(sp.generate(oset, range(N_PILES), seed=0, params=params, nthread=1))
+def pile_set(tiny_piles):
+    return tiny_piles(N_PILES, N_OBJ)
 
 
 @pytest.fixture(scope="module")
