@@ -19,5 +19,6 @@ class Config(config.Config):
     gif_episodes: int
     gif_size: list[int]
     gif_frames: int
+    workers: int
     piles: Piles
     compile_cache: Optional[str]

@@ -7,11 +7,18 @@ and with pose errors (noise 0.3, miss 0.2-0.5); piles with no valid target are s
 table and observation-ablation table: mean [95 % bootstrap interval] of translation (m) and max_speed (m/s); the
 thesis orderings, each a paired bootstrap interval of the per-pile difference with a verdict; the skipped piles
 by reason, e.g. PileNotAtRest), ``idle`` (in the default methods) gives the background,
-``summary.json`` and ``gifs/pile_<id>.gif`` (the methods side by side).
+``summary.json`` and ``gifs/pile_<id>.gif`` (the methods side by side; of the first ``gif_episodes`` piles in
+id order that reset, whatever ``workers``).
+
+``workers``: 1 runs the piles one after another in this process; N > 1 in N spawned processes (0: one per CPU
+core, at most 16), a pile (all its episodes) per task (``skills.safepicking.evaluate.run_piles``). Each worker
+builds its own env and policies; only this process writes the episodes and the manifest, so a kill loses at most
+the piles in flight, and the records equal the serial run's.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pathlib
 import time
@@ -45,47 +52,31 @@ def run(cfg) -> dict:
     from experiments.train_safepicking import load_or_generate_piles
     from sim import io as sio
     from skills.safepicking import evaluate as ev
-    from skills.safepicking import piles as sp
-    from skills.safepicking import train as tr
-    from skills.safepicking.dqn import DQNConfig
-    from skills.safepicking.env import PickingEnv
 
     if cfg.max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {cfg.max_steps}")
     methods = ev.parse_methods(cfg.methods)
+    ev.n_workers(cfg.workers, 1)  # bad values fail before any work
     t0 = time.perf_counter()
     piles, ids = load_or_generate_piles(cfg.piles, cfg.out, train_range=False)
     out = pathlib.Path(cfg.out)
     shards = sio.ShardedOutput(out / "episodes", {"methods": list(cfg.methods), "piles": cfg.piles.to_dict(),
                                                   "with_errors": cfg.with_errors, "max_steps": cfg.max_steps})
-    env = PickingEnv(sp.object_set(cfg.piles.objects), cfg.piles.objects)
-    dcfg = DQNConfig(max_episode_steps=cfg.max_steps)
-    policies = {m.name: tr.compiled(m.variant, dcfg)[2](m.params) for m in methods if m.kind == "learned"}
-    sets = ev.settings(cfg.with_errors)
-    jobs = [(p, [(m, st) for m in methods for st in sets if ev.runs_in(m, st[0])]) for p in ids]
-    gifs = sorted((out / "gifs").glob("pile_*.gif"))
-    n_gifs = len(gifs)
-    try:
-        for p, pile_jobs in sio.progress(jobs, desc="eval", unit="pile"):
-            gif_path = out / "gifs" / f"pile_{p:05d}.gif"
-            gif = n_gifs < cfg.gif_episodes and not gif_path.exists()  # the first piles that reset get GIFs
-            frames = {}
-            for m, (sname, noise, miss) in pile_jobs:
-                key = f"{p:05d}_{m.name.replace(':', '_').replace('/', '_')}_{sname}"
-                want_frames = gif and sname == "clean"
-                if key in shards.done and not want_frames:
-                    continue
-                rec_ = ev.FrameRecorder(every=25) if want_frames else None
-                rec = ev.run_episode(env, piles[p], m, noise, miss, policies.get(m.name), cfg.max_steps, rec_)
-                if want_frames and not rec["skipped"]:
-                    frames[m.name] = ev.render_frames(env, rec_.qpos, tuple(cfg.gif_size), cfg.gif_frames)
+    setup = ev.EvalSetup(tuple(cfg.methods), cfg.piles.objects, cfg.max_steps, cfg.with_errors, tuple(cfg.gif_size),
+                         cfg.gif_frames, cfg.compile_cache)
+    gif_dir = out / "gifs"
+    need = cfg.gif_episodes - len(list(gif_dir.glob("pile_*.gif")))
+    results = ev.run_piles(setup, piles, ids, shards.done, need,
+                           [p for p in ids if not (gif_dir / f"pile_{p:05d}.gif").exists()], cfg.workers)
+    with contextlib.closing(results), sio.progress(total=len(ids), desc="eval", unit="pile") as bar:
+        for r in results:  # in completion order; only this process writes episodes and the manifest
+            for key, rec in r.records.items():
                 harness.write_json(out / "episodes" / f"{key}.json", rec)
-                shards.add(key, {"skipped": rec["skipped"]})
-            if gif and len(frames) == len(methods):
-                ev.side_by_side_gif(frames, gif_path)
-                n_gifs += 1
-    finally:
-        env.close()
+            if r.records:
+                shards.add_many({key: {"skipped": rec["skipped"]} for key, rec in r.records.items()})
+            if r.frames is not None:
+                ev.side_by_side_gif(r.frames, gif_dir / f"pile_{r.pile:05d}.gif")
+            bar.update(int(r.first))
     records = [json.loads((out / "episodes" / f"{k}.json").read_text()) for k in sorted(shards.done)]
     names = [m.name for m in methods]
     summ = ev.summarize(records, names, cfg.n_resamples)

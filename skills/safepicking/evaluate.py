@@ -19,17 +19,27 @@ their positions) and ``max_speed`` (m/s, summed per-object peak speed). Summarie
 finished in every setting it runs (paired), average a pile over the miss thresholds for "with errors", and give
 the mean with a 95 % percentile bootstrap interval over piles (:func:`bootstrap_ci`); :func:`orderings` tests the
 thesis' orderings on the same piles by paired bootstrap intervals of the per-pile differences.
+
+Running: :func:`run_piles` runs a pile's episodes (every method and setting, in :func:`pile_jobs` order) in this
+process (``workers=1``) or in spawned worker processes, each with its own env and policies built from an
+:class:`EvalSetup`; it yields the records per pile, the caller writes them. The physics does not depend on the
+process, so the records equal the in-process ones.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable, Sequence
+import itertools
+import multiprocessing as mp
+import os
+from typing import Callable, Collection, Iterator, Sequence
+from unittest import mock  # mock.patch.dict: the workers' environment variables, restored after their start
 
 import jax
 import numpy as np
 
 from mf import stats
+from sim import io as sio
 from sim import video as svideo
 from skills.safepicking import baselines as bl
 from skills.safepicking import train as tr
@@ -231,3 +241,164 @@ def render_frames(env: PickingEnv, qpos_list: Sequence[np.ndarray], size=(160, 1
 
 
 side_by_side_gif = svideo.side_by_side_gif  # labelled methods side by side in one GIF (sim.video)
+
+
+# ------------------------------------------------------------------------------------------------ running piles
+
+MAX_AUTO_WORKERS = 16  # workers=0: every core of this process' affinity, at most this many
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSetup:
+    """What a process running piles builds its env and policies from (strings and numbers, sent to spawned workers
+    as they are): method specs (:func:`parse_methods`), the piles' object set, motions per learned episode, GIF tile
+    size (W, H) px and frames per GIF, JAX compile-cache folder (None: off)."""
+
+    methods: tuple[str, ...]
+    objects: str = "primitives"
+    max_steps: int = 2
+    with_errors: bool = True
+    gif_size: tuple[int, int] = (160, 120)
+    gif_frames: int = 8
+    compile_cache: str | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class PileResult:
+    """One pile's run: {episode key: record} of the episodes it ran, the methods' GIF frames {name: frames} when
+    this pile's GIF is due (else None); ``first``: its first run in :func:`run_piles` (a later one only adds the
+    GIF frames of a pile whose episodes were already yielded)."""
+
+    pile: int
+    records: dict
+    frames: dict | None = None
+    first: bool = True
+
+
+def episode_key(pile: int, method: str, setting: str) -> str:
+    """File stem of an episode record (``PPPPP_method_setting``; ``:`` and ``/`` of a method name -> ``_``)."""
+    return f"{pile:05d}_{method.replace(':', '_').replace('/', '_')}_{setting}"
+
+
+def pile_jobs(methods: Sequence[Method], with_errors: bool) -> list[tuple[int, tuple[str, float, float]]]:
+    """A pile's episodes in run order: (method index, setting (name, noise scale, miss threshold))."""
+    return [(i, st) for i, m in enumerate(methods) for st in settings(with_errors) if runs_in(m, st[0])]
+
+
+class PileEvaluator:
+    """The env and learned policies of one process running piles; ``self((pile id, Pile, jobs, frames))`` runs the
+    ``jobs`` [(method index, setting, key)] on the pile -> :class:`PileResult` (frames: record the clean episodes
+    for a GIF; kept only when every method's reset succeeded)."""
+
+    def __init__(self, setup: EvalSetup):
+        from skills.safepicking import piles as sp
+        from skills.safepicking.dqn import DQNConfig
+
+        if setup.compile_cache:
+            from mf.learning import enable_compile_cache
+
+            enable_compile_cache(setup.compile_cache)
+        self.setup = setup
+        self.methods = parse_methods(setup.methods)
+        self.env = PickingEnv(sp.object_set(setup.objects), setup.objects)
+        dcfg = DQNConfig(max_episode_steps=setup.max_steps)
+        self.policies = {m.name: tr.compiled(m.variant, dcfg)[2](m.params) for m in self.methods if m.kind == "learned"}
+
+    def __call__(self, task) -> PileResult:
+        p, pile, jobs, want = task
+        records, frames = {}, {}
+        for i, (sname, noise, miss), key in jobs:
+            m, rec_ = self.methods[i], FrameRecorder(every=25) if want and sname == "clean" else None
+            rec = run_episode(self.env, pile, m, noise, miss, self.policies.get(m.name), self.setup.max_steps, rec_)
+            if rec_ is not None and not rec["skipped"]:
+                frames[m.name] = render_frames(self.env, rec_.qpos, tuple(self.setup.gif_size), self.setup.gif_frames)
+            records[key] = rec
+        return PileResult(p, records, frames if want and len(frames) == len(self.methods) else None)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+_WORKER: list = []  # the PileEvaluator of a spawned worker process, or the exception that building it raised
+
+
+def _worker_init(setup: EvalSetup) -> None:
+    try:
+        _WORKER.append(PileEvaluator(setup))
+    except Exception as e:  # noqa: BLE001 - raised by the first task: a pool whose initializer raises respawns forever
+        _WORKER.append(e)
+
+
+def _worker_run(task) -> PileResult:
+    if isinstance(_WORKER[0], Exception):
+        raise _WORKER[0]
+    return _WORKER[0](task)
+
+
+def n_workers(workers: int, n_tasks: int) -> int:
+    """Processes for ``n_tasks`` piles: ``workers`` (0: every core, at most :data:`MAX_AUTO_WORKERS`), never more
+    than the tasks, at least 1; ValueError for ``workers`` < 0."""
+    if int(workers) < 0:
+        raise ValueError(f"workers must be >= 0, got {workers}: 1 runs the piles in this process, N > 1 in N worker "
+                         f"processes, 0 in one per CPU core (at most {MAX_AUTO_WORKERS})")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(int(workers) or min(cores, MAX_AUTO_WORKERS), n_tasks))
+
+
+def run_piles(setup: EvalSetup, piles: dict, ids: Sequence[int], done: Collection[str] = frozenset(), gifs: int = 0,
+              gif_candidates: Sequence[int] | None = None, workers: int = 1) -> Iterator[PileResult]:
+    """Run the episodes of piles ``ids`` (``piles``: {id: Pile}) not in ``done`` (episode keys) -> one
+    :class:`PileResult` per pile (``first``), in completion order, then the GIF-only ones; close the iterator
+    (``contextlib.closing``) to stop the workers early.
+
+    ``workers``: 1 = in this process, N = N spawned processes, 0 = one per core (:func:`n_workers`); each builds a
+    :class:`PileEvaluator` (its env, and its policies from the method specs: no parameters pickled); a pile is one
+    task. GIFs: frames for ``gifs`` GIFs of the first ``gif_candidates`` (id order, default ``ids``) that reset,
+    the serial rule: a pile's clean episodes are recorded (rerun if done) while GIFs are missing, asking the next
+    candidates in rounds as far as earlier ones failed their reset (a later round reruns only clean episodes)."""
+    methods = parse_methods(setup.methods)
+    jobs = pile_jobs(methods, setup.with_errors)
+    done = set(done)
+    cands = iter(ids if gif_candidates is None else gif_candidates)
+    want = set(itertools.islice(cands, max(0, int(gifs))))
+
+    def task(p, wanted, clean_only=False):  # (pile id, Pile, jobs, frames); clean_only: a later GIF round
+        todo = [(i, st, k) for i, st in jobs for k in [episode_key(p, methods[i].name, st[0])]
+                if (wanted and st[0] == "clean") or (not clean_only and k not in done)]
+        return p, piles[p], todo, wanted
+
+    tasks = [task(p, p in want) for p in ids]
+    n = n_workers(workers, sum(1 for t in tasks if t[2] or t[3]))
+    return _run_rounds(setup, tasks, task, cands, int(gifs), n)
+
+
+def _run_rounds(setup, tasks, task, cands, gifs, n) -> Iterator[PileResult]:
+    pool, local = None, []
+    if n > 1:
+        # spawned (JAX is not fork-safe) with this environment (MUJOCO_GL, JAX_PLATFORMS, ...), JAX's GPU memory
+        # allocated on demand (many processes may share one GPU); Ctrl-C: the parent stops, closing terminates them
+        with sio.sigint_ignored_in_children(), mock.patch.dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false"):
+            pool = mp.get_context("spawn").Pool(n, initializer=_worker_init, initargs=(setup,))
+
+    def run(ts):
+        if pool is not None:
+            return pool.imap_unordered(_worker_run, ts, chunksize=1)
+        local[:] = local or [PileEvaluator(setup)]
+        return map(local[0], ts)
+
+    try:
+        yield from (PileResult(t[0], {}) for t in tasks if not (t[2] or t[3]))
+        made = 0
+        for r in run([t for t in tasks if t[2] or t[3]]):
+            made += r.frames is not None
+            yield r
+        while made < gifs and (more := list(itertools.islice(cands, gifs - made))):
+            for r in run([task(p, True, clean_only=True) for p in more]):
+                made += r.frames is not None
+                yield PileResult(r.pile, {}, r.frames, first=False)
+    finally:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        for e in local:
+            e.close()
