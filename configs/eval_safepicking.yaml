@@ -9,7 +9,7 @@ n_resamples: 2000           # bootstrap resamples of the 95 % intervals
 gif_episodes: 1             # GIFs (every method side by side, clean) of the first this many piles that reset
 gif_size: [160, 120]        # px (W, H) per method tile
 gif_frames: 8               # frames per GIF
-workers: 1                  # pile processes, a pile (all its episodes) per task: 1 = in this process; N; 0 = every CPU core (at most 16)
+workers: 1                  # pile processes (a pile, all its episodes, per task): 1 = in this process; N > 1 = N spawned; 0 = every CPU core (at most 16)
 piles:
   folder: null              # gen_safepicking_piles output folder; null = generate `generate` piles in out/piles
   ids: []                   # test pile ids; [] = every pile of the folder in 9000-9999 (else all of the folder)
