@@ -347,15 +347,19 @@ def n_workers(workers: int, n_tasks: int) -> int:
 
 def run_piles(setup: EvalSetup, piles: dict, ids: Sequence[int], done: Collection[str] = frozenset(), gifs: int = 0,
               gif_candidates: Sequence[int] | None = None, workers: int = 1) -> Iterator[PileResult]:
-    """Run the episodes of piles ``ids`` (``piles``: {id: Pile}) not in ``done`` (episode keys) -> one
-    :class:`PileResult` per pile (``first``), in completion order, then the GIF-only ones; close the iterator
-    (``contextlib.closing``) to stop the workers early.
+    """Run the episodes of piles ``ids`` (``piles``: {id: Pile}) whose keys (:func:`episode_key`) are not in
+    ``done``, a pile per task -> one :class:`PileResult` with ``first`` per pile, in completion order (a pile with
+    nothing to run at once, without records), then the GIF-only ones. Close the iterator (``contextlib.closing``)
+    to stop early; the workers are terminated.
 
-    ``workers``: 1 = in this process, N = N spawned processes, 0 = one per core (:func:`n_workers`); each builds a
-    :class:`PileEvaluator` (its env, and its policies from the method specs: no parameters pickled); a pile is one
-    task. GIFs: frames for ``gifs`` GIFs of the first ``gif_candidates`` (id order, default ``ids``) that reset,
-    the serial rule: a pile's clean episodes are recorded (rerun if done) while GIFs are missing, asking the next
-    candidates in rounds as far as earlier ones failed their reset (a later round reruns only clean episodes)."""
+    ``workers``: 1 = in this process, N = N spawned processes, 0 = one per core (:func:`n_workers`); each process
+    builds a :class:`PileEvaluator` from ``setup``: its env, and its policies from the method specs (each worker
+    loads the parameters itself, nothing large is pickled).
+
+    GIFs, the serial loop's rule: frames of the first ``gifs`` piles of ``gif_candidates`` (id order; default
+    ``ids``) that reset. The first ``gifs`` candidates record their clean episodes (rerun if done); for each that
+    fails its reset, the next candidate reruns its clean episodes in a later round, until ``gifs`` GIFs are made or
+    no candidate is left."""
     methods = parse_methods(setup.methods)
     jobs = pile_jobs(methods, setup.with_errors)
     done = set(done)
