@@ -28,5 +28,6 @@ class Config(config.Config):
     gif_tasks: int
     gif_size: list[int]
     gif_frames: int
+    workers: int
     n_resamples: int
     compile_cache: Optional[str]

@@ -17,5 +17,6 @@ rrt_timeout: 1.0            # s per RRT-Connect query (the design's)
 gif_tasks: 5                # first tasks per tool rendered as GIFs (gifs/{tool}_{seed}.gif, methods side by side); 0 = none
 gif_size: [240, 180]        # width, height in px of each method's tile
 gif_frames: 16              # frames per GIF, evenly spread over the executed run
+workers: 1                  # task processes (a tool's task, all its methods, per unit): 1 = in this process; N > 1 = N spawned; 0 = every CPU core (at most 16)
 n_resamples: 2000           # bootstrap resamples of the 95 % intervals
 compile_cache: null         # JAX persistent compilation cache folder; null = off

@@ -11,10 +11,16 @@ tasks are skipped on a rerun. Summary (``summary.json``, ``tables.md``): reorien
 given reorientation, overall success with 95 % bootstrap intervals (``mf.stats``), and planning time, execution time
 and trajectory length (mean, median) over the tasks that both methods solved.
 GIFs (``gifs/{tool}_{seed:06d}.gif``): for the first ``gif_tasks`` tasks of each tool, every method's executed run
-of the same task, labelled with its outcome, side by side (``sim.video``: qpos every ``GIF_EVERY`` physics steps,
-``gif_frames`` frames of ``gif_size`` from a fixed camera over the pile, the reorientation area and the shelf; a
+of the same task, labelled with its outcome, side by side (``sim.video``: qpos every ``evaluate.GIF_EVERY`` physics
+steps, ``gif_frames`` frames of ``gif_size`` from a fixed camera over the pile, the reorientation area and the shelf; a
 method without a plan shows the start state); a task whose GIF is missing is run again for it (its JSON rewritten
 with that run).
+Running (``skills.reorientbot.evaluate``): task collection is serial, in this process; then each (tool, task) whose
+records or GIF are missing runs its methods in order, in this process (``workers: 1``) or in N spawned processes
+(``workers: N``; 0 = one per CPU core, at most 16), each building its own piles, parameters and scorers from the
+config; only this process writes the JSON files and GIFs, as each task finishes, so the layout and resume are the
+same whatever ``workers``. Records depend on the task seed only, except what follows from OMPL's RRT-Connect
+paths, which are not seeded (its global RNG, its time limits) and may differ between any two runs.
 """
 
 from __future__ import annotations
@@ -26,9 +32,6 @@ import time
 import numpy as np
 
 from experiments import harness
-
-GIF_EVERY = 25  # physics steps between recorded snapshots (0.05 s at the 2 ms step)
-GIF_EYE, GIF_AT, GIF_FOVY = (1.55, -0.95, 1.25), (0.25, 0.0, 0.35), 52.0  # the GIF camera: pile, table area, shelf
 
 
 def main(argv=None) -> dict:
@@ -102,24 +105,14 @@ def _fmt(c):
     return f"{c['mean']:.3f}{ci} (n={c['n']})"
 
 
-def _outcome(r: dict) -> str:
-    return "success" if r["success"] else ("reoriented" if r["success_reorient"] else r.get("message", "failed"))
-
-
-def gif_camera(size) -> tuple[np.ndarray, np.ndarray]:
-    """(K, T_world_cam) of the GIF camera for ``size`` = (W, H)."""
-    from sim import cameras
-
-    return cameras.intrinsics_from_fovy(GIF_FOVY, *size), cameras.look_at(np.array(GIF_EYE), np.array(GIF_AT))
-
-
 def run(cfg) -> dict:
-    import jax
+    import contextlib
 
     from sim import io as sio
+    from sim import parallel
     from sim import video as svideo
+    from skills.reorientbot import evaluate as E
     from skills.reorientbot import planner as P
-    from skills.reorientbot import scorers as sc
     from skills.reorientbot import tasks as tk
     from skills.reorientbot import train as T
     from skills.safepicking import piles as sp
@@ -134,6 +127,7 @@ def run(cfg) -> dict:
     if cfg.gif_tasks < 0 or cfg.gif_frames < 1 or len(cfg.gif_size) != 2 or min(cfg.gif_size) < 16:
         raise ValueError(f"gif_tasks must be >= 0, gif_frames >= 1 and gif_size [width, height] with both >= 16 px, "
                          f"got {cfg.gif_tasks}, {cfg.gif_frames} and {list(cfg.gif_size)}")
+    parallel.n_workers(cfg.workers, 1)  # bad values fail before any work
     out = pathlib.Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     piles = sp.load_piles(cfg.piles, cfg.pile_ids or None)
@@ -142,50 +136,46 @@ def run(cfg) -> dict:
         piles = test or piles
     oset = sp.object_set(cfg.objects, cfg.objects_dir)
     p = P.PlannerParams(max_plans=cfg.max_plans, rrt_timeout=cfg.rrt_timeout)
+    scorers = tuple((t, cfg.scorers_i if t == "i" else cfg.scorers_l) for t in cfg.tools)
+    for t, folder in scorers:  # a missing or mismatched scorer fails before any work (the runners load their own)
+        E.load_weights(folder, t, cfg.methods)
+    setup = E.EvalSetup(str(cfg.piles), tuple(sorted(piles)), tuple(cfg.methods), scorers, cfg.objects,
+                        cfg.objects_dir, tuple(cfg.faces), cfg.max_plans, cfg.rrt_timeout, tuple(cfg.gif_size),
+                        cfg.gif_frames, cfg.compile_cache)
     t0 = time.perf_counter()
     summary: dict = {"config": cfg.to_dict(), "hardware": harness.hardware(), "tools": {}}
     lines = ["| tool | method | tasks | reorientation | placement given reorientation | overall | planning s (median) "
              "| execution s (median) | trajectory rad (median) |", "|" + "---|" * 9]
+    tasks, todo = {}, []
     for tool in cfg.tools:
         tparams = tk.TaskParams(tool=tool, faces=tuple(cfg.faces), objects=cfg.objects)
-        weights = {}
-        if "learned" in cfg.methods:
-            folder = cfg.scorers_i if tool == "i" else cfg.scorers_l
-            for kind in T.KINDS:
-                weights[kind] = (T.load_scorer_params(pathlib.Path(folder) / f"{kind}_params.npz", kind, tool)
-                                 if folder is not None else sc.init_params(T.model_of(kind), jax.random.PRNGKey(0)))
-        tasks = make_tasks(cfg, tool, piles, oset, tparams, p)
-        recs = {m: [] for m in cfg.methods}
+        tasks[tool] = make_tasks(cfg, tool, piles, oset, tparams, p)
         for m in cfg.methods:
             (out / tool / m).mkdir(parents=True, exist_ok=True)
-        for i, seed in enumerate(tasks["seeds"]):
-            gif = out / "gifs" / f"{tool}_{seed:06d}.gif"
-            want_gif = i < cfg.gif_tasks and not gif.exists()
-            frames = {}
-            for m in cfg.methods:
-                f = out / tool / m / f"{seed:06d}.json"
-                if not f.exists() or want_gif:
-                    task = tk.make_task(seed, piles, oset, tparams)
-                    rec_ = svideo.FrameRecorder(GIF_EVERY) if want_gif else None
-                    r = P.run_task(task, oset, tparams, m, p, weights.get("pose"), weights.get("waypoint"),
-                                   recorder=rec_)
-                    sio.atomic_write_json(f, r)
-                    if rec_ is not None:
-                        frames[f"{m}: {_outcome(r)}"] = svideo.render_frames(
-                            rec_.model, rec_.qpos, *gif_camera(cfg.gif_size), tuple(cfg.gif_size), cfg.gif_frames)
-                recs[m].append(json.loads(f.read_text()))
-            if want_gif:
-                gif.parent.mkdir(parents=True, exist_ok=True)
-                svideo.side_by_side_gif(frames, gif)
+        for i, seed in enumerate(tasks[tool]["seeds"]):
+            gif = i < cfg.gif_tasks and not (out / "gifs" / f"{tool}_{seed:06d}.gif").exists()
+            ms = tuple(m for m in cfg.methods if gif or not (out / tool / m / f"{seed:06d}.json").exists())
+            if ms:
+                todo.append((tool, seed, ms, gif))
+    with contextlib.closing(E.run_tasks(setup, todo, cfg.workers)) as results:
+        for res in results:
+            for m, r in res.records.items():
+                sio.atomic_write_json(out / res.tool / m / f"{res.seed:06d}.json", r)
+            if res.frames is not None:
+                (out / "gifs").mkdir(parents=True, exist_ok=True)
+                svideo.side_by_side_gif(res.frames, out / "gifs" / f"{res.tool}_{res.seed:06d}.gif")
+    for tool in cfg.tools:
+        recs = {m: [json.loads((out / tool / m / f"{seed:06d}.json").read_text()) for seed in tasks[tool]["seeds"]]
+                for m in cfg.methods}
         s = summarize(recs, cfg.n_resamples)
-        summary["tools"][tool] = {"tasks": tasks, "methods": s}
+        summary["tools"][tool] = {"tasks": tasks[tool], "methods": s}
         for m, v in s.items():
             med = lambda k: "-" if v[k]["median"] is None else f"{v[k]['median']:.3f}"  # noqa: E731
             lines.append(f"| {tool} | {m} | {v['tasks']} | {_fmt(v['success_reorient'])} | "
                          f"{_fmt(v['success_place_given_reorient'])} | {_fmt(v['success'])} | {med('planning_time')} | "
                          f"{med('execution_time')} | {med('trajectory_length')} |")
-        print(f"tool {tool}: {len(tasks['seeds'])} tasks from {tasks['scanned']} seeds, rejected {tasks['rejected']}",
-              flush=True)
+        t = tasks[tool]
+        print(f"tool {tool}: {len(t['seeds'])} tasks from {t['scanned']} seeds, rejected {t['rejected']}", flush=True)
     summary["seconds"] = time.perf_counter() - t0
     summary["gifs"] = sorted(str(g) for g in (out / "gifs").glob("*.gif"))
     sio.atomic_write_json(out / "summary.json", summary)

@@ -29,17 +29,15 @@ process, so the records equal the in-process ones.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
-import multiprocessing as mp
-import os
 from typing import Callable, Collection, Iterator, Sequence
-from unittest import mock  # mock.patch.dict: the workers' environment variables, restored after their start
 
 import jax
 import numpy as np
 
 from mf import stats
-from sim import io as sio
+from sim import parallel
 from sim import video as svideo
 from skills.safepicking import baselines as bl
 from skills.safepicking import train as tr
@@ -245,9 +243,6 @@ side_by_side_gif = svideo.side_by_side_gif  # labelled methods side by side in o
 
 # ------------------------------------------------------------------------------------------------ running piles
 
-MAX_AUTO_WORKERS = 16  # workers=0: every core of this process' affinity, at most this many
-
-
 @dataclasses.dataclass(frozen=True)
 class EvalSetup:
     """What a process running piles builds its env and policies from (strings and numbers, sent to spawned workers
@@ -319,30 +314,7 @@ class PileEvaluator:
         self.env.close()
 
 
-_WORKER: list = []  # the PileEvaluator of a spawned worker process, or the exception that building it raised
-
-
-def _worker_init(setup: EvalSetup) -> None:
-    try:
-        _WORKER.append(PileEvaluator(setup))
-    except Exception as e:  # noqa: BLE001 - raised by the first task: a pool whose initializer raises respawns forever
-        _WORKER.append(e)
-
-
-def _worker_run(task) -> PileResult:
-    if isinstance(_WORKER[0], Exception):
-        raise _WORKER[0]
-    return _WORKER[0](task)
-
-
-def n_workers(workers: int, n_tasks: int) -> int:
-    """Processes for ``n_tasks`` piles: ``workers`` (0: every core, at most :data:`MAX_AUTO_WORKERS`), never more
-    than the tasks, at least 1; ValueError for ``workers`` < 0."""
-    if int(workers) < 0:
-        raise ValueError(f"workers must be >= 0, got {workers}: 1 runs the piles in this process, N > 1 in N worker "
-                         f"processes, 0 in one per CPU core (at most {MAX_AUTO_WORKERS})")
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return max(1, min(int(workers) or min(cores, MAX_AUTO_WORKERS), n_tasks))
+n_workers = functools.partial(parallel.n_workers, what="piles")  # (workers, n_tasks) -> processes (sim.parallel)
 
 
 def run_piles(setup: EvalSetup, piles: dict, ids: Sequence[int], done: Collection[str] = frozenset(), gifs: int = 0,
@@ -377,20 +349,7 @@ def run_piles(setup: EvalSetup, piles: dict, ids: Sequence[int], done: Collectio
 
 
 def _run_rounds(setup, tasks, task, cands, gifs, n) -> Iterator[PileResult]:
-    pool, local = None, []
-    if n > 1:
-        # spawned (JAX is not fork-safe) with this environment (MUJOCO_GL, JAX_PLATFORMS, ...), JAX's GPU memory
-        # allocated on demand (many processes may share one GPU); Ctrl-C: the parent stops, closing terminates them
-        with sio.sigint_ignored_in_children(), mock.patch.dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false"):
-            pool = mp.get_context("spawn").Pool(n, initializer=_worker_init, initargs=(setup,))
-
-    def run(ts):
-        if pool is not None:
-            return pool.imap_unordered(_worker_run, ts, chunksize=1)
-        local[:] = local or [PileEvaluator(setup)]
-        return map(local[0], ts)
-
-    try:
+    with parallel.worker_pool(n, PileEvaluator, setup) as run:
         yield from (PileResult(t[0], {}) for t in tasks if not (t[2] or t[3]))
         made = 0
         for r in run([t for t in tasks if t[2] or t[3]]):
@@ -400,9 +359,3 @@ def _run_rounds(setup, tasks, task, cands, gifs, n) -> Iterator[PileResult]:
             for r in run([task(p, True, clean_only=True) for p in more]):
                 made += r.frames is not None
                 yield PileResult(r.pile, {}, r.frames, first=False)
-    finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
-        for e in local:
-            e.close()
