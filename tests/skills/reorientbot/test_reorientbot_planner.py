@@ -1,9 +1,10 @@
 """ReorientBot planners: the ADD-S AUC success criterion (analytic cases), the heuristic's reorientation poses on a
 real task scene (spot, resting height, grasp-normal rule recomputed), and experiments.eval_reorientbot end to end at
 tiny size (per-task JSON, summary recomputed from them, the side-by-side GIF, resume skips finished tasks,
-one-paragraph errors)."""
+workers=2 writes the serial run's files and seeded record fields, one-paragraph errors)."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -98,26 +99,32 @@ def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
     assert kept_any
 
 
+# the fields of a record fixed by the task seed; the rest follows from OMPL's paths (unseeded RRT-Connect with time
+# limits: they may differ between any two runs) or is a timing
+SEEDED = ("seed", "method", "tool", "class_id", "thesis_id", "face", "counts", "success_reorient", "success_place",
+          "success")
+
+
 def test_eval_cli_end_to_end_resume_and_errors(work):
     out = work / "ev"
-    args = [f"out={out}", f"piles={work / 'piles'}", "tools=[i]", "scorers_i=null", "n_tasks=1", "max_seeds=6",
+    args = [f"out={out}", f"piles={work / 'piles'}", "tools=[i]", "scorers_i=null", "n_tasks=2", "max_seeds=8",
             "max_plans=4", "n_resamples=50", "gif_tasks=1", "gif_size=[48,36]", "gif_frames=3"]
     s = ev.main(args)
     tasks = json.loads((out / "tasks_i.json").read_text())
-    assert len(tasks["seeds"]) == 1 and tasks["scanned"] == 1 + sum(tasks["rejected"].values())
+    assert len(tasks["seeds"]) == 2 and tasks["scanned"] == 2 + sum(tasks["rejected"].values())
     recs = {}
     for m in ("learned", "heuristic"):
         files = sorted((out / "i" / m).glob("*.json"))
-        assert [f.name for f in files] == [f"{tasks['seeds'][0]:06d}.json"]
+        assert [f.name for f in files] == [f"{seed:06d}.json" for seed in tasks["seeds"]]
         recs[m] = [json.loads(f.read_text()) for f in files]
-        r = recs[m][0]
-        assert r["success"] == (r["success_reorient"] and r["success_place"]) and r["planning_time"] > 0
-        assert r["counts"]["candidates"] <= 4
+        for r in recs[m]:
+            assert r["success"] == (r["success_reorient"] and r["success_place"]) and r["planning_time"] > 0
+            assert r["counts"]["candidates"] <= 4
         got = s["tools"]["i"]["methods"][m]
         assert got["success"]["mean"] == pytest.approx(np.mean([x["success"] for x in recs[m]]))
         assert got["success_reorient"]["mean"] == pytest.approx(np.mean([x["success_reorient"] for x in recs[m]]))
     assert (out / "tables.md").read_text().count("| i |") == 2
-    # the task's GIF: both methods' executed runs side by side, gif_frames frames of 2 x 48 by 36 px
+    # the first task's GIF: both methods' executed runs side by side, gif_frames frames of 2 x 48 by 36 px
     import imageio.v2 as imageio
 
     gif = out / "gifs" / f"i_{tasks['seeds'][0]:06d}.gif"
@@ -130,6 +137,19 @@ def test_eval_cli_end_to_end_resume_and_errors(work):
     mt = {f: f.stat().st_mtime_ns for f in out.glob("i/*/*.json")}
     ev.main(args)
     assert {f: f.stat().st_mtime_ns for f in out.glob("i/*/*.json")} == mt
+    # workers=2 (a task per process; the same tasks file): the same files, GIF and seeded fields of every record
+    par = work / "ev_workers"
+    par.mkdir()
+    shutil.copy(out / "tasks_i.json", par / "tasks_i.json")
+    s2 = ev.main([*args, f"out={par}", "workers=2"])
+    assert sorted(str(f.relative_to(par)) for f in par.rglob("*") if f.is_file()) == sorted(
+        str(f.relative_to(out)) for f in out.rglob("*") if f.is_file())
+    assert s2["config"]["workers"] == 2 and s2["gifs"] == [str(par / gif.relative_to(out))]
+    for m in recs:
+        got = [json.loads((par / "i" / m / f"{seed:06d}.json").read_text()) for seed in tasks["seeds"]]
+        assert [{k: r[k] for k in SEEDED} for r in got] == [{k: r[k] for k in SEEDED} for r in recs[m]], m
+    with pytest.raises(ValueError, match="workers must be >= 0, got -1"):
+        ev.main([*args, "workers=-1"])
     r = run_script("eval_reorientbot", *args, "methods=[magic]", cwd=work)
     assert r.returncode == 2 and "Traceback" not in r.stderr and "magic" in r.stderr
     r = run_script("eval_reorientbot", *args, "tools=[x]", cwd=work)
