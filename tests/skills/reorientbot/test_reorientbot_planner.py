@@ -108,7 +108,8 @@ SEEDED = ("seed", "method", "tool", "class_id", "thesis_id", "face", "counts", "
 def test_eval_cli_end_to_end_resume_and_errors(work):
     out = work / "ev"
     args = [f"out={out}", f"piles={work / 'piles'}", "tools=[i]", "scorers_i=null", "n_tasks=2", "max_seeds=8",
-            "max_plans=4", "n_resamples=50", "gif_tasks=1", "gif_size=[48,36]", "gif_frames=3"]
+            "max_plans=4", "n_resamples=50", "gif_tasks=1", "gif_size=[48,36]", "gif_frames=3",
+            f"compile_cache={work / 'jax_cache'}"]  # the workers below load the programs compiled here
     s = ev.main(args)
     tasks = json.loads((out / "tasks_i.json").read_text())
     assert len(tasks["seeds"]) == 2 and tasks["scanned"] == 2 + sum(tasks["rejected"].values())
