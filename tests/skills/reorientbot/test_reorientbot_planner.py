@@ -99,10 +99,10 @@ def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
     assert kept_any
 
 
-# the fields of a record fixed by the task seed; the rest follows from OMPL's paths (unseeded RRT-Connect with time
-# limits: they may differ between any two runs) or is a timing
-SEEDED = ("seed", "method", "tool", "class_id", "thesis_id", "face", "counts", "success_reorient", "success_place",
-          "success")
+# record fields compared between runs (and the counts): the task's and the outcome flags; not the timings, nor the
+# poses, lengths and times that follow from OMPL's paths (unseeded RRT-Connect with time limits: they may differ
+# between any two runs)
+SEEDED = ("seed", "method", "tool", "class_id", "thesis_id", "face", "success_reorient", "success_place", "success")
 
 
 def test_eval_cli_end_to_end_resume_and_errors(work):
@@ -149,6 +149,7 @@ def test_eval_cli_end_to_end_resume_and_errors(work):
     for m in recs:
         got = [json.loads((par / "i" / m / f"{seed:06d}.json").read_text()) for seed in tasks["seeds"]]
         assert [{k: r[k] for k in SEEDED} for r in got] == [{k: r[k] for k in SEEDED} for r in recs[m]], m
+        assert all(r["counts"] == pytest.approx(q["counts"], rel=1e-6) for r, q in zip(got, recs[m]))  # best_score
     with pytest.raises(ValueError, match="workers must be >= 0, got -1"):
         ev.main([*args, "workers=-1"])
     r = run_script("eval_reorientbot", *args, "methods=[magic]", cwd=work)
