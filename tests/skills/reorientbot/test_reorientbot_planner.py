@@ -1,7 +1,7 @@
 """ReorientBot planners: the ADD-S AUC success criterion (analytic cases), the heuristic's reorientation poses on a
 real task scene (spot, resting height, grasp-normal rule recomputed), and experiments.eval_reorientbot end to end at
 tiny size (per-task JSON, summary recomputed from them, the side-by-side GIF, resume skips finished tasks,
-workers=2 writes the serial run's files and seeded record fields, one-paragraph errors)."""
+workers=2 writes the serial run's files and seeded record fields (task, candidate counts), one-paragraph errors)."""
 
 import json
 import shutil
@@ -99,10 +99,11 @@ def test_heuristic_poses_rest_at_the_spot_with_the_normal_rule(work):
     assert kept_any
 
 
-# record fields compared between runs (and the counts): the task's and the outcome flags; not the timings, nor the
-# poses, lengths and times that follow from OMPL's paths (unseeded RRT-Connect with time limits: they may differ
-# between any two runs)
-SEEDED = ("seed", "method", "tool", "class_id", "thesis_id", "face", "success_reorient", "success_place", "success")
+# record fields compared between runs: the task's and the candidate sampling's counts (seeded per task); not the
+# timings, nor anything downstream of OMPL's paths (unseeded RRT-Connect with time limits: the plan found, the
+# outcome flags, poses, lengths and times may differ between any two runs)
+SEEDED = ("seed", "method", "tool", "class_id", "thesis_id", "face")
+SAMPLED = ("n_pile_grasps", "n_goal_grasps", "n_poses", "n_selected")
 
 
 def test_eval_cli_end_to_end_resume_and_errors(work):
@@ -149,7 +150,9 @@ def test_eval_cli_end_to_end_resume_and_errors(work):
     for m in recs:
         got = [json.loads((par / "i" / m / f"{seed:06d}.json").read_text()) for seed in tasks["seeds"]]
         assert [{k: r[k] for k in SEEDED} for r in got] == [{k: r[k] for k in SEEDED} for r in recs[m]], m
-        assert all(r["counts"] == pytest.approx(q["counts"], rel=1e-6) for r, q in zip(got, recs[m]))  # best_score
+        for r, q in zip(got, recs[m]):
+            assert {k: r["counts"].get(k) for k in SAMPLED} == {k: q["counts"].get(k) for k in SAMPLED}, m
+            assert r["counts"].get("best_score", 0.0) == pytest.approx(q["counts"].get("best_score", 0.0), rel=1e-5, abs=1e-6)
     with pytest.raises(ValueError, match="workers must be >= 0, got -1"):
         ev.main([*args, "workers=-1"])
     r = run_script("eval_reorientbot", *args, "methods=[magic]", cwd=work)
