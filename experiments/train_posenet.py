@@ -118,18 +118,6 @@ def instance_arrays(cfg, root, split, model_cfg, diagonals, levels, out_dir, max
     return arrays
 
 
-def _read_log(path: pathlib.Path, upto_step: int | None = None) -> list[dict]:
-    """Records of a metrics.jsonl; with ``upto_step``, the file is rewritten without the records past that step
-    (a run cut off after its last checkpoint logged steps that the resumed run repeats)."""
-    if not path.exists():
-        return []
-    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    if upto_step is not None and any(r["step"] > upto_step for r in recs):
-        recs = [r for r in recs if r["step"] <= upto_step]
-        sio.atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in recs).encode())
-    return recs
-
-
 def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s: float | None, out: pathlib.Path,
                   val_arrays=None, topo: distributed.Topology = distributed.Topology(0, 1, False)):
     """Train (or resume) one variant; returns its summary dict. ``val_arrays``: val instance rows, validated every
@@ -201,7 +189,7 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     loader = mdata.Loader(N, get, B, seed=cfg.seed, epochs=None, num_threads=cfg.data.threads,
                           prefetch=8, transform=to_device, start_batch=step0,
                           part=(topo.process_id, topo.num_processes))
-    history = _read_log(run / "metrics.jsonl", upto_step=step0) if main else []
+    history = learning.read_jsonl(run / "metrics.jsonl", step0) if main else []
     plateau = mon.Plateau(cfg.train.patience, cfg.train.min_delta)
     for r in history:
         if "val_auc" in r:
@@ -293,7 +281,7 @@ def train_variant(cfg, variant: str, arrays, model_points, object_set, budget_s:
     wall = time.time() - t_start
     if not main:
         return {**summary, "end_step": step, "steps": step - step0, "wall_s": round(wall, 2), "stop_reason": stop_reason}
-    recs = _read_log(run / "metrics.jsonl")
+    recs = learning.read_jsonl(run / "metrics.jsonl")
     tr_recs = [r for r in recs if "loss" in r]
     va_recs = [r for r in recs if "val_auc" in r]
     mon.plot_training([r["step"] for r in tr_recs], [r["loss"] for r in tr_recs], [r["step"] for r in va_recs],

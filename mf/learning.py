@@ -268,6 +268,22 @@ def load_params_npz(path: str | os.PathLike, template, meta: dict | None = None,
 # ----------------------------------------------------------------------------------------------------------------
 
 
+def read_jsonl(path: str | os.PathLike, upto: int | None = None, key: str = "step") -> list[dict]:
+    """Records of a JSONL metrics file (:class:`JsonlLogger`); a missing file gives []. With ``upto``, the records
+    whose ``key`` is past ``upto`` are also removed from the file (atomically; records without ``key`` are kept): a
+    run cut off after its last checkpoint logged steps that its resumed run repeats."""
+    from sim import io as sio
+
+    path = pathlib.Path(path)
+    if not path.exists():
+        return []
+    recs = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    keep = [r for r in recs if upto is None or r.get(key) is None or r[key] <= upto]
+    if len(keep) != len(recs):
+        sio.atomic_write_bytes(path, "".join(json.dumps(r) + "\n" for r in keep).encode())
+    return keep
+
+
 class JsonlLogger:
     """Append one JSON object per line (metrics per step, scalars converted to float, ``time`` added unless given);
     flushed every ``flush_every`` lines. Usable as a context manager."""

@@ -78,15 +78,17 @@ def convergence(steps, values, tail: float = 0.2) -> float | None:
     return float((v[-1] - v[i]) / max(abs(v[-1]), 1e-12))
 
 
-def plot_training(train_steps, train_loss, val_steps, val_loss, val_auc, path, title: str = "") -> None:
-    """Two panels: losses (train, val; log scale) and val AUC against the step. RGB PNG at ``path``."""
+def plot_training(train_steps, train_loss, val_steps, val_loss, val_auc, path, title: str = "",
+                  metric: str = "val ADD(-S) AUC") -> None:
+    """Two panels: losses (train, val; log scale) and a validation metric (``val_auc``, named ``metric``) against
+    the step. RGB PNG at ``path``."""
     import imageio.v3 as iio
 
     W, H, L, T, Bm = 900, 330, 70, 35, 40
     panels = []
     for name, series, log in (("loss", [("train", train_steps, train_loss, (31, 119, 180)),
                                         ("val", val_steps, val_loss, (214, 39, 40))], True),
-                              ("val ADD(-S) AUC", [("val", val_steps, val_auc, (44, 160, 44))], False)):
+                              (metric, [("val", val_steps, val_auc, (44, 160, 44))], False)):
         img = np.full((H, W, 3), 255, np.uint8)
         x0, x1, y0, y1 = L, W - 20, H - Bm, T
         cv2.rectangle(img, (x0, y1), (x1, y0), (0, 0, 0), 1)

@@ -11,7 +11,8 @@ reorient pose (7). Targets: pose model ``label``; waypoint model (``graspable``,
 Training (:func:`train`): Adam (``mf.learning``), ``batch`` samples drawn with replacement per step from
 ``np.random.default_rng([seed, step])`` (a resumed run draws the same batches), validation every ``val_every`` steps
 (loss, accuracy, precision, recall, F1 of "probability > 0.5"; waypoint model: of "all three > 0.5"), the
-parameters of the best validation F1 kept (design) in ``{kind}_params.npz``. Outputs in ``out``: ``checkpoints/
+parameters of the best validation F1 kept (design; equal F1s, e.g. 0 early on, by the lower validation loss:
+:func:`better`) in ``{kind}_params.npz``. Outputs in ``out``: ``checkpoints/
 {kind}/`` (orbax; meta = tool + model kind: another tool's or kind's checkpoint is refused), ``{kind}_metrics.jsonl``
 (train loss every ``log_every`` steps, validation records), ``{kind}_curve.png``.
 
@@ -271,6 +272,12 @@ def evaluate(kind: str, params, split: Split, batch: int) -> dict:
 # ----------------------------------------------------------------------------------------------------------------
 
 
+def better(val: dict, best: dict) -> bool:
+    """Whether validation ``val`` beats the best so far: a higher F1, or the same F1 (e.g. 0 while the model still
+    calls every sample negative) with a lower validation loss."""
+    return (val["val_f1"], -val["val_loss"]) > (best["best_f1"], -best.get("best_val_loss", float("inf")))
+
+
 def train(cfg: TrainConfig, tr: Split, va: Split, out, progress: bool = False) -> dict:
     """Train one scorer (module doc); resumes from ``out/checkpoints/{kind}``. Returns a summary dict."""
     out = pathlib.Path(out)
@@ -284,7 +291,7 @@ def train(cfg: TrainConfig, tr: Split, va: Split, out, progress: bool = False) -
     meta = meta_of(cfg.kind, cfg.tool)
     ckpt_dir = out / "checkpoints" / cfg.kind
     ck = learning.Checkpointer(ckpt_dir, meta, max_to_keep=2, identity_key="tool")
-    extra = {"best_f1": -1.0, "best_step": -1}
+    extra = {"best_f1": -1.0, "best_step": -1, "best_val_loss": float("inf")}
     try:
         step = ck.latest_step()
         if step is not None:
@@ -298,6 +305,7 @@ def train(cfg: TrainConfig, tr: Split, va: Split, out, progress: bool = False) -
         params_path = out / f"{cfg.kind}_params.npz"
         t0 = time.perf_counter()
         last_val = {}
+        learning.read_jsonl(out / f"{cfg.kind}_metrics.jsonl", start)  # steps past the checkpoint are repeated
         with learning.JsonlLogger(out / f"{cfg.kind}_metrics.jsonl") as log:
             for s in range(start, cfg.steps):
                 idx = np.random.default_rng([cfg.seed, s]).integers(0, len(tr), cfg.batch)
@@ -308,8 +316,8 @@ def train(cfg: TrainConfig, tr: Split, va: Split, out, progress: bool = False) -
                 if len(va) and (n % cfg.val_every == 0 or n == cfg.steps):
                     last_val = evaluate(cfg.kind, state.params, va, cfg.batch)
                     log.log(step=n, **last_val)
-                    if last_val["val_f1"] > extra["best_f1"]:
-                        extra = {"best_f1": last_val["val_f1"], "best_step": n}
+                    if better(last_val, extra):
+                        extra = {"best_f1": last_val["val_f1"], "best_step": n, "best_val_loss": last_val["val_loss"]}
                         learning.save_params_npz(params_path, state.params, {**meta, "step": n, **last_val})
                     if progress:
                         print(f"{cfg.kind} step {n}: loss {float(loss):.4f} val {last_val}", flush=True)
@@ -334,4 +342,4 @@ def plot_curve(metrics_path, png_path, title: str) -> None:
     tr = [(r["step"], r["loss"]) for r in recs if "loss" in r]
     va = [(r["step"], r["val_loss"], r["val_f1"]) for r in recs if "val_loss" in r]
     monitor.plot_training([a for a, _ in tr], [b for _, b in tr], [a for a, *_ in va], [b for _, b, _ in va],
-                          [c for *_, c in va], str(png_path), title)
+                          [c for *_, c in va], str(png_path), title, metric="val F1")

@@ -235,14 +235,6 @@ def _stack(items: list) -> Any:
     return jax.tree_util.tree_map(lambda *x: np.stack(x), *items)
 
 
-def _trim_log(path: pathlib.Path, rounds_done: int) -> None:
-    """Keep only the log lines of rounds < ``rounds_done`` (a resumed run rewrites the rest)."""
-    if not path.exists():
-        return
-    keep = [l for l in path.read_text().splitlines() if l.strip() and json.loads(l).get("round", -1) < rounds_done]
-    sio.atomic_write_bytes(path, ("\n".join(keep) + ("\n" if keep else "")).encode())
-
-
 def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: bool = True,
           meta_extra: dict | None = None) -> dict:
     """Train (module doc) into ``out_dir``: ``checkpoints/`` (orbax), ``metrics.jsonl`` (one line per round),
@@ -258,7 +250,7 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
     if restored is not None:
         carry = restored[0]
     log_path = out / "metrics.jsonl"
-    _trim_log(log_path, int(carry.step))
+    L.read_jsonl(log_path, int(carry.step) - 1, key="round")  # rounds < the checkpoint's count
     policy_for, step_fn = compiled(cfg.variant, dqn_cfg, n_dev)[2:]
     learn_key = jax.random.PRNGKey(cfg.seed + 2)
     add = jax.jit(replay.add_batch)

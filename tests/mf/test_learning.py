@@ -136,6 +136,30 @@ def test_jsonl_logger_lines(tmp_path):
     assert len(path.read_text().splitlines()) == 4
 
 
+def test_read_jsonl_trims_the_steps_a_resumed_run_repeats(tmp_path):
+    path = tmp_path / "metrics.jsonl"
+    assert learning.read_jsonl(path, 3) == []  # missing file
+    with learning.JsonlLogger(path) as log:
+        for s in range(1, 6):
+            log.log(step=s, loss=1.0 / s)
+        log.log(note="no step")
+    assert [r.get("step") for r in learning.read_jsonl(path)] == [1, 2, 3, 4, 5, None]  # read only
+    assert len(path.read_text().splitlines()) == 6
+    kept = learning.read_jsonl(path, 3)
+    assert [r.get("step") for r in kept] == [1, 2, 3, None]
+    assert [json.loads(line).get("step") for line in path.read_text().splitlines()] == [1, 2, 3, None]
+    with learning.JsonlLogger(path) as log:  # the resumed run appends from step 4 again: no duplicate
+        log.log(step=4, loss=0.25)
+    assert [r.get("step") for r in learning.read_jsonl(path)] == [1, 2, 3, None, 4]
+    assert [r["round"] for r in learning.read_jsonl(_rounds(tmp_path), 1, key="round")] == [0, 1]
+
+
+def _rounds(tmp_path):
+    path = tmp_path / "rounds.jsonl"
+    path.write_text("".join(json.dumps({"round": r}) + "\n" for r in range(4)))
+    return path
+
+
 def test_mesh_shard_replicate_and_compile_cache_off():
     mesh = learning.make_mesh()
     n = mesh.devices.size

@@ -81,7 +81,7 @@ def test_trains_both_models_and_metrics_recompute(work):
         assert (out / f"{kind}_curve.png").stat().st_size > 1000
         # exported parameters (best validation F1) -> the logged validation metrics, recomputed directly
         params = T.load_scorer_params(out / f"{kind}_params.npz", kind, "i")
-        best = val[int(np.argmax([r["val_f1"] for r in val]))]  # first maximum, as kept
+        best = max(val, key=lambda r: (r["val_f1"], -r["val_loss"]))  # highest F1, then lowest loss, as kept
         labels = gen.read_labels(work / "labels_i", kind)
         va = T.load_split(labels, kind, (6, 8), sp.object_set("primitives"))
         model = T.model_of(kind)
@@ -168,3 +168,14 @@ def test_scene_heightmaps_analytic_and_compiled_once():
     assert len(diff) and np.linalg.norm(diff.mean(0) - 63.5) == pytest.approx(0.1 * np.sqrt(2) / 0.004, abs=2.0)
     assert hm1[1].max() == pytest.approx(0.2 + top, abs=2e-3) and hm1[1][tuple(diff.T)].max() == pytest.approx(
         0.1 + top, abs=2e-3)
+
+
+def test_best_validation_by_f1_then_loss():
+    first = {"best_f1": -1.0, "best_step": -1}  # nothing kept yet
+    assert T.better({"val_f1": 0.0, "val_loss": 1.2}, first)
+    zero = {"best_f1": 0.0, "best_val_loss": 1.2}
+    assert T.better({"val_f1": 0.0, "val_loss": 1.1}, zero)  # all called negative: the lower loss
+    assert not T.better({"val_f1": 0.0, "val_loss": 1.3}, zero)
+    assert T.better({"val_f1": 0.1, "val_loss": 5.0}, zero)  # a higher F1 wins whatever the loss
+    assert not T.better({"val_f1": 0.5, "val_loss": 0.1}, {"best_f1": 0.6, "best_val_loss": 0.9})
+    assert T.better({"val_f1": 0.0, "val_loss": 1.0}, {"best_f1": 0.0, "best_step": 250})  # a checkpoint before
