@@ -86,7 +86,8 @@ def test_ctrl_c_one_line_workers_quiet_and_resumable(tmp_path):
     """SIGINT to the whole process group (as a terminal's Ctrl-C) while two worker processes run: one line, no
     traceback from the parent or the workers, exit 130; the finished shards stay and a rerun resumes."""
     out = tmp_path / "piles"
-    args = [f"out={out}", "n=24", "batch=2", "classes=[2,3]", "objects_per_pile=2", "render_size=32",
+    # 60 shards (~10 s of work even on a fast CPU), so the interrupt lands mid-run; it is sent once a shard is on disk
+    args = [f"out={out}", "n=120", "batch=2", "classes=[2,3]", "objects_per_pile=2", "render_size=32",
             "contact_sheet=0", "workers=2", "nthread=1"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
     p = subprocess.Popen([sys.executable, "-m", "experiments.gen_piles", *args], cwd=tmp_path, env=env,
@@ -94,7 +95,7 @@ def test_ctrl_c_one_line_workers_quiet_and_resumable(tmp_path):
     man = out / "manifest.json"
     t0 = time.time()
     while time.time() - t0 < 180 and p.poll() is None:
-        if man.exists() and json.loads(man.read_text())["items"]:
+        if any(out.glob("piles_*.npz")):
             break
         time.sleep(0.2)
     assert p.poll() is None, p.communicate()[1][-2000:]
@@ -104,7 +105,7 @@ def test_ctrl_c_one_line_workers_quiet_and_resumable(tmp_path):
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert err.strip().splitlines()[-1] == harness.INTERRUPTED_RESUMABLE
     done = json.loads(man.read_text())["items"]
-    assert 1 <= len(done) < 12 and all((out / k).exists() for k in done)
+    assert 1 <= len(done) < 60 and all((out / k).exists() for k in done)
 
 
 def test_demo_bad_target_exits_cleanly(tmp_path):
