@@ -86,7 +86,7 @@ def test_ctrl_c_one_line_workers_quiet_and_resumable(tmp_path):
     """SIGINT to the whole process group (as a terminal's Ctrl-C) while two worker processes run: one line, no
     traceback from the parent or the workers, exit 130; the finished shards stay and a rerun resumes."""
     out = tmp_path / "piles"
-    # 60 shards (~10 s of work even on a fast CPU), so the interrupt lands mid-run; it is sent once a shard is on disk
+    # 60 shards (~10 s of work even on a fast CPU), so the interrupt, sent once the manifest lists a shard, lands mid-run
     args = [f"out={out}", "n=120", "batch=2", "classes=[2,3]", "objects_per_pile=2", "render_size=32",
             "contact_sheet=0", "workers=2", "nthread=1"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
@@ -95,7 +95,7 @@ def test_ctrl_c_one_line_workers_quiet_and_resumable(tmp_path):
     man = out / "manifest.json"
     t0 = time.time()
     while time.time() - t0 < 180 and p.poll() is None:
-        if any(out.glob("piles_*.npz")):
+        if man.exists() and json.loads(man.read_text())["items"]:
             break
         time.sleep(0.2)
     assert p.poll() is None, p.communicate()[1][-2000:]
