@@ -24,17 +24,10 @@ import mujoco
 import numpy as np
 
 from sim.backends.options import PAD_MODES
+from sim.padding import pad_rows
 
 _VERT_BUCKETS = (8, 16, 32, 64, 128, 256)
 _EDGE_BUCKETS = (12, 24, 48, 96, 192, 384, 768)
-
-
-def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
-    """Pad axis 0 of ``a`` to ``n`` rows by repeating row 0."""
-    a = np.asarray(a)
-    if a.shape[0] >= n:
-        return a
-    return np.concatenate([a, np.repeat(a[:1], n - a.shape[0], axis=0)], 0)
 
 
 def _pad_convex(c: dict, sig: tuple[int, int, int, int]) -> dict:
@@ -43,11 +36,11 @@ def _pad_convex(c: dict, sig: tuple[int, int, int, int]) -> dict:
     if face.shape[1] < nfv:  # polygon vertices: repeat the last one (MJX's own 'edge' padding)
         face = np.pad(face, ((0, 0), (0, nfv - face.shape[1]), (0, 0)), mode="edge")
     return {
-        "vert": _pad_rows(c["vert"], nv),
-        "face": _pad_rows(face, nf),
-        "face_normal": _pad_rows(c["face_normal"], nf),
-        "edge": _pad_rows(c["edge"], ne),
-        "edge_face_normal": _pad_rows(c["edge_face_normal"], ne),
+        "vert": pad_rows(c["vert"], nv),
+        "face": pad_rows(face, nf),
+        "face_normal": pad_rows(c["face_normal"], nf),
+        "edge": pad_rows(c["edge"], ne),
+        "edge_face_normal": pad_rows(c["edge_face_normal"], ne),
     }
 
 
@@ -136,7 +129,7 @@ class GroupedCollision:
                 rows = []
                 for g in geom[:, j]:
                     c = conv[int(m.geom_dataid[g])]
-                    rows.append({"vert": _pad_rows(c["vert"], key[2])} if key[0] == "plane" else _pad_convex(c, key[1 + j][1:]))
+                    rows.append({"vert": pad_rows(c["vert"], key[2])} if key[0] == "plane" else _pad_convex(c, key[1 + j][1:]))
                 tables.append({f: np.stack([r[f] for r in rows]) for f in rows[0]})
             self.groups.append({"key": key, "geom": geom, "k": k, "tables": tables})
         # contacts per condim (static): 4 per kept pair, capped by max_contact_points

@@ -14,6 +14,7 @@ from mujoco import mjx
 from scipy.spatial import ConvexHull
 
 from sim.drops.config import DropConfig
+from sim.padding import pad_rows
 from sim.scene import hull_mass_properties
 
 _PAD_MARGIN = -1.0e3  # contact margin of padding hulls (m): dist - margin < 0 never holds
@@ -171,10 +172,6 @@ def _outer_vertices(hulls) -> np.ndarray:
     return pts[ConvexHull(pts).vertices]
 
 
-def _pad_rows(a: np.ndarray, n: int) -> np.ndarray:
-    return np.concatenate([a, np.repeat(a[:1], n - len(a), axis=0)]) if len(a) < n else a
-
-
 def make_drop_scene(classes: Sequence[Any], config: DropConfig = DropConfig(), mjx_backend: bool = True) -> DropScene:
     """Compile per-class drop models and the batched MJX tables.
 
@@ -197,7 +194,7 @@ def make_drop_scene(classes: Sequence[Any], config: DropConfig = DropConfig(), m
     # vertices of the convex hull of all parts: same lowest point as the parts for any pose
     outer = [_outer_vertices(c.hulls) for c in classes]
     vt = max(len(v) for v in outer)
-    hull_verts = np.stack([_pad_rows(v, vt) for v in outer])
+    hull_verts = np.stack([pad_rows(v, vt) for v in outer])
 
     template, leaf_index, tables, paths, warp_models = None, (), (), (), ()
     if mjx_backend and config.impl == "warp":

@@ -28,6 +28,7 @@ import jax
 import mujoco
 import numpy as np
 
+from sim.padding import pad_rows
 from skills.reorientbot import grasps as gr
 from skills.reorientbot import reorient_poses as rp
 from skills.reorientbot import scorers as sc
@@ -60,12 +61,6 @@ def learned_candidates(scene: ReorientScene, pose_params, waypoint_params, heigh
         return _learned_order(scene, pose_params, waypoint_params, heightmap, p, rng, pg, gg, poses, info)
 
 
-def _pad_rows(x: np.ndarray, n: int) -> np.ndarray:
-    """``x`` (m, ...) float32 with its first row repeated up to ``n`` rows (n >= m)."""
-    x = np.asarray(x, np.float32)
-    return np.concatenate([x, np.repeat(x[:1], n - len(x), 0)]) if n > len(x) else x
-
-
 def _learned_order(scene, pose_params, waypoint_params, heightmap, p, rng, pg, gg, poses, info):
     """learned_candidates after sampling: both scorers, pose selection, top poses per grasp, planning order.
 
@@ -76,7 +71,7 @@ def _learned_order(scene, pose_params, waypoint_params, heightmap, p, rng, pg, g
     onehot = sc.class_one_hot(task.thesis_id)
     init = np.asarray(scene.init_pose, np.float32)
     n = len(poses)
-    padded = _pad_rows(poses, -(-n // p.pose_bucket) * p.pose_bucket)
+    padded = pad_rows(poses, -(-n // p.pose_bucket) * p.pose_bucket, np.float32)
     s_pose = sc.score_reorient_poses(pose_params, heightmap, onehot, init, _grasp_feature(gg.points, gg.normals),
                                      padded)
     idx, ok = sc.select_poses(s_pose, jax.random.PRNGKey(int(rng.integers(2**31))), valid=np.arange(len(padded)) < n)
@@ -86,7 +81,7 @@ def _learned_order(scene, pose_params, waypoint_params, heightmap, p, rng, pg, g
     gn_o = pg.normals @ Tinv[:3, :3].T
     G = len(pg)
     score, _, _ = sc.score_waypoints(waypoint_params, heightmap, onehot, init,
-                                     _pad_rows(_grasp_feature(gp_o, gn_o), p.n_pile_grasps), padded[idx])
+                                     pad_rows(_grasp_feature(gp_o, gn_o), p.n_pile_grasps, np.float32), padded[idx])
     score = np.where(ok[None], np.asarray(score)[:G], -np.inf)  # (G, slots)
     k = min(p.top_per_grasp, int(ok.sum()))
     top = np.argsort(-score, axis=1)[:, :k]  # (G, k)
