@@ -27,9 +27,6 @@ Read the labels with :func:`read_labels` (folder, kind) -> one dict of arrays.
 
 from __future__ import annotations
 
-import concurrent.futures
-import multiprocessing
-import os
 import pathlib
 import time
 
@@ -37,6 +34,7 @@ import numpy as np
 
 from experiments import harness
 from sim import distributed
+from sim import parallel
 from sim import io as sio
 
 KINDS = ("pose", "waypoint")
@@ -101,28 +99,28 @@ def _load(cfg):
 
 # ---------------------------------------------------------------------------------------------- worker processes
 
-_W: dict = {}
+class _WaypointSeed:
+    """``(task, samples, status, seconds) = runner(seed)``: one seed's waypoint labels (the runner of a worker
+    process, built once from the job's config, or of this process for ``workers=1``)."""
 
+    def __init__(self, cfg_dict: dict):
+        from experiments import config as cfgmod
 
-def _worker_init(cfg_dict: dict) -> None:
-    from experiments import config as cfgmod
+        self.cfg = cfgmod.from_mapping(cfgmod.schema("gen_reorient_labels"), cfg_dict)
+        harness.setup_jax(self.cfg)
+        self.params, self.data = _params(self.cfg), _load(self.cfg)
 
-    cfg = cfgmod.from_mapping(cfgmod.schema("gen_reorient_labels"), cfg_dict)
-    harness.setup_jax(cfg)
-    _W.update(cfg=cfg, params=_params(cfg), data=_load(cfg))
+    def __call__(self, seed: int):
+        import jax
 
+        from skills.reorientbot import labels as lb
+        from skills.reorientbot import tasks as tk
 
-def _waypoint_seed(seed: int):
-    import jax
-
-    from skills.reorientbot import labels as lb
-    from skills.reorientbot import tasks as tk
-
-    cfg, (tp, lp), (piles, oset) = _W["cfg"], _W["params"], _W["data"]
-    ts = time.perf_counter()
-    task = tk.make_task(seed, piles, oset, tp)
-    d, status = lb.waypoint_labels(task, oset, tp, lp, jax.random.fold_in(jax.random.PRNGKey(seed), 2))
-    return task, d, status, time.perf_counter() - ts
+        (tp, lp), (piles, oset) = self.params, self.data
+        ts = time.perf_counter()
+        task = tk.make_task(seed, piles, oset, tp)
+        d, status = lb.waypoint_labels(task, oset, tp, lp, jax.random.fold_in(jax.random.PRNGKey(seed), 2))
+        return task, d, status, time.perf_counter() - ts
 
 
 # ---------------------------------------------------------------------------------------------- shards
@@ -238,22 +236,12 @@ def run(cfg) -> dict:
 
 def _waypoints(cfg, ks, seeds_of, write, bar) -> None:
     """Waypoint shards ``ks``: seeds in worker processes (spawned, each with its own JAX), written shard by shard."""
-    seeds = [s for k in ks for s in seeds_of(k)]
-    n_workers = cfg.workers or min(os.cpu_count() or 1, 16, len(seeds))
-    if n_workers > 1:
-        ctx = multiprocessing.get_context("spawn")
-        with sio.sigint_ignored_in_children():
-            pool = concurrent.futures.ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_worker_init,
-                                                          initargs=(cfg.to_dict(),))
-        results = pool.map(_waypoint_seed, seeds)
-    else:
-        pool = None
-        _worker_init(cfg.to_dict())
-        results = map(_waypoint_seed, seeds)
     from skills.reorientbot import labels as lb
 
-    try:
-        it = iter(results)
+    seeds = [s for k in ks for s in seeds_of(k)]
+    n = parallel.n_workers(cfg.workers, len(seeds), "waypoint seeds")
+    with parallel.worker_pool(n, _WaypointSeed, cfg.to_dict(), ordered=True) as run:
+        it = run(seeds)
         for k in ks:
             ts = time.perf_counter()
             got = []
@@ -262,9 +250,6 @@ def _waypoints(cfg, ks, seeds_of, write, bar) -> None:
                 bar.update(1)
             write("waypoint", k, [g[0] for g in got], lb.concat([g[1] for g in got]), [g[2] for g in got], ts,
                   seconds=sum(g[3] for g in got))
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel_futures=True)
 
 
 if __name__ == "__main__":

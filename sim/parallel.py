@@ -11,7 +11,6 @@ import contextlib
 import multiprocessing as mp
 import os
 from typing import Any, Callable, Iterable, Iterator
-from unittest import mock  # mock.patch.dict: the workers' environment variables, restored after their start
 
 from sim import io as sio
 
@@ -45,23 +44,38 @@ def _worker_run(task):
 
 
 @contextlib.contextmanager
-def worker_pool(n: int, factory: Callable, setup: Any) -> Iterator[Callable[[Iterable], Iterator]]:
+def _environ(**values: str) -> Iterator[None]:
+    """These environment variables inside the block (inherited by the processes it starts), the old ones after."""
+    old = {k: os.environ.get(k) for k in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@contextlib.contextmanager
+def worker_pool(n: int, factory: Callable, setup: Any, ordered: bool = False) -> Iterator[Callable[[Iterable], Iterator]]:
     """``with worker_pool(n, factory, setup) as run: for result in run(tasks): ...``: ``runner = factory(setup)``
     (a module-level callable, e.g. a class, and a picklable setup), ``result = runner(task)``.
 
     ``n == 1``: one runner in this process, built on first use, results in task order. ``n > 1``: ``n`` spawned
     processes (JAX is not fork-safe) with this environment (MUJOCO_GL, JAX_PLATFORMS, ...) and JAX's GPU memory
     allocated on demand (many processes may share one GPU), each building its runner once; results in completion
-    order; an error building a runner is raised by its first task. Ctrl-C: the workers ignore it, the parent stops
+    order (``ordered=True``: in task order); an error building a runner is raised by its first task. Ctrl-C: the workers ignore it, the parent stops
     and leaving the block terminates them. On leaving, a local runner's ``close()`` (if any) is called."""
     pool, local = None, []
     if n > 1:
-        with sio.sigint_ignored_in_children(), mock.patch.dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false"):
+        with sio.sigint_ignored_in_children(), _environ(XLA_PYTHON_CLIENT_PREALLOCATE="false"):
             pool = mp.get_context("spawn").Pool(n, initializer=_worker_init, initargs=(factory, setup))
 
     def run(tasks: Iterable) -> Iterator:
         if pool is not None:
-            return pool.imap_unordered(_worker_run, tasks, chunksize=1)
+            return (pool.imap if ordered else pool.imap_unordered)(_worker_run, tasks, chunksize=1)
         local[:] = local or [factory(setup)]
         return map(local[0], tasks)
 
