@@ -82,6 +82,17 @@ def test_unexpected_errors_keep_their_traceback(monkeypatch):
         harness.main("bench_geo", boom, ["repeats=x"])
 
 
+def _sigint_state(pid: int) -> dict:
+    """Whether process ``pid`` blocks, ignores, catches or has pending SIGINT (its main thread, /proc on Linux)."""
+    try:
+        lines = pathlib.Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError as e:
+        return {"error": str(e)}
+    bit = 1 << (signal.SIGINT - 1)
+    return {k: bool(int(v, 16) & bit) for k, v in (ln.split(":\t") for ln in lines
+            if ln.startswith(("SigPnd", "ShdPnd", "SigBlk", "SigIgn", "SigCgt")))}
+
+
 def test_ctrl_c_one_line_workers_quiet_and_resumable(tmp_path):
     """SIGINT to the whole process group (as a terminal's Ctrl-C) while two worker processes run: one line, no
     traceback from the parent or the workers, exit 130; the finished shards stay and a rerun resumes."""
@@ -99,9 +110,12 @@ def test_ctrl_c_one_line_workers_quiet_and_resumable(tmp_path):
             break
         time.sleep(0.2)
     assert p.poll() is None, p.communicate()[1][-2000:]
+    before = _sigint_state(p.pid)  # the job must catch SIGINT (not ignore or block it) when the signal is sent
     os.killpg(p.pid, signal.SIGINT)
     _, err = p.communicate(timeout=60)
-    assert p.returncode == 130, err[-2000:]
+    assert p.returncode == 130, (f"SIGINT state of the job when the signal was sent: {before}; this test process: "
+                                 f"{_sigint_state(os.getpid())}; 'Exception ignored' in its stderr: "
+                                 f"{'Exception ignored' in err}; stderr head: {err[:1500]} ... tail: {err[-1500:]}")
     assert "Traceback" not in err and "KeyboardInterrupt" not in err, err
     assert err.strip().splitlines()[-1] == harness.INTERRUPTED_RESUMABLE
     done = json.loads(man.read_text())["items"]
