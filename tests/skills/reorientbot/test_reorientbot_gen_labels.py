@@ -94,6 +94,40 @@ def test_killed_run_loses_nothing(work):
                 np.testing.assert_array_equal(a[f], b[f], err_msg=f)
 
 
+def test_waypoint_workers_ctrl_c_then_resume(work):
+    """workers=2 (spawned processes): Ctrl-C to the process group after the first waypoint shard gives one line and
+    exit 130 with no worker traceback; the rerun finishes the job with the tasks of the one-process run (the plans
+    themselves follow OMPL's unseeded paths)."""
+    ref = work / "a"
+    if not (ref / "manifest.json").exists():
+        pytest.skip("needs the end-to-end run's output")
+    from experiments import harness
+
+    out = work / "w2"
+    args = [f"out={out}", f"piles={work / 'piles'}", f"compile_cache={work / 'cc'}", "kinds=[waypoint]",
+            *[a for a in TINY if not a.startswith("workers=")], "workers=2"]
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    p = subprocess.Popen([sys.executable, "-m", "experiments.gen_reorient_labels", *args], cwd=work, env=env,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    t0 = time.time()
+    while time.time() - t0 < 400 and p.poll() is None and not ((out / "manifest.json").exists() and _items(out)):
+        time.sleep(0.1)
+    if p.poll() is None:
+        os.killpg(p.pid, signal.SIGINT)
+    _, err = p.communicate(timeout=120)
+    n_done = len(_items(out))
+    if n_done < 3:  # interrupted before the end (on a fast machine the last shards may come first)
+        assert p.returncode == 130, err[-2000:]
+        assert "Traceback" not in err and "KeyboardInterrupt" not in err, err[-3000:]
+        assert err.strip().splitlines()[-1] == harness.INTERRUPTED_RESUMABLE
+    done = gen.main(args)
+    assert done["new_shards"] == 3 - n_done and sorted(_items(out)) == [f"waypoint_{i:05d}.npz" for i in range(3)]
+    for i in range(3):
+        a, b = np.load(ref / f"waypoint_{i:05d}.npz"), np.load(out / f"waypoint_{i:05d}.npz")
+        for f in ("task_seed", "task_status", "task_pile_id", "task_target", "task_face"):
+            np.testing.assert_array_equal(a[f], b[f], err_msg=f)
+
+
 def _one_paragraph(r, *needles):
     assert r.returncode == 2, (r.returncode, r.stderr[-2000:])
     assert "Traceback" not in r.stderr
