@@ -30,6 +30,7 @@ class Planning(config.Config):
     max_plans: int
     max_poses: int
     rrt_timeout: float
+    scorers: str | None
 
 
 @dataclasses.dataclass(frozen=True)

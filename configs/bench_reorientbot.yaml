@@ -22,13 +22,14 @@ scoring:
   repeats: 3                # timed calls after one untimed (compiling) call; the median and 90th percentile
   target_ms: 10.0           # ms, the issue's target for the full pose-model call (40,960 x 32 on one H100)
 planning:
-  methods: [learned, heuristic]  # planners timed (planner.plan_task; learned with untrained scorers)
+  methods: [learned, heuristic]  # planners timed (planner.plan_task; learned with the scorers of planning.scorers)
   tasks: 1                  # tasks timed per method (after one untimed warm-up task: compilation)
   first_seed: 0             # task seeds scanned from here (only seeds with an eligible target are used)
   max_seeds: 50             # seeds scanned at most for planning.tasks + 1 and labels.seeds tasks
   max_plans: 4              # reorientation candidates planned at most (the design's 96)
   max_poses: 1024           # learned: valid reorientation poses scored at most (random subset); 0 = all (the design)
   rrt_timeout: 0.25         # s per RRT-Connect query (the design's 1.0)
+  scorers: null             # learned planner's scorers: a train_reorientbot folder (pose_params.npz + waypoint_params.npz of `tool`); null = untrained (same work, few plans)
 labels:
   kinds: [pose, waypoint]   # label kinds timed (skills.reorientbot.labels pose_labels / waypoint_labels)
   backends: [mujoco]        # pose-label drop backends: mujoco (native, every core) | mjx (MJX-JAX) | warp (MJX Warp)

@@ -1,7 +1,8 @@
 """Benchmark ReorientBot: ``python -m experiments.bench_reorientbot key=value ...`` (configs/bench_reorientbot.yaml).
 
 Tasks (``tasks``), written to ``out``: ``summary.json`` (rows, the hardware record, the config) and ``table.md``.
-The scorers are untrained (``scorers.init_params``): the same work as trained ones (``summary.json`` says so).
+The scoring rows use untrained scorers (``scorers.init_params``: the same work as trained ones); the planning rows
+use ``planning.scorers`` (trained weights of ``tool``) when given, else untrained ones (``summary.json`` says which).
 
 * ``scoring``: one jit-compiled, batched call of ``scorers.score_reorient_poses`` (pose model: ``scoring.poses``
   reorientation poses x ``scoring.grasps`` goal grasps, averaged over the grasps; the design's full call is
@@ -122,16 +123,14 @@ def find_tasks(piles, oset, tparams, first_seed: int, max_seeds: int, n: int) ->
 
 def bench_planning(cfg, tasks, oset, tparams) -> list[dict]:
     """Rows per method: planning time (median, p90) and its stages (module doc); ``tasks``: the warm-up task last."""
-    import jax
-
+    from skills.reorientbot import evaluate as ev
     from skills.reorientbot import planner as P
-    from skills.reorientbot import scorers as sc
 
     pc = cfg.planning
     p = P.PlannerParams(max_plans=pc.max_plans, rrt_timeout=pc.rrt_timeout, max_poses=pc.max_poses or None,
                         pose_bucket=min(P.PlannerParams.pose_bucket, pc.max_poses or P.PlannerParams.pose_bucket))
-    weights = {"pose_params": sc.init_params(sc.PoseModel(), jax.random.PRNGKey(0)),
-               "waypoint_params": sc.init_params(sc.WaypointModel(), jax.random.PRNGKey(1))}
+    w = ev.load_weights(pc.scorers, cfg.tool, ["learned"])  # untrained for scorers=None
+    weights = {"pose_params": w["pose"], "waypoint_params": w["waypoint"]}
     timed, warm = tasks[:-1], tasks[-1]
     rows = []
     for m in pc.methods:
@@ -328,6 +327,10 @@ def _check(cfg) -> None:
 
 def run(cfg) -> dict:
     _check(cfg)
+    if "planning" in cfg.tasks and "learned" in cfg.planning.methods and cfg.planning.scorers:
+        from skills.reorientbot import evaluate as ev
+
+        ev.load_weights(cfg.planning.scorers, cfg.tool, ["learned"])  # missing / other tool: the error before any work
     out = pathlib.Path(cfg.out)
     t_start = time.perf_counter()
     say = lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", flush=True)  # noqa: E731
@@ -363,7 +366,8 @@ def run(cfg) -> dict:
                 rows.append(bench_waypoint_labels(cfg, [int(t.seed) for t in lt]))
                 say(f"labels waypoint: {harness.fmt(rows[-1]['labels_per_s'])} labels/s")
     text = tables(rows)
-    summary = {"rows": rows, "scorers": UNTRAINED, "hardware": harness.hardware(), "config": cfg.to_dict(),
+    scorers = {"scoring": UNTRAINED, "planning": f"trained: {cfg.planning.scorers}" if cfg.planning.scorers else UNTRAINED}
+    summary = {"rows": rows, "scorers": scorers, "hardware": harness.hardware(), "config": cfg.to_dict(),
                "seconds": time.perf_counter() - t_start}
     harness.write_bench(out, summary, text)
     return summary

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from tests.experiments.test_harness import run_script
+from tests.experiments.test_harness import ROOT, run_script
 
 
 def _bench(tmp_path, *args):
@@ -16,7 +16,6 @@ def _bench(tmp_path, *args):
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["hardware"]["cpu_cores"] >= 1 and "jax" in s["hardware"] and s["hardware"]["device"].startswith("cpu")
-    assert s["scorers"].startswith("untrained")
     return s, {(x["task"], x["impl"]): x for x in s["rows"]}, (out / "table.md").read_text()
 
 
@@ -26,6 +25,7 @@ def _positive(*values):
 
 def test_bench_reorientbot_default_end_to_end(tmp_path):
     s, rows, table = _bench(tmp_path)
+    assert s["scorers"]["scoring"].startswith("untrained") and s["scorers"]["planning"].startswith("untrained")
     cfg = s["config"]
     assert len(rows) == 6
     for impl, n, g in (("pose model", cfg["scoring"]["poses"], cfg["scoring"]["grasps"]),
@@ -59,3 +59,19 @@ def test_bench_reorientbot_default_end_to_end(tmp_path):
     bad = run_script("bench_reorientbot", f"out={tmp_path}", "tasks=[scoring,speed]", cwd=tmp_path)
     assert bad.returncode == 2 and "unknown ['speed']" in bad.stderr and "Traceback" not in bad.stderr
 
+
+
+SCORERS_I = ROOT / "experiments" / "results" / "2026-12-18_cpu" / "reorientbot_learned_i" / "scorers"
+
+
+def test_bench_planning_with_trained_scorers_and_the_wrong_tool(tmp_path):
+    """planning.scorers: the learned planner with the repository's tool-I weights (the summary says so); weights of
+    tool I for tool L are a one-paragraph error."""
+    s, rows, _ = _bench(tmp_path, "tasks=[planning]", "planning.methods=[learned]", f"planning.scorers={SCORERS_I}")
+    assert s["scorers"]["planning"] == f"trained: {SCORERS_I}" and list(rows) == [("planning", "learned")]
+    r = rows[("planning", "learned")]
+    assert r["tasks"] == 1 and r["scoring_s"] > 0 and 0 <= r["ik_solved"] <= r["candidates"]
+    bad = run_script("bench_reorientbot", f"out={tmp_path / 'l'}", "tool=l", "tasks=[planning]",
+                     "planning.methods=[learned]", f"planning.scorers={SCORERS_I}", cwd=tmp_path, timeout=300)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr[-2000:]
+    assert "tool" in bad.stderr.split("bench_reorientbot: error:")[-1], bad.stderr[-2000:]
