@@ -101,8 +101,11 @@ def test_ctrl_c_one_line_workers_quiet_and_resumable(tmp_path):
     args = [f"out={out}", "n=120", "batch=2", "classes=[2,3]", "objects_per_pile=2", "render_size=32",
             "contact_sheet=0", "workers=2", "nthread=1"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
+    # started as from an interactive shell: SIGINT at its default, whatever this process inherited (a test run
+    # started in the background by a non-interactive shell, `cmd &`, ignores SIGINT, and that survives exec)
     p = subprocess.Popen([sys.executable, "-m", "experiments.gen_piles", *args], cwd=tmp_path, env=env,
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     man = out / "manifest.json"
     t0 = time.time()
     while time.time() - t0 < 180 and p.poll() is None:

@@ -108,7 +108,8 @@ def test_waypoint_workers_ctrl_c_then_resume(work):
             *[a for a in TINY if not a.startswith("workers=")], "workers=2"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_PLATFORMS": "cpu"}
     p = subprocess.Popen([sys.executable, "-m", "experiments.gen_reorient_labels", *args], cwd=work, env=env,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # as from a shell
     t0 = time.time()
     while time.time() - t0 < 400 and p.poll() is None and not ((out / "manifest.json").exists() and _items(out)):
         time.sleep(0.1)
