@@ -121,15 +121,14 @@ def find_tasks(piles, oset, tparams, first_seed: int, max_seeds: int, n: int) ->
     return out
 
 
-def bench_planning(cfg, tasks, oset, tparams) -> list[dict]:
-    """Rows per method: planning time (median, p90) and its stages (module doc); ``tasks``: the warm-up task last."""
-    from skills.reorientbot import evaluate as ev
+def bench_planning(cfg, tasks, oset, tparams, w: dict) -> list[dict]:
+    """Rows per method: planning time (median, p90) and its stages (module doc); ``tasks``: the warm-up task last;
+    ``w``: the learned planner's scorer weights ({kind: params}, ``evaluate.load_weights``)."""
     from skills.reorientbot import planner as P
 
     pc = cfg.planning
     p = P.PlannerParams(max_plans=pc.max_plans, rrt_timeout=pc.rrt_timeout, max_poses=pc.max_poses or None,
                         pose_bucket=min(P.PlannerParams.pose_bucket, pc.max_poses or P.PlannerParams.pose_bucket))
-    w = ev.load_weights(pc.scorers, cfg.tool, ["learned"])  # untrained for scorers=None
     weights = {"pose_params": w["pose"], "waypoint_params": w["waypoint"]}
     timed, warm = tasks[:-1], tasks[-1]
     rows = []
@@ -327,10 +326,10 @@ def _check(cfg) -> None:
 
 def run(cfg) -> dict:
     _check(cfg)
-    if "planning" in cfg.tasks and "learned" in cfg.planning.methods and cfg.planning.scorers:
-        from skills.reorientbot import evaluate as ev
+    from skills.reorientbot import evaluate as ev
 
-        ev.load_weights(cfg.planning.scorers, cfg.tool, ["learned"])  # missing / other tool: the error before any work
+    # untrained for scorers=None; a missing file or another tool's weights: the error before any work
+    weights = ev.load_weights(cfg.planning.scorers, cfg.tool, ["learned"]) if "planning" in cfg.tasks else {}
     out = pathlib.Path(cfg.out)
     t_start = time.perf_counter()
     say = lambda msg: print(f"[{time.perf_counter() - t_start:6.1f} s] {msg}", flush=True)  # noqa: E731
@@ -350,7 +349,7 @@ def run(cfg) -> dict:
                              f"need {max(n_plan, n_lab)}: raise planning.max_seeds or use more piles (piles.*)")
         say(f"{len(tasks)} tasks (seeds {[int(t.seed) for t in tasks]})")
         if n_plan:
-            rows += bench_planning(cfg, tasks[:n_plan], oset, tparams)
+            rows += bench_planning(cfg, tasks[:n_plan], oset, tparams, weights)
             say("planning: " + ", ".join(f"{r['impl']} {harness.fmt(r['s_median'])} s" for r in rows
                                          if r["task"] == "planning"))
         if n_lab:
