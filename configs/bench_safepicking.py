@@ -32,6 +32,7 @@ class Learner(config.Config):
     replay_capacity: int
     warmup: int
     steps: int
+    online: list[str]
 
 
 @dataclasses.dataclass(frozen=True)

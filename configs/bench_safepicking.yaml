@@ -25,6 +25,7 @@ learner:
   replay_capacity: 64       # random transitions in the prioritized buffer (design: 50,000)
   warmup: 1                 # untimed learner steps (compilation)
   steps: 2                  # timed learner steps
+  online: [taken]           # online forward: taken (the learner's: the taken motion only) | all (486 motions, gathered)
 eval:
   methods: [naive, heuristic, rrt_connect, fusion_net, openloop_pose_net, conv_net]  # variants: fresh parameters
   piles: 1                  # piles timed per (method, setting)

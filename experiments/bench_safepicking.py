@@ -16,7 +16,9 @@ Tasks (``tasks``), written to ``out``: ``summary.json`` (rows + the hardware rec
 * ``learner``: ``dqn.learner_step`` updates/s of each variant in ``learner.variants`` at ``learner.batch_size``
   (design 128) on a prioritized buffer of ``learner.replay_capacity`` random transitions (compact storage), after
   ``learner.warmup`` untimed steps; ``samples_per_s`` = batch x updates/s; ``replay_bytes`` per transition and
-  ``replay_gb_design`` = the buffer at the design's 50,000 transitions.
+  ``replay_gb_design`` = the buffer at the design's 50,000 transitions. ``learner.online``: ``taken`` (the
+  learner's: the online forward scores only each transition's taken motion) and/or ``all`` (all 486 motions
+  scored and the taken one gathered, ``dqn.gather_motion``: the same loss, the old cost), side by side.
 * ``eval``: seconds per episode of the evaluation protocol (``evaluate.run_episode``, reset included) for every
   method of ``eval.methods`` (baselines; variants run with freshly initialised parameters: same work as trained
   ones up to episode length) in every setting it runs in (``evaluate.runs_in``) on the first ``eval.piles`` piles
@@ -230,7 +232,10 @@ def _folder(cfg) -> str:
 # ------------------------------------------------------------------------------------------------ learner
 
 
-def bench_learner(variant: str, lcfg) -> dict:
+ONLINE = ("taken", "all")
+
+
+def bench_learner(variant: str, lcfg, online: str = "taken") -> dict:
     import jax
 
     from skills.safepicking import dqn, replay
@@ -243,7 +248,12 @@ def bench_learner(variant: str, lcfg) -> dict:
     for i in range(0, lcfg.replay_capacity, 4096):  # fill in chunks (a full batch of observations is large)
         n = min(4096, lcfg.replay_capacity - i)
         buf = add(buf, replay.random_transitions(jax.random.fold_in(key, i), n))
-    step = tr.compiled(variant, dcfg)[3]
+    if online == "taken":
+        step = tr.compiled(variant, dcfg)[3]
+    else:
+        q_all = tr.compiled(variant, dcfg)[1]
+        q_fn = dqn.gather_motion(lambda p, o, k, t: q_all(p, o, k, t))
+        step = jax.jit(lambda s, b, k: dqn.learner_step(s, b, k, q_fn, dcfg))
     state = carry.learner
     for i in range(lcfg.warmup):
         state, buf, _ = step(state, buf, jax.random.fold_in(key, i))
@@ -255,7 +265,7 @@ def bench_learner(variant: str, lcfg) -> dict:
     secs = time.perf_counter() - t0
     one = jax.tree_util.tree_map(lambda x: x[0], replay.random_transitions(key, 1))
     nb = replay.bytes_per_transition(one)
-    return {"task": "learner", "impl": variant, "batch": lcfg.batch_size, "replay_capacity": lcfg.replay_capacity,
+    return {"task": "learner", "impl": variant, "online": online, "batch": lcfg.batch_size, "replay_capacity": lcfg.replay_capacity,
             "steps": lcfg.steps, "wall_s": secs, "updates_per_s": lcfg.steps / secs,
             "samples_per_s": lcfg.steps * lcfg.batch_size / secs, "replay_bytes": nb,
             "replay_bytes_plain": replay.bytes_per_transition(one, compact=False),
@@ -322,7 +332,7 @@ def bench_eval(cfg, piles: dict, ids: list) -> list[dict]:
 # ------------------------------------------------------------------------------------------------ run
 
 
-COLS = ["task", "impl", "setting", "workers", "batch", "episodes", "skipped", "transitions", "steps", "wall_s",
+COLS = ["task", "impl", "online", "setting", "workers", "batch", "episodes", "skipped", "transitions", "steps", "wall_s",
         "steps_per_s", "resets_per_s", "transitions_per_s", "compile_s", "speedup", "return_diff", "updates_per_s",
         "samples_per_s", "replay_bytes", "replay_gb_design", "s_per_episode", "wall_s_all_cores", "status"]
 TASKS = ("env", "learner", "eval")
@@ -340,6 +350,10 @@ def run(cfg) -> dict:
                          f"{cfg.env.episodes}, {cfg.env.max_steps}, {cfg.env.workers}")
     if cfg.learner.batch_size < 1 or cfg.learner.replay_capacity < 1 or cfg.learner.steps < 1:
         raise ValueError("learner.batch_size, learner.replay_capacity and learner.steps must be >= 1")
+    bad = sorted(set(cfg.learner.online) - set(ONLINE))
+    if bad or not cfg.learner.online:
+        raise ValueError(f"learner.online: unknown or empty {bad or []}; give one or both of {', '.join(ONLINE)} "
+                         "(taken: the learner's taken-motion online forward; all: all motions scored, then gathered)")
     out = pathlib.Path(cfg.out)
     t_start = time.perf_counter()
     piles, ids = load_or_generate_piles(cfg.piles, cfg.out, train_range=False)
@@ -363,8 +377,9 @@ def run(cfg) -> dict:
                 rows.append({"task": "env", "impl": "batched", "status": f"failed: {type(e).__name__}: {e}"[:300]})
     if "learner" in cfg.tasks:
         for v in cfg.learner.variants:
-            rows.append(bench_learner(v, cfg.learner))
-            say(f"learner {v}: {harness.fmt(rows[-1]['updates_per_s'])} updates/s")
+            for online in cfg.learner.online:
+                rows.append(bench_learner(v, cfg.learner, online))
+                say(f"learner {v} (online forward: {online}): {harness.fmt(rows[-1]['updates_per_s'])} updates/s")
     if "eval" in cfg.tasks:
         rows += bench_eval(cfg, piles, ids)
         say(f"eval: full table projected {harness.fmt(rows[-1]['wall_s'])} s serial")

@@ -1,7 +1,9 @@
 """SafePicking 1-step DQN (thesis ch. 4, design section 2): pure functions in the rlax + chex style.
 
-Q functions have the form ``q_fn(params, obs, key, train) -> Q[B, M, 2]`` (``skills.safepicking.qnet.make_q_fn``;
-M = 486 motions x terminate flag, ``actions`` documents the layout; nothing here assumes M = 486).
+Q functions have the form ``q_fn(params, obs, key, train, motion=None) -> Q[B, M, 2]``, and ``Q[B, 2]`` of each
+state's own motion for ``motion (B,)`` int (``skills.safepicking.qnet.make_q_fn``; M = 486 motions x terminate flag,
+``actions`` documents the layout; nothing here assumes M = 486). :func:`gather_motion` gives a Q function of the
+form ``q_fn(params, obs, key, train) -> Q[B, M, 2]`` the ``motion`` argument (all motions scored, then gathered).
 
 Learning (one learner iteration, :func:`learner_step` = sample + :func:`update` + priority write-back):
 
@@ -40,7 +42,7 @@ import optax
 from mf import learning
 from skills.safepicking import replay
 
-__all__ = ["DQNConfig", "Transition", "DQNState", "make_optimizer", "init_state", "epsilon",
+__all__ = ["DQNConfig", "Transition", "DQNState", "make_optimizer", "init_state", "epsilon", "gather_motion",
            "updates_per_transition", "updates_due", "soft_update", "td_target", "td_loss", "update",
            "learner_step", "greedy_action", "select_action"]
 
@@ -169,13 +171,24 @@ def td_loss(params: Any, target_params: Any, batch: Transition, weights: jax.Arr
     taken actions, ``target`` (B,)."""
     B = batch.reward.shape[0]
     chex.assert_shape([batch.motion, batch.terminate, batch.done, weights], (B,))
-    q = q_fn(params, batch.obs, key, True)  # (B, M, 2), dropout on
-    chex.assert_rank(q, 3)
-    q_sa = q[jnp.arange(B), batch.motion, batch.terminate]
+    q = q_fn(params, batch.obs, key, True, motion=batch.motion)  # (B, 2): the taken motion only, dropout on
+    chex.assert_shape(q, (B, 2))
+    q_sa = q[jnp.arange(B), batch.terminate]
     q_next = q_fn(target_params, batch.next_obs, None, False)
     y = td_target(q_next, batch.reward, batch.done, cfg.gamma, batch.next_valid if cfg.mask_target else None)
     huber = optax.huber_loss(q_sa, y, delta=cfg.huber_delta)
     return jnp.mean(weights * huber), {"huber": huber, "q": q_sa, "target": y}
+
+
+def gather_motion(q_fn: Callable[..., jax.Array]) -> QFn:
+    """A Q function with the ``motion`` argument from one without (``q_fn(params, obs, key, train) -> Q[B, M, 2]``):
+    all motions are scored and each state's own is gathered (the same numbers, none of the saving)."""
+
+    def with_motion(params, obs, key=None, train=False, motion=None):
+        q = q_fn(params, obs, key, train)
+        return q if motion is None else q[jnp.arange(q.shape[0]), motion]
+
+    return with_motion
 
 
 def update(state: DQNState, batch: Transition, weights: jax.Array, key: jax.Array, q_fn: QFn,

@@ -3,6 +3,11 @@
 Every network maps a batch of :class:`~skills.safepicking.observation.Observation` (batch shape ``(B,)``) to
 ``Q[B, 486, 2]``: ``Q[b, m, f]`` scores motion ``actions.MOTIONS[m]`` (m, rad; fed to the network as these raw
 numbers) with terminate flag ``f`` (see ``skills.safepicking.actions`` for the layout).
+Given ``motion`` (B,) integer indices, a network scores only each state's own motion and returns ``Q[B, 2]``
+(equal to ``Q_all[arange(B), motion]`` up to float rounding; dropout masks differ, being drawn for other
+shapes). The learner's online forward needs only the taken action's Q, and the transformer is 486x less work
+then: with the backward pass over all 486 motions, a batch-128 update of fusion_net took 17 s on a 2-core CPU,
+mostly that backward pass (13.6 s); the target network still scores all motions (the max).
 
 Models (names as in the authors' code)
 -------------------------------------
@@ -141,42 +146,62 @@ def _object_features(labels, poses, flags, ee) -> jax.Array:
     return jnp.concatenate([labels, poses, flags[..., None], ee], -1).astype(jnp.float32)
 
 
-def _with_actions(feat: jax.Array) -> jax.Array:
-    """(B, 8, F) object features -> (B, 486, 8, F + 6) tokens, the motion appended to every token."""
-    B, K, F = feat.shape
+def _motion_rows(B: int, motion: jax.Array | None) -> jax.Array:
+    """The motions a forward scores: all 486 (``motion`` None) -> (B, 486, 6); ``motion (B,)`` int indices ->
+    (B, 1, 6), each state's own motion."""
     M = _motions()
-    return jnp.concatenate([jnp.broadcast_to(feat[:, None], (B, A.N_MOTIONS, K, F)),
-                            jnp.broadcast_to(M[None, :, None, :], (B, A.N_MOTIONS, K, 6))], -1)
+    if motion is None:
+        return jnp.broadcast_to(M[None], (B,) + M.shape)
+    motion = jnp.asarray(motion)
+    if motion.shape != (B,) or not jnp.issubdtype(motion.dtype, jnp.integer):
+        raise ValueError(f"motion must be (B,) = ({B},) integer indices into the {A.N_MOTIONS} motions, got shape "
+                         f"{motion.shape} dtype {motion.dtype}")
+    return M[motion][:, None, :]
+
+
+def _with_actions(feat: jax.Array, motions: jax.Array) -> jax.Array:
+    """(B, 8, F) object features, motions (B, Mq, 6) -> (B, Mq, 8, F + 6) tokens, the motion in every token."""
+    B, K, F = feat.shape
+    Mq = motions.shape[1]
+    return jnp.concatenate([jnp.broadcast_to(feat[:, None], (B, Mq, K, F)),
+                            jnp.broadcast_to(motions[:, :, None, :], (B, Mq, K, 6))], -1)
+
+
+def _squeeze(q: jax.Array, motion: jax.Array | None) -> jax.Array:
+    return q if motion is None else q[:, 0]
 
 
 class FusionNet(nn.Module):
-    """"Pose+Raw": conv features of the heightmap fused into every object token. ``(obs (B,), train) -> (B, 486, 2)``."""
+    """"Pose+Raw": conv features of the heightmap fused into every object token.
+    ``(obs (B,), train, motion) -> (B, 486, 2)``, or ``(B, 2)`` for ``motion (B,)`` (see the module docstring)."""
 
     cfg: QNetConfig = QNetConfig()
 
     @nn.compact
-    def __call__(self, obs: O.Observation, train: bool = False) -> jax.Array:
+    def __call__(self, obs: O.Observation, train: bool = False, motion: jax.Array | None = None) -> jax.Array:
         B = _check_obs(obs)
         d = self.cfg.d_model
         img = nn.relu(nn.Dense(d, name="img_fc")(ConvEncoder(name="conv")(obs.heightmap, obs.maskmap)))  # (B, d)
         ee = obs.ee_poses.reshape(B, -1)
-        tok = _with_actions(_object_features(obs.object_labels_init, obs.object_poses_init, obs.grasp_flags_init, ee))
-        tok = nn.relu(nn.Dense(d, name="token_fc")(tok))  # (B, 486, 8, d)
+        tok = _with_actions(_object_features(obs.object_labels_init, obs.object_poses_init, obs.grasp_flags_init, ee),
+                            _motion_rows(B, motion))
+        tok = nn.relu(nn.Dense(d, name="token_fc")(tok))  # (B, Mq, 8, d)
         img = jnp.broadcast_to(img[:, None, None, :], tok.shape)
         h = nn.relu(nn.Dense(d, name="fuse_fc")(jnp.concatenate([img, tok], -1)))
         h = TransformerEncoder(self.cfg, name="transformer")(h, obs.object_valid_init[:, None, :], train)
-        return nn.Dense(A.N_FLAGS, name="out")(h)  # (B, 486, 2)
+        return _squeeze(nn.Dense(A.N_FLAGS, name="out")(h), motion)  # (B, 486, 2) or (B, 2)
 
 
 class PoseNet(nn.Module):
     """"Pose-only": object tokens only. Open loop (default): ``*_init`` arrays + ee history (56-d tokens);
-    closed loop: current true poses + last ee pose (28-d tokens). ``(obs (B,), train) -> (B, 486, 2)``."""
+    closed loop: current true poses + last ee pose (28-d tokens). ``(obs (B,), train, motion) -> (B, 486, 2)``,
+    or ``(B, 2)`` for ``motion (B,)``."""
 
     cfg: QNetConfig = QNetConfig(model="openloop_pose_net")
     closed_loop: bool = False
 
     @nn.compact
-    def __call__(self, obs: O.Observation, train: bool = False) -> jax.Array:
+    def __call__(self, obs: O.Observation, train: bool = False, motion: jax.Array | None = None) -> jax.Array:
         B = _check_obs(obs)
         if self.closed_loop:
             feat = _object_features(obs.object_labels, obs.object_poses, obs.grasp_flags, obs.ee_poses[:, -1])
@@ -185,29 +210,30 @@ class PoseNet(nn.Module):
             feat = _object_features(obs.object_labels_init, obs.object_poses_init, obs.grasp_flags_init,
                                     obs.ee_poses.reshape(B, -1))
             valid = obs.object_valid_init
-        tok = nn.relu(nn.Dense(self.cfg.d_model, name="token_fc")(_with_actions(feat)))
+        tok = nn.relu(nn.Dense(self.cfg.d_model, name="token_fc")(_with_actions(feat, _motion_rows(B, motion))))
         h = TransformerEncoder(self.cfg, name="transformer")(tok, valid[:, None, :], train)
-        return nn.Dense(A.N_FLAGS, name="out")(h)
+        return _squeeze(nn.Dense(A.N_FLAGS, name="out")(h), motion)
 
 
 class ConvNet(nn.Module):
-    """"Raw-only": [conv features 64, action 6, ee history 35] -> MLP 32-32-32 -> 2. ``(obs (B,), train)``."""
+    """"Raw-only": [conv features 64, action 6, ee history 35] -> MLP 32-32-32 -> 2.
+    ``(obs (B,), train, motion) -> (B, 486, 2)``, or ``(B, 2)`` for ``motion (B,)``."""
 
     cfg: QNetConfig = QNetConfig(model="conv_net")
 
     @nn.compact
-    def __call__(self, obs: O.Observation, train: bool = False) -> jax.Array:
+    def __call__(self, obs: O.Observation, train: bool = False, motion: jax.Array | None = None) -> jax.Array:
         del train  # no dropout in this model
         B = _check_obs(obs)
         f = ConvEncoder(name="conv")(obs.heightmap, obs.maskmap)  # (B, 64), once per state
         ee = obs.ee_poses.reshape(B, -1).astype(jnp.float32)
-        M = _motions()
-        x = jnp.concatenate([jnp.broadcast_to(f[:, None], (B, A.N_MOTIONS, f.shape[-1])),
-                             jnp.broadcast_to(M[None], (B, A.N_MOTIONS, 6)),
-                             jnp.broadcast_to(ee[:, None], (B, A.N_MOTIONS, ee.shape[-1]))], -1)  # (B, 486, 105)
+        M = _motion_rows(B, motion)
+        Mq = M.shape[1]
+        x = jnp.concatenate([jnp.broadcast_to(f[:, None], (B, Mq, f.shape[-1])), M,
+                             jnp.broadcast_to(ee[:, None], (B, Mq, ee.shape[-1]))], -1)  # (B, Mq, 105)
         for i in range(3):
             x = nn.relu(nn.Dense(self.cfg.d_model, name=f"fc{i}")(x))
-        return nn.Dense(A.N_FLAGS, name="out")(x)
+        return _squeeze(nn.Dense(A.N_FLAGS, name="out")(x), motion)
 
 
 def make_qnet(cfg: QNetConfig | str) -> nn.Module:
@@ -241,11 +267,13 @@ def init_params(model: nn.Module, key: jax.Array, obs: O.Observation | None = No
 
 
 def make_q_fn(model: nn.Module) -> Callable[..., jax.Array]:
-    """``q_fn(params, obs, key, train) -> Q (B, 486, 2)``, the form ``skills.safepicking.dqn`` takes
-    (``key`` feeds dropout when ``train``; it may be None when not training, or for a model without dropout)."""
+    """``q_fn(params, obs, key, train, motion=None) -> Q (B, 486, 2)``, or ``Q (B, 2)`` of each state's own motion
+    for ``motion (B,)`` int: the form ``skills.safepicking.dqn`` takes (``key`` feeds dropout when ``train``; it
+    may be None when not training, or for a model without dropout)."""
 
-    def q_fn(params, obs: O.Observation, key: jax.Array | None = None, train: bool = False) -> jax.Array:
+    def q_fn(params, obs: O.Observation, key: jax.Array | None = None, train: bool = False,
+             motion: jax.Array | None = None) -> jax.Array:
         rngs = {"dropout": key} if train and key is not None else {}
-        return model.apply(params, obs, train=train, rngs=rngs)
+        return model.apply(params, obs, train=train, motion=motion, rngs=rngs)
 
     return q_fn

@@ -33,8 +33,11 @@ def test_bench_safepicking_env_rows(tmp_path):
 
 def test_bench_safepicking_learner_and_eval_rows(tmp_path):
     s, rows, table = _bench(tmp_path, "tasks=[learner,eval]", "learner.variants=[conv_net]", "learner.batch_size=2",
-                            "learner.replay_capacity=8", "learner.steps=1", "eval.methods=[naive]",
-                            "eval.table_piles=10", "env.max_steps=1")
+                            "learner.replay_capacity=8", "learner.steps=1", "learner.online=[taken,all]",
+                            "eval.methods=[naive]", "eval.table_piles=10", "env.max_steps=1")
+    taken, full_q = (next(x for x in s["rows"] if x["task"] == "learner" and x["online"] == o) for o in ("taken", "all"))
+    # the same loss from the same buffer and keys, whether the online forward scores the taken motion or all of them
+    assert taken["loss"] == pytest.approx(full_q["loss"], rel=1e-3, abs=1e-5)
     ln = rows[("learner", "conv_net")]
     assert ln["updates_per_s"] == pytest.approx(1 / ln["wall_s"]) and ln["samples_per_s"] == pytest.approx(2 / ln["wall_s"])
     assert ln["replay_bytes"] < ln["replay_bytes_plain"] / 4
@@ -44,4 +47,6 @@ def test_bench_safepicking_learner_and_eval_rows(tmp_path):
     full = rows[("eval", "full table (projected)")]
     assert full["wall_s"] == pytest.approx(10 * ev["s_per_episode"])
     assert full["wall_s_all_cores"] == pytest.approx(full["wall_s"] / full["cores"])
-    assert "| learner | conv_net |" in table
+    assert "| learner | conv_net | taken |" in table and "| learner | conv_net | all |" in table
+    bad = run_script("bench_safepicking", f"out={tmp_path}", "tasks=[learner]", "learner.online=[some]", cwd=tmp_path)
+    assert bad.returncode == 2 and "learner.online: unknown or empty ['some']" in bad.stderr and "Traceback" not in bad.stderr

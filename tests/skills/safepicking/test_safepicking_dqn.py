@@ -36,8 +36,11 @@ def tiny_params(d_in, seed=0):
                               jnp.float32), shapes)
 
 
-def tiny_q_fn(params, obs, key=None, train=False):
+def _tiny_q_all(params, obs, key=None, train=False):
     return TinyQ().apply(params, obs)
+
+
+tiny_q_fn = D.gather_motion(_tiny_q_all)  # the dqn protocol's motion argument, by gathering
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -103,6 +103,28 @@ def test_jit_matches_eager():
     np.testing.assert_allclose(q_fn(params, OBS), jax.jit(q_fn)(params, OBS), atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("model", Q.MODELS)
+def test_motion_argument_scores_the_given_motion_like_the_full_forward(model):
+    """Q(obs, motion=m) (B, 2) -- the learner's online forward -- is the full forward's Q[arange(B), m] (jit), and
+    its gradient the full forward's gradient through those entries."""
+    net = Q.make_qnet(model)
+    params = Q.init_params(net, KEY, OBS)
+    q_fn = jax.jit(Q.make_q_fn(net), static_argnums=3)
+    motion = jnp.array([485, 7], jnp.int32)
+    full = np.asarray(q_fn(params, OBS, None, False))
+    one = np.asarray(q_fn(params, OBS, None, False, motion))
+    assert one.shape == (2, 2)
+    np.testing.assert_allclose(one, full[[0, 1], [485, 7]], atol=1e-5, rtol=1e-5)
+    assert np.abs(full[[0, 1], [485, 7]] - full[[0, 1], [7, 485]]).max() > 1e-6  # the motion matters
+    loss_one = lambda p: jnp.sum(Q.make_q_fn(net)(p, OBS, None, False, motion)[:, 1])  # noqa: E731
+    loss_all = lambda p: jnp.sum(Q.make_q_fn(net)(p, OBS, None, False)[jnp.arange(2), motion, 1])  # noqa: E731
+    g1, g2 = jax.jit(jax.grad(loss_one))(params), jax.jit(jax.grad(loss_all))(params)
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_allclose(a, b, atol=1e-5, rtol=1e-4)
+    with pytest.raises(ValueError, match=r"motion must be \(B,\) = \(2,\) integer indices"):
+        Q.make_q_fn(net)(params, OBS, None, False, jnp.zeros(3, jnp.int32))
+
+
 def _layer_norm(x, g, b, eps=1e-5):
     mu, var = x.mean(-1, keepdims=True), x.var(-1, keepdims=True)
     return (x - mu) / np.sqrt(var + eps) * g + b
