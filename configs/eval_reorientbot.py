@@ -30,4 +30,5 @@ class Config(config.Config):
     gif_frames: int
     workers: int
     n_resamples: int
+    bootstrap_seed: int
     compile_cache: Optional[str]

@@ -18,5 +18,6 @@ gif_tasks: 5                # first tasks per tool rendered as GIFs (gifs/{tool}
 gif_size: [240, 180]        # width, height in px of each method's tile
 gif_frames: 16              # frames per GIF, evenly spread over the executed run
 workers: 1                  # task processes (a tool's task, all its methods, per unit): 1 = in this process; N > 1 = N spawned; 0 = every CPU core (at most 16)
-n_resamples: 2000           # bootstrap resamples of the 95 % intervals
+n_resamples: 2000           # bootstrap resamples of the 95 % intervals (per method, and the paired differences)
+bootstrap_seed: 0           # seed of those resamples
 compile_cache: null         # JAX persistent compilation cache folder; null = off

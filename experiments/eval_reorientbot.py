@@ -9,7 +9,12 @@ Per tool, method and task: ``skills.reorientbot.planner.run_task`` -> ``{tool}/{
 (success_reorient, success_place, success, auc, planning_time, execution_time, trajectory_length, counts); finished
 tasks are skipped on a rerun. Summary (``summary.json``, ``tables.md``): reorientation success, placement success
 given reorientation, overall success with 95 % bootstrap intervals (``mf.stats``), and planning time, execution time
-and trajectory length (mean, median) over the tasks that both methods solved.
+and trajectory length (mean, median) over the tasks that both methods solved; and per tool (``paired`` in the
+summary, a second table) the paired differences of the first method minus each other one on the same tasks
+(``evaluate.paired``): mean reorientation and overall success differences, and over the tasks both solved the
+median per-task difference of planning time, execution time and trajectory length, each with its 95 % paired
+bootstrap interval (``n_resamples`` from ``bootstrap_seed``), the thesis' direction and a verdict (held, reversed,
+not resolved).
 GIFs (``gifs/{tool}_{seed:06d}.gif``): for the first ``gif_tasks`` tasks of each tool, every method's executed run
 of the same task, labelled with its outcome, side by side (``sim.video``: qpos every ``evaluate.GIF_EVERY`` physics
 steps, ``gif_frames`` frames of ``gif_size`` from a fixed camera over the pile, the reorientation area and the shelf; a
@@ -39,11 +44,11 @@ def main(argv=None) -> dict:
     return harness.main("eval_reorientbot", run, argv, resumable=True)
 
 
-def _ci(values, n_resamples: int) -> dict:
+def _ci(values, n_resamples: int, seed: int = 0) -> dict:
     from mf import stats
 
     v = np.asarray(values, np.float64).ravel()
-    m, lo, hi = stats.mean_interval(v, n_resamples=n_resamples)
+    m, lo, hi = stats.mean_interval(v, n_resamples=n_resamples, seed=seed)
     f = lambda x: float(x) if np.isfinite(x) else None  # noqa: E731  (no values / one value: no interval)
     return {"mean": f(m), "lo": f(lo), "hi": f(hi), "n": int(v.size)}
 
@@ -79,15 +84,15 @@ def make_tasks(cfg, tool, piles, oset, tparams, p) -> dict:
     return d
 
 
-def summarize(recs: dict, n_resamples: int) -> dict:
+def summarize(recs: dict, n_resamples: int, seed: int = 0) -> dict:
     """{method: rates with intervals} and the timings over the tasks every method solved."""
     out = {}
     for m, rs in recs.items():
         reo = [float(r["success_reorient"]) for r in rs]
         place = [float(r["success_place"]) for r in rs if r["success_reorient"]]
-        out[m] = {"tasks": len(rs), "success_reorient": _ci(reo, n_resamples),
-                  "success_place_given_reorient": _ci(place, n_resamples),
-                  "success": _ci([float(r["success"]) for r in rs], n_resamples)}
+        out[m] = {"tasks": len(rs), "success_reorient": _ci(reo, n_resamples, seed),
+                  "success_place_given_reorient": _ci(place, n_resamples, seed),
+                  "success": _ci([float(r["success"]) for r in rs], n_resamples, seed)}
     solved = set.intersection(*[{r["seed"] for r in rs if r["success"]} for rs in recs.values()]) if recs else set()
     for m, rs in recs.items():
         both = [r for r in rs if r["seed"] in solved]
@@ -164,11 +169,13 @@ def run(cfg) -> dict:
             if res.frames is not None:
                 (out / "gifs").mkdir(parents=True, exist_ok=True)
                 svideo.side_by_side_gif(res.frames, out / "gifs" / f"{res.tool}_{res.seed:06d}.gif")
+    paired = {}
     for tool in cfg.tools:
         recs = {m: [json.loads((out / tool / m / f"{seed:06d}.json").read_text()) for seed in tasks[tool]["seeds"]]
                 for m in cfg.methods}
-        s = summarize(recs, cfg.n_resamples)
-        summary["tools"][tool] = {"tasks": tasks[tool], "methods": s}
+        s = summarize(recs, cfg.n_resamples, cfg.bootstrap_seed)
+        paired[tool] = E.paired(recs, cfg.methods, cfg.n_resamples, cfg.bootstrap_seed)
+        summary["tools"][tool] = {"tasks": tasks[tool], "methods": s, "paired": paired[tool]}
         for m, v in s.items():
             med = lambda k: "-" if v[k]["median"] is None else f"{v[k]['median']:.3f}"  # noqa: E731
             lines.append(f"| {tool} | {m} | {v['tasks']} | {_fmt(v['success_reorient'])} | "
@@ -178,6 +185,9 @@ def run(cfg) -> dict:
         print(f"tool {tool}: {len(t['seeds'])} tasks from {t['scanned']} seeds, rejected {t['rejected']}", flush=True)
     summary["seconds"] = time.perf_counter() - t0
     summary["gifs"] = sorted(str(g) for g in (out / "gifs").glob("*.gif"))
+    pt = E.paired_table(paired)
+    if pt:
+        lines += ["", pt]
     sio.atomic_write_json(out / "summary.json", summary)
     (out / "tables.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

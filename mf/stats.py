@@ -7,8 +7,11 @@
   per-instance values of two methods on the same instances (e.g. ADD(-S) errors of two variants on one val set):
   each replicate resamples the instances (or whole clusters, e.g. frames) with replacement and applies the same
   resample to both, so the interval reflects the paired difference, not the two spreads.
-* :func:`auc_stat` / :func:`class_averaged_auc_stat`: statistics for it (pooled / class-averaged AUC of
-  ``mf.metrics``).
+* :func:`auc_stat` / :func:`class_averaged_auc_stat` / :func:`median_stat`: statistics for it (pooled /
+  class-averaged AUC of ``mf.metrics``; the median).
+* :func:`paired_difference`: a thesis ordering tested on paired values (the SafePicking and ReorientBot evaluations):
+  the mean difference or the median per-instance difference, its :func:`paired_bootstrap` interval and a
+  :func:`verdict` ("held" / "reversed" / "not resolved").
 
 :func:`paired_bootstrap` is hand-written (a few lines of NumPy) rather than ``scipy.stats.bootstrap``: resampling
 whole clusters (frames) for a class-averaged AUC is not one of scipy's resampling schemes.
@@ -22,7 +25,8 @@ import numpy as np
 
 from mf import metrics
 
-__all__ = ["mean_interval", "paired_bootstrap", "auc_stat", "class_averaged_auc_stat"]
+__all__ = ["mean_interval", "paired_bootstrap", "auc_stat", "class_averaged_auc_stat", "median_stat", "verdict",
+           "paired_difference"]
 
 
 def mean_interval(values, confidence: float = 0.95, n_resamples: int = 2000,
@@ -53,6 +57,11 @@ def class_averaged_auc_stat(class_ids, max_threshold: float = 0.1) -> Callable[[
     resample do not count)."""
     c = np.asarray(class_ids).reshape(-1)
     return lambda e, idx: metrics.class_averaged_auc(e[idx], c[idx], max_threshold)[0]
+
+
+def median_stat(values: np.ndarray, idx: np.ndarray) -> float:
+    """``stat(values, idx)``: the median of ``values[idx]``."""
+    return float(np.median(values[idx]))
 
 
 def paired_bootstrap(a, b, stat: Callable[[np.ndarray, np.ndarray], float] | None = None, n_boot: int = 1000,
@@ -97,3 +106,46 @@ def paired_bootstrap(a, b, stat: Callable[[np.ndarray, np.ndarray], float] | Non
     lo, hi = np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2])
     return {"estimate": float(stat(a, full) - stat(b, full)), "lo": float(lo), "hi": float(hi), "level": level,
             "n_boot": n_boot, "n": n, "p_le_0": float(np.mean(diffs <= 0))}
+
+
+def verdict(lo: float | None, hi: float | None, direction: int = 1) -> str:
+    """The verdict of a thesis ordering from the interval [lo, hi] of a difference whose sign the thesis states
+    (``direction`` +1: the difference is > 0, -1: < 0): "held" where the interval excludes 0 on the thesis' side,
+    "reversed" where it excludes 0 on the other side, "not resolved" where it contains 0 or there is none (None /
+    NaN bounds)."""
+    if direction not in (1, -1):
+        raise ValueError(f"verdict: direction must be 1 or -1, got {direction}")
+    if lo is None or hi is None or not (np.isfinite(lo) and np.isfinite(hi)):
+        return "not resolved"
+    lo, hi = (lo, hi) if direction == 1 else (-hi, -lo)
+    return "held" if lo > 0 else "reversed" if hi < 0 else "not resolved"
+
+
+def paired_difference(a, b, statistic: str = "mean", direction: int = 1, n_boot: int = 1000, seed: int = 0,
+                      level: float = 0.95) -> dict:
+    """A thesis ordering tested on paired values ``a``, ``b`` (N,) of two methods on the same N instances.
+
+    ``statistic`` "mean": mean(a) - mean(b) (the mean per-instance difference); "median": the median per-instance
+    difference, median(a_i - b_i) (not median(a) - median(b)), bootstrapped as :func:`paired_bootstrap` of the
+    differences a - b against zeros with :func:`median_stat` (stat(d, idx) - stat(0, idx) = median(d[idx])). The
+    interval: :func:`paired_bootstrap` (``n_boot`` replicates, ``seed``, ``level``); the verdict: :func:`verdict`
+    with ``direction`` (the thesis' sign of the difference). Returns ``{"n", "difference", "lo", "hi",
+    "verdict"}``: ``difference`` None for no instances, ``lo`` / ``hi`` None for fewer than two (no interval: the
+    verdict is then "not resolved")."""
+    if statistic not in ("mean", "median"):
+        raise ValueError(f"paired_difference: statistic must be 'mean' or 'median', got {statistic!r}")
+    a = np.asarray(a, np.float64).reshape(-1)
+    b = np.asarray(b, np.float64).reshape(-1)
+    if a.shape != b.shape:
+        raise ValueError(f"paired_difference: a and b must be of one length, got {a.size} and {b.size}")
+    n = a.size
+    if statistic == "median":
+        a, b, stat = a - b, np.zeros_like(a), median_stat
+    else:
+        stat = None
+    if n < 2:
+        d = None if n == 0 else float(a[0] - b[0])
+        return {"n": n, "difference": d, "lo": None, "hi": None, "verdict": verdict(None, None, direction)}
+    r = paired_bootstrap(a, b, stat, n_boot=n_boot, seed=seed, level=level)
+    return {"n": n, "difference": r["estimate"], "lo": r["lo"], "hi": r["hi"],
+            "verdict": verdict(r["lo"], r["hi"], direction)}

@@ -199,8 +199,8 @@ def thesis_claims(methods: Sequence[Method]) -> list[tuple[str, str, str]]:
 def orderings(records: Sequence[dict], methods: Sequence[Method], n_resamples: int = 2000) -> list[dict]:
     """Each thesis claim (:func:`thesis_claims`) tested on the paired piles, per metric: the mean per-pile
     difference worse - better (for "degradation": (worse with errors - worse clean) - (better with errors -
-    better clean)) with its paired 95 % bootstrap interval (``mf.stats.paired_bootstrap``); verdict "held" (the
-    interval above 0), "reversed" (below 0) or "not resolved"."""
+    better clean)) with its paired 95 % bootstrap interval and verdict (``mf.stats.paired_difference``): "held"
+    (the interval above 0), "reversed" (below 0) or "not resolved"."""
     names = [m.name for m in methods]
     ok, paired, _ = _paired(records, names)
     rows = []
@@ -217,10 +217,8 @@ def orderings(records: Sequence[dict], methods: Sequence[Method], n_resamples: i
         if len(a) < 2:
             continue
         for j, k in enumerate(METRICS):
-            d = stats.paired_bootstrap(a[:, j], b[:, j], n_boot=n_resamples)
-            verdict = "held" if d["lo"] > 0 else "reversed" if d["hi"] < 0 else "not resolved"
-            rows.append({"claim": f"{worse} > {better}", "kind": kind, "metric": k, "n": d["n"],
-                         "difference": d["estimate"], "lo": d["lo"], "hi": d["hi"], "verdict": verdict})
+            d = stats.paired_difference(a[:, j], b[:, j], n_boot=n_resamples)
+            rows.append({"claim": f"{worse} > {better}", "kind": kind, "metric": k, **d})
     return rows
 
 

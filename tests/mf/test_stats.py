@@ -1,4 +1,5 @@
-"""Paired bootstrap intervals (mf.stats): known answers (constant difference, normal mean), pairing, clusters."""
+"""Paired bootstrap intervals (mf.stats): known answers (constant difference, normal mean), pairing, clusters; the
+thesis verdicts and paired_difference (mean, median per-instance difference, fewer than two instances)."""
 
 import numpy as np
 import pytest
@@ -58,3 +59,32 @@ def test_auc_statistics_and_bad_input():
         stats.paired_bootstrap(e, e[:5])
     with pytest.raises(ValueError, match="level must be in"):
         stats.paired_bootstrap(e, e, level=1.5)
+
+
+def test_verdict_and_paired_difference():
+    assert [stats.verdict(lo, hi) for lo, hi in ((0.1, 0.3), (-0.3, -0.1), (-0.1, 0.1), (0.0, 0.2))] == [
+        "held", "reversed", "not resolved", "not resolved"]  # excludes 0: strictly
+    assert [stats.verdict(lo, hi, -1) for lo, hi in ((0.1, 0.3), (-0.3, -0.1), (-0.1, 0.1))] == [
+        "reversed", "held", "not resolved"]
+    assert stats.verdict(None, None) == stats.verdict(float("nan"), 1.0) == "not resolved"
+    with pytest.raises(ValueError, match="direction must be 1 or -1"):
+        stats.verdict(0.1, 0.2, 0)
+    a = np.array([5.0, 1.0, 2.0, 8.0, 3.0])
+    b = np.array([1.0, 2.0, 0.0, 4.0, 9.0])  # differences 4, -1, 2, 4, -6: median 2 (the medians' difference: 1)
+    d = a - b
+    assert np.median(a) - np.median(b) == 1.0
+    r = stats.paired_difference(a, b, "median", n_boot=300, seed=2)
+    rng = np.random.default_rng(2)  # the same draws as paired_bootstrap's
+    boot = [np.median(d[rng.integers(0, 5, 5)]) for _ in range(300)]
+    assert r["difference"] == np.median(d) == 2.0 and r["n"] == 5
+    assert (r["lo"], r["hi"]) == pytest.approx(tuple(np.quantile(boot, [0.025, 0.975])), abs=1e-12)
+    m = stats.paired_difference(a, b, n_boot=300, seed=2)
+    assert m["difference"] == pytest.approx(a.mean() - b.mean())
+    assert m == {**stats.paired_difference(a, b, "mean", 1, 300, 2), "verdict": stats.verdict(m["lo"], m["hi"])}
+    assert stats.paired_difference(a + 1, a, "median")["verdict"] == "held"
+    assert stats.paired_difference(a + 1, a, "median", -1)["verdict"] == "reversed"
+    assert stats.paired_difference([2.0], [0.5], "median") == {"n": 1, "difference": 1.5, "lo": None, "hi": None,
+                                                               "verdict": "not resolved"}
+    assert stats.paired_difference([], [])["difference"] is None
+    with pytest.raises(ValueError, match="statistic must be 'mean' or 'median'"):
+        stats.paired_difference(a, b, "mode")

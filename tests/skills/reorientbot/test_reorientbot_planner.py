@@ -1,7 +1,8 @@
 """ReorientBot planners: the ADD-S AUC success criterion (analytic cases), the heuristic's reorientation poses on a
 real task scene (spot, resting height, grasp-normal rule recomputed), and experiments.eval_reorientbot end to end at
-tiny size (per-task JSON, summary recomputed from them, the side-by-side GIF, resume skips finished tasks,
-workers=2 writes the serial run's files and seeded record fields (task, candidate counts), one-paragraph errors)."""
+tiny size (per-task JSON, summary and paired differences recomputed from them, the side-by-side GIF, resume skips
+finished tasks, workers=2 writes the serial run's files and seeded record fields (task, candidate counts),
+one-paragraph errors)."""
 
 import json
 import shutil
@@ -125,7 +126,19 @@ def test_eval_cli_end_to_end_resume_and_errors(work):
         got = s["tools"]["i"]["methods"][m]
         assert got["success"]["mean"] == pytest.approx(np.mean([x["success"] for x in recs[m]]))
         assert got["success_reorient"]["mean"] == pytest.approx(np.mean([x["success_reorient"] for x in recs[m]]))
-    assert (out / "tables.md").read_text().count("| i |") == 2
+    # the paired differences learned - heuristic, recomputed from the records (both methods ran the same tasks)
+    pr = s["tools"]["i"]["paired"]["learned - heuristic"]
+    assert pr["tasks"] == 2 and pr["n_resamples"] == 50
+    for k in ("success", "success_reorient"):
+        assert pr["metrics"][k]["difference"] == pytest.approx(np.mean([float(a[k]) - float(b[k]) for a, b in zip(
+            recs["learned"], recs["heuristic"])]))
+    both = [(a, b) for a, b in zip(recs["learned"], recs["heuristic"]) if a["success"] and b["success"]]
+    assert pr["both_solved"] == len(both) == pr["metrics"]["planning_time"]["n"]
+    if len(both) < 2:
+        assert pr["metrics"]["planning_time"]["lo"] is None
+    tables = (out / "tables.md").read_text()
+    assert tables.count("| i | learned |") == tables.count("| i | heuristic |") == 1
+    assert tables.count("| i | learned - heuristic |") == 5 and "## Paired differences" in tables
     # the first task's GIF: both methods' executed runs side by side, gif_frames frames of 2 x 48 by 36 px
     import imageio.v2 as imageio
 
