@@ -2,7 +2,7 @@
 # The design's run: piles.folder=<10,000 piles> piles.ids=[] (the test range 9000-9999) max_steps=5
 #   methods=[naive,heuristic,rrt_connect,fusion_net:RUN1,openloop_pose_net:RUN2,conv_net:RUN3]
 out: out/eval_safepicking   # episodes/ (JSON per episode + manifest; resumable), tables.md, summary.json, gifs/
-methods: [idle, naive, heuristic, rrt_connect]  # baselines (idle: no motion, the background); learned: VARIANT:PATH (train_safepicking run or params.npz)
+methods: [idle, naive, heuristic, rrt_connect]  # baselines (idle: no motion, the background; random: a random valid motion each step, the control); learned: VARIANT:PATH (train_safepicking run or params.npz)
 with_errors: true           # also noise scale 0.3 with miss thresholds 0.2, 0.3, 0.4, 0.5 (learned, rrt_connect)
 max_steps: 2                # motions per learned episode (as trained; design: 5)
 n_resamples: 2000           # bootstrap resamples of the 95 % intervals

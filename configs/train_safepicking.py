@@ -48,6 +48,7 @@ class Config(config.Config):
     noise: bool
     n_transitions: int
     max_rounds: int
+    max_minutes: float
     actors: int
     actor_backend: Literal["native", "batched"]
     actor_impl: Literal["warp", "jax"]

@@ -6,6 +6,8 @@ variant: fusion_net         # fusion_net (pose + heightmap) | openloop_pose_net 
 noise: false                # noise training: per episode noise scale 1 + 4u and miss threshold 0.2 + 0.8u, u ~ U(0, 1)
 n_transitions: 8            # stop once this many env transitions were collected (whole rounds)
 max_rounds: 0               # stop after this many rounds (one episode per actor each); 0 = no limit
+max_minutes: 0              # stop after the round that passes this many minutes of this call (checkpointed; rerun
+                            # the same command to go on); 0 = no limit
 actors: 2                   # episodes per round: native PickingEnv instances, or the rows of the batched env
 actor_backend: native       # native (PickingEnv, MuJoCo C, one episode after the other) | batched (BatchedPickingEnv on MJX, all at once; for a GPU)
 actor_impl: warp            # MJX implementation of the batched actors: warp (MuJoCo Warp, also runs on a CPU) | jax (MJX-JAX)

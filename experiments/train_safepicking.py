@@ -58,7 +58,7 @@ def run(cfg) -> dict:
 
     dqn_cfg = dqn.DQNConfig(**cfg.dqn.to_dict())
     tcfg = train.TrainConfig(variant=cfg.variant, noise=cfg.noise, n_transitions=cfg.n_transitions,
-                             max_rounds=cfg.max_rounds, seed=cfg.seed, ckpt_every=cfg.ckpt_every, keep=cfg.keep,
+                             max_rounds=cfg.max_rounds, max_minutes=cfg.max_minutes, seed=cfg.seed, ckpt_every=cfg.ckpt_every, keep=cfg.keep,
                              devices=cfg.devices)
     if cfg.actors < 1:
         raise ValueError(f"actors must be >= 1, got {cfg.actors}")
@@ -86,7 +86,9 @@ def run(cfg) -> dict:
     summary.update(seconds=time.perf_counter() - t0, curve=f"{cfg.out}/curve.png", config=cfg.to_dict())
     sio.atomic_write_json(f"{cfg.out}/summary.json", summary)
     print(f"{cfg.variant}: {summary['transitions']} transitions, {summary['updates']} updates, "
-          f"{summary['skipped']} skipped resets in {summary['seconds']:.1f} s -> {cfg.out}")
+          f"{summary['skipped']} skipped resets in {summary['seconds']:.1f} s -> {cfg.out}"
+          + (f" (stopped at max_minutes={cfg.max_minutes}: rerun the same command to go on)"
+             if summary["stopped_by_time"] else ""))
     return summary
 
 

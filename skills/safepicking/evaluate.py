@@ -7,7 +7,9 @@ Settings: ``clean`` (noise 0) and, for the pose-error table, noise scale 0.3 wit
 
 Methods: ``idle`` / ``naive`` / ``heuristic`` / ``rrt_connect`` (``skills.safepicking.baselines``, run from the
 reset state; ``idle`` moves nothing for ``baselines.IDLE_SECONDS``: the control whose metrics are the background,
-what the pile does by itself over an episode's duration, outside the thesis orderings)
+what the pile does by itself over an episode's duration, outside the thesis orderings), ``random`` (each step a
+uniformly random IK-valid motion, terminate with probability 0.2, forced at the last step: the DQN's exploration
+policy at epsilon 1, keyed by the pile; the control a learned policy must beat, outside the thesis orderings)
 and learned policies ``variant:path`` (a ``train_safepicking`` run folder or its ``params.npz``; greedy over the
 IK-valid motions, epsilon 0, flag forced at the last step). Learned policies and ``rrt_connect`` (which plans
 against the observation's estimated poses) run in every setting; ``naive`` and ``heuristic`` do not read the
@@ -34,19 +36,22 @@ import itertools
 from typing import Callable, Collection, Iterator, Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from mf import stats
 from sim import parallel
 from sim import video as svideo
 from skills.safepicking import baselines as bl
+from skills.safepicking import dqn
 from skills.safepicking import train as tr
 from skills.safepicking.env import PickingEnv, ResetError
 
 NOISE_SCALE = 0.3
 MISS_THRESHOLDS = (0.2, 0.3, 0.4, 0.5)
 METRICS = ("translation", "max_speed")
-BASELINES = tuple(bl.METHODS)
+RANDOM = "random"  # the exploration policy (epsilon 1) as a method
+BASELINES = tuple(bl.METHODS) + (RANDOM,)
 OBSERVING_BASELINES = ("rrt_connect",)  # baselines that use the (noisy) observation
 
 
@@ -73,7 +78,7 @@ def parse_methods(specs: Sequence[str]) -> list[Method]:
     out = []
     for s in specs:
         if s in BASELINES:
-            out.append(Method(s, s))
+            out.append(Method(s, s))  # a baseline of skills.safepicking.baselines, or random
         elif ":" in s and s.split(":", 1)[0] in tr.VARIANTS:
             variant, path = s.split(":", 1)
             out.append(Method(variant if variant not in [m.name for m in out] else f"{variant}@{path}", "learned",
@@ -94,13 +99,36 @@ def runs_in(method: Method, setting: str) -> bool:
 FrameRecorder = svideo.FrameRecorder  # qpos every few physics steps, for the GIFs (sim.video)
 
 
-def run_learned(env: PickingEnv, state, obs, policy: Callable, max_steps: int) -> dict:
-    """Greedy rollout from a reset state -> {metrics, extracted, steps, return, ik_failed}."""
+@functools.cache
+def random_policy() -> Callable:
+    """``policy(key, obs, valid, last_step, eps)`` of ``random``: ``dqn.select_action`` at epsilon 1 (a uniformly
+    random valid motion, terminate with probability ``DQNConfig.explore_terminate_prob``, forced at the last step);
+    ``obs`` and ``eps`` are not used."""
+    cfg = dqn.DQNConfig()
+
+    @jax.jit
+    def act(key, valid, last):
+        q = jnp.zeros((1,) + valid.shape + (2,), jnp.float32)
+        m, f = dqn.select_action(key, q, valid[None], last[None], 1.0, cfg)
+        return m[0], f[0]
+
+    def policy(key, obs, valid, last_step, eps):
+        m, f = act(key, jnp.asarray(valid), jnp.asarray(bool(last_step)))
+        return int(m), int(f)
+
+    return policy
+
+
+def run_learned(env: PickingEnv, state, obs, policy: Callable, max_steps: int, key: jax.Array | None = None,
+                eps: float = 0.0) -> dict:
+    """Rollout of ``policy`` from a reset state -> {metrics, extracted, steps, return, ik_failed}: greedy by default
+    (epsilon 0); step t draws with ``fold_in(key, t)`` (default key 0)."""
+    key = jax.random.PRNGKey(0) if key is None else key
     ret, info, n = 0.0, {}, 0
     done = False
     while not done:
         valid = env.valid_motions(state)
-        m, f = policy(jax.random.PRNGKey(0), obs, valid, state.step + 1 >= max_steps, 0.0)
+        m, f = policy(jax.random.fold_in(key, n), obs, valid, state.step + 1 >= max_steps, eps)
         state, obs, r, done, info = env.step(state, m, f)
         ret, n = ret + r, n + 1
     return {"metrics": info["metrics"], "extracted": bool(info["extracted"]), "steps": n, "return": ret,
@@ -122,6 +150,8 @@ def run_episode(env: PickingEnv, pile, method: Method, noise: float, miss: float
             recorder.qpos.append(env.data.qpos.copy())
         if method.kind == "learned":
             out = run_learned(env, state, obs, policy, max_steps)
+        elif method.kind == RANDOM:
+            out = run_learned(env, state, obs, random_policy(), max_steps, jax.random.PRNGKey(int(pile.index)), 1.0)
         else:
             res = bl.METHODS[method.kind](env, state)
             out = {"metrics": res["metrics"], "extracted": bool(res["extracted"]), "reached": bool(res["reached"]),
@@ -181,7 +211,8 @@ def thesis_claims(methods: Sequence[Method]) -> list[tuple[str, str, str]]:
     """The thesis' orderings among ``methods`` as (kind, worse, better): kind "clean" / "with errors" (``worse``
     disturbs the pile more than ``better``) or "degradation" (``worse`` loses more from clean to with errors).
     Methods: naive > heuristic > rrt_connect > each learned policy; observation ablation: Pose+Raw (fusion_net)
-    ahead of Pose-only and Raw-only, clean and with errors, and degrading least."""
+    ahead of Pose-only and Raw-only, clean and with errors, and degrading least. With ``random`` evaluated, our
+    control (not the thesis'): random > each learned policy (clean)."""
     names = [m.name for m in methods]
     base = [b for b in ("naive", "heuristic", "rrt_connect") if b in names]
     learned = [m for m in methods if m.kind == "learned"]
@@ -193,6 +224,8 @@ def thesis_claims(methods: Sequence[Method]) -> list[tuple[str, str, str]]:
     for f in [m for m in learned if m.variant == "fusion_net"]:
         for o in [m for m in learned if m.variant != "fusion_net"]:
             out += [("clean", o.name, f.name), ("with errors", o.name, f.name), ("degradation", o.name, f.name)]
+    if RANDOM in names:
+        out += [("clean", RANDOM, m.name) for m in learned]
     return out
 
 

@@ -35,6 +35,7 @@ import dataclasses
 import functools
 import json
 import pathlib
+import time
 from typing import Any, Callable, Sequence
 
 import flax
@@ -62,7 +63,9 @@ def check_variant(variant: str) -> str:
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """variant: Q network; noise: noise training; n_transitions: stop after this many env transitions (rounds are
-    whole, so a few more may be collected); max_rounds: stop after this many rounds (0 = no limit); seed;
+    whole, so a few more may be collected); max_rounds: stop after this many rounds (0 = no limit); max_minutes:
+    stop after the round that passes this many minutes of this call (0 = no limit; a checkpoint is written at the
+    stop, so a long run goes on over several calls of a bounded length, like ``train_posenet``'s); seed;
     ckpt_every: rounds between checkpoints; keep: checkpoints kept; devices: local devices of the data-parallel
     learner step (N: the first N, the DQN batch divisible by N; 0: the most of this process's devices that divide
     the batch)."""
@@ -71,6 +74,7 @@ class TrainConfig:
     noise: bool = False
     n_transitions: int = 48
     max_rounds: int = 0
+    max_minutes: float = 0.0
     seed: int = 0
     ckpt_every: int = 1
     keep: int = 10
@@ -78,8 +82,9 @@ class TrainConfig:
 
     def __post_init__(self):
         check_variant(self.variant)
-        if self.n_transitions < 1 or self.ckpt_every < 1 or self.keep < 1 or self.max_rounds < 0 or self.devices < 0:
-            raise ValueError("n_transitions, ckpt_every and keep must be >= 1, max_rounds and devices >= 0")
+        if (self.n_transitions < 1 or self.ckpt_every < 1 or self.keep < 1 or self.max_rounds < 0 or self.devices < 0
+                or not self.max_minutes >= 0):
+            raise ValueError("n_transitions, ckpt_every and keep must be >= 1, max_rounds, max_minutes and devices >= 0")
 
 
 def learner_devices(count: int, batch_size: int) -> int:
@@ -257,6 +262,8 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
     bar = sio.progress(total=cfg.n_transitions, initial=min(carry.count("transitions"), cfg.n_transitions),
                        desc=f"train {cfg.variant}", unit="tr", disable=not progress)
     last_metrics: dict = {}
+    t_start = time.monotonic()
+    out_of_time = lambda: cfg.max_minutes and time.monotonic() - t_start >= 60.0 * cfg.max_minutes  # noqa: E731
     try:
         with L.JsonlLogger(log_path) as log:
             while (carry.count("transitions") < cfg.n_transitions and carry.count("updates") < dqn_cfg.max_iterations
@@ -289,6 +296,8 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
                 bar.update(min(n_new, max(0, cfg.n_transitions - bar.n)))
                 if int(carry.step) % cfg.ckpt_every == 0:
                     ckpt.save(carry, extra=dict(zip(COUNTERS, counters.tolist())))
+                if out_of_time():
+                    break
             if ckpt.latest_step() != int(carry.step):
                 ckpt.save(carry, extra={k: carry.count(k) for k in COUNTERS})
     finally:
@@ -297,7 +306,8 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
     L.save_params_npz(out / "params.npz", carry.learner.params, meta)
     return {"rounds": int(carry.step), **{k: carry.count(k) for k in COUNTERS}, "devices": n_dev, "metrics": last_metrics,
             "checkpoints": str(out / "checkpoints"), "params": str(out / "params.npz"), "log": str(log_path),
-            "resumed_from": None if restored is None else int(restored[1].get("transitions", 0))}
+            "resumed_from": None if restored is None else int(restored[1].get("transitions", 0)),
+            "stopped_by_time": bool(out_of_time()) and carry.count("transitions") < cfg.n_transitions}
 
 
 def _mean(infos: list, key: str):

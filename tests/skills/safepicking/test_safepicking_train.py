@@ -1,6 +1,7 @@
 """SafePicking training and evaluation: the CLIs end to end on tiny real piles, exact resume, learning on a synthetic
 one-step task through the same loop and learner, user errors, the bootstrap interval."""
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -113,6 +114,35 @@ def test_resume_after_kill_is_exact(tmp_path):
     assert rounds == [0, 1, 2, 3]
 
 
+def test_max_minutes_stops_after_a_round_and_the_rerun_goes_on(tmp_path):
+    tcfg = tr.TrainConfig(variant="conv_net", n_transitions=6, max_minutes=1e-9, keep=2)
+    first = BanditActors()
+    s1 = tr.train(tcfg, BANDIT, first, tmp_path / "run", progress=False)
+    assert first.writes == [0, 1] and s1["rounds"] == 1 and s1["stopped_by_time"]  # one round, then out of time
+    again = BanditActors()
+    s2 = tr.train(tcfg, BANDIT, again, tmp_path / "run", progress=False)
+    assert again.writes == [2, 3] and s2["rounds"] == 2 and s2["resumed_from"] == 2 and s2["stopped_by_time"]
+    s3 = tr.train(dataclasses.replace(tcfg, max_minutes=0.0), BANDIT, BanditActors(), tmp_path / "run", progress=False)
+    assert s3["transitions"] == 6 and s3["rounds"] == 3 and not s3["stopped_by_time"]
+    with pytest.raises(ValueError, match="max_minutes and devices >= 0"):
+        tr.TrainConfig(max_minutes=-1.0)
+
+
+def test_random_policy_is_uniform_over_valid_motions():
+    policy = ev.random_policy()
+    valid = np.zeros(act.N_MOTIONS, bool)
+    valid[[3, 100, 485]] = True
+    draws = [policy(jax.random.PRNGKey(i), None, valid, False, 0.0) for i in range(600)]
+    motions, flags = np.array([d[0] for d in draws]), np.array([d[1] for d in draws])
+    assert set(motions.tolist()) == {3, 100, 485}
+    np.testing.assert_allclose(np.bincount(motions, minlength=486)[[3, 100, 485]] / 600, 1 / 3, atol=0.07)
+    assert flags.mean() == pytest.approx(0.2, abs=0.05)
+    assert all(policy(jax.random.PRNGKey(i), None, valid, True, 0.0)[1] == 1 for i in range(20))  # last step
+    assert policy(jax.random.PRNGKey(5), None, valid, False, 0.0) == policy(jax.random.PRNGKey(5), None, valid, False, 0.0)
+    assert [m.kind for m in ev.parse_methods(["random", "naive"])] == ["random", "naive"]
+    assert not ev.runs_in(ev.Method("random", "random"), "noise 0.3, miss 0.2")
+
+
 def test_bootstrap_interval_known_answers():
     # two values: resampled means are 0, 0.5, 1 with probabilities 1/4, 1/2, 1/4 -> 2.5/97.5 % percentiles 0 and 1
     m, lo, hi = ev.bootstrap_ci([0.0, 1.0], n_resamples=4000)
@@ -199,12 +229,12 @@ def test_train_cli_tiny_end_to_end(trained_run):
 def test_eval_cli_tiny_end_to_end(trained_run, tmp_path):
     run, _ = trained_run
     out = tmp_path / "eval"
-    argv = [f"out={out}", f"methods=[naive,conv_net:{run}]", "max_steps=1", f"piles.folder={run / 'piles'}",
+    argv = [f"out={out}", f"methods=[naive,random,conv_net:{run}]", "max_steps=1", f"piles.folder={run / 'piles'}",
             "n_resamples=200", "gif_frames=3"]
     res = eval_safepicking.main(argv)
     recs = [json.loads(p.read_text()) for p in sorted((out / "episodes").glob("0*.json"))]
     piles = sorted({r["pile"] for r in recs})
-    assert len(recs) == len(piles) * 6  # naive clean + learned in 5 settings, every pile
+    assert len(recs) == len(piles) * 7  # naive and random clean + learned in 5 settings, every pile
     done = [r for r in recs if not r["skipped"]]
     assert len(res["skipped"]) + len(res["piles"]) == len(piles) and res["piles"]
     for row in res["rows"]:  # independent recomputation of every reported mean
@@ -219,15 +249,19 @@ def test_eval_cli_tiny_end_to_end(trained_run, tmp_path):
     for p in res["piles"]:
         assert len({r["target"] for r in done if r["pile"] == p}) == 1
     assert (out / "tables.md").read_text().count("| conv_net |") == 4  # both settings in both tables
-    for o in res["orderings"]:  # naive > conv_net (clean), recomputed from the episodes
-        assert o["claim"] == "naive > conv_net" and o["kind"] == "clean" and o["n"] == len(res["piles"])
+    claims = sorted({o["claim"] for o in res["orderings"]})  # none with fewer than 2 paired piles
+    assert claims == (["naive > conv_net", "random > conv_net"] if len(res["piles"]) >= 2 else [])
+    for o in res["orderings"]:  # naive > conv_net and the control random > conv_net (clean), recomputed
+        assert o["kind"] == "clean" and o["n"] == len(res["piles"])
+        worse = o["claim"].split(" > ")[0]
         m = {(r["pile"], r["method"]): r[o["metric"]] for r in done if r["noise_scale"] == 0}
-        assert o["difference"] == pytest.approx(np.mean([m[p, "naive"] - m[p, "conv_net"] for p in res["piles"]]))
+        assert o["difference"] == pytest.approx(np.mean([m[p, worse] - m[p, "conv_net"] for p in res["piles"]]))
+    assert all(r["steps"] == 1 for r in done if r["method"] == "random")  # max_steps=1: the flag forced at once
     assert len(res["gifs"]) == 1
     import imageio.v2 as imageio
 
     frames = imageio.mimread(res["gifs"][0])
-    assert frames[0].shape[:2] == (120, 320)  # two 160 x 120 tiles
+    assert frames[0].shape[:2] == (120, 480)  # three 160 x 120 tiles (naive, random, conv_net)
     n_files = len(list((out / "episodes").glob("*.json")))
     eval_safepicking.main(argv)  # resume: nothing new written
     assert len(list((out / "episodes").glob("*.json"))) == n_files
