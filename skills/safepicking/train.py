@@ -315,9 +315,19 @@ def _mean(infos: list, key: str):
     return float(np.mean(v)) if v else None
 
 
+def running_mean(y: np.ndarray, w: int) -> np.ndarray:
+    """Trailing running mean of ``y`` (n,) over the last ``w`` values (fewer at the start) -> (n,)."""
+    y = np.asarray(y, float)
+    c = np.concatenate([[0.0], np.cumsum(y)])
+    i = np.arange(1, len(y) + 1)
+    lo = np.maximum(i - int(w), 0)
+    return (c[i] - c[lo]) / (i - lo)
+
+
 def plot_curve(log_path, png_path, size: tuple[int, int] = (640, 240)) -> None:
     """Training curve PNG from ``metrics.jsonl``: mean episode return (left) and TD loss (right) against env
-    transitions (OpenCV drawing: matplotlib is not a dependency)."""
+    transitions, each round's value in a light line and their running mean (:func:`running_mean`, a window of
+    about a 25th of the rounds) in a dark one (OpenCV drawing: matplotlib is not a dependency)."""
     import cv2
 
     rows = [json.loads(l) for l in pathlib.Path(log_path).read_text().splitlines() if l.strip()]
@@ -338,10 +348,22 @@ def plot_curve(log_path, png_path, size: tuple[int, int] = (640, 240)) -> None:
         for v, yy in ((lo, y1), (hi, y0 + 8)):
             cv2.putText(img, f"{v:.3g}", (x0 - 38, yy), cv2.FONT_HERSHEY_SIMPLEX, 0.3, (0, 0, 0), 1)
         xr = max(x.max() - x.min(), 1.0)
-        pts = np.stack([x0 + (x[ok] - x.min()) / xr * (x1 - x0), y1 - (y[ok] - lo) / (hi - lo) * (y1 - y0)], 1)
-        cv2.polylines(img, [pts.astype(np.int32)], False, (200, 80, 0), 1, cv2.LINE_AA)
-        for p in pts.astype(np.int32):
-            cv2.circle(img, tuple(int(c) for c in p), 2, (200, 80, 0), -1)
+
+        def to_px(yv):
+            return np.stack([x0 + (x[ok] - x.min()) / xr * (x1 - x0), y1 - (yv - lo) / (hi - lo) * (y1 - y0)],
+                            1).astype(np.int32)
+
+        pts = to_px(y[ok])
+        few = len(pts) < 100
+        cv2.polylines(img, [pts], False, (200, 80, 0) if few else (235, 200, 170), 1, cv2.LINE_AA)
+        if few:
+            for p in pts:
+                cv2.circle(img, tuple(int(c) for c in p), 2, (200, 80, 0), -1)
+        w = max(1, int(ok.sum()) // 25)
+        if w > 1:
+            cv2.polylines(img, [to_px(running_mean(y[ok], w))], False, (140, 40, 0), 2, cv2.LINE_AA)
+            cv2.putText(img, f"running mean of {w} rounds", (x1 - 150, y0 + 12), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
+                        (140, 40, 0), 1)
     png_path = pathlib.Path(png_path)
     png_path.parent.mkdir(parents=True, exist_ok=True)
     ok, buf = cv2.imencode(".png", img)

@@ -143,6 +143,13 @@ def test_random_policy_is_uniform_over_valid_motions():
     assert not ev.runs_in(ev.Method("random", "random"), "noise 0.3, miss 0.2")
 
 
+def test_running_mean_against_a_loop():
+    y = np.random.default_rng(3).normal(size=37)
+    for w in (1, 4, 37, 50):
+        want = [y[max(0, i + 1 - w):i + 1].mean() for i in range(len(y))]
+        np.testing.assert_allclose(tr.running_mean(y, w), want, rtol=1e-12, atol=1e-12)
+
+
 def test_bootstrap_interval_known_answers():
     # two values: resampled means are 0, 0.5, 1 with probabilities 1/4, 1/2, 1/4 -> 2.5/97.5 % percentiles 0 and 1
     m, lo, hi = ev.bootstrap_ci([0.0, 1.0], n_resamples=4000)
