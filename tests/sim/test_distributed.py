@@ -410,7 +410,7 @@ class TinyQ(nn.Module):
         if train:  # dropout: the same random bits whatever the batch layout
             h = jnp.where(jax.random.bernoulli(key, 0.9, h.shape), h / 0.9, 0.0)
         return nn.Dense(M * 2)(h).reshape(x.shape[0], M, 2)
-q_fn = lambda p, obs, key=None, train=False: TinyQ().apply(p, obs, key, train)
+q_fn = D.gather_motion(lambda p, obs, key=None, train=False: TinyQ().apply(p, obs, key, train))
 cfg = D.DQNConfig(batch_size=16, replay_capacity=64)
 ks = jax.random.split(jax.random.key(5), 4)
 n = 40
