@@ -263,7 +263,7 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
                        desc=f"train {cfg.variant}", unit="tr", disable=not progress)
     last_metrics: dict = {}
     t_start = time.monotonic()
-    out_of_time = lambda: cfg.max_minutes and time.monotonic() - t_start >= 60.0 * cfg.max_minutes  # noqa: E731
+    stopped_by_time = False
     try:
         with L.JsonlLogger(log_path) as log:
             while (carry.count("transitions") < cfg.n_transitions and carry.count("updates") < dqn_cfg.max_iterations
@@ -296,7 +296,8 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
                 bar.update(min(n_new, max(0, cfg.n_transitions - bar.n)))
                 if int(carry.step) % cfg.ckpt_every == 0:
                     ckpt.save(carry, extra=dict(zip(COUNTERS, counters.tolist())))
-                if out_of_time():
+                if cfg.max_minutes and time.monotonic() - t_start >= 60.0 * cfg.max_minutes:
+                    stopped_by_time = carry.count("transitions") < cfg.n_transitions
                     break
             if ckpt.latest_step() != int(carry.step):
                 ckpt.save(carry, extra={k: carry.count(k) for k in COUNTERS})
@@ -307,7 +308,7 @@ def train(cfg: TrainConfig, dqn_cfg: dqn.DQNConfig, actors, out_dir, progress: b
     return {"rounds": int(carry.step), **{k: carry.count(k) for k in COUNTERS}, "devices": n_dev, "metrics": last_metrics,
             "checkpoints": str(out / "checkpoints"), "params": str(out / "params.npz"), "log": str(log_path),
             "resumed_from": None if restored is None else int(restored[1].get("transitions", 0)),
-            "stopped_by_time": bool(out_of_time()) and carry.count("transitions") < cfg.n_transitions}
+            "stopped_by_time": stopped_by_time}
 
 
 def _mean(infos: list, key: str):
