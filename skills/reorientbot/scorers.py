@@ -9,7 +9,9 @@ Architecture (authors' design, ``pickable_train.py`` / ``reorientable_train.py``
   heightmap feature (64); target class one-hot (7, order ``CLASS_IDS`` = [2, 3, 5, 11, 12, 15, 16]); target's
   initial pose (7: world xyz + quaternion); per query the grasp (6: grasp point in the object frame and the point
   1 m along the tool's z axis in the object frame, :func:`grasp_input`); per query the reorient pose (7).
-* MLP 91 -> 128 -> 128 -> 128 with ReLU.
+* MLP 91 -> 128 -> 128 -> 128 with ReLU (the first layer as :class:`SplitDense`: the same parameters as a Dense
+  over the concatenation, applied to the parts before they are broadcast, so that N poses x G grasps cost an
+  (N + G)-row product there).
 * Pose model ("pickable" in the authors' code): Linear -> 1 logit; probability that a goal grasp is executable after
   the object settles at the reorient pose; binary cross-entropy.
 * Waypoint model ("reorientable"): Linear -> 3 logits (graspable, placable, reorientable), binary cross-entropy, and
@@ -88,12 +90,37 @@ class HeightmapEncoder(nn.Module):
         return jnp.mean(x, axis=(1, 2))
 
 
+class SplitDense(nn.Module):
+    """``nn.Dense`` over the concatenation of ``parts``, computed without building it.
+
+    ``SplitDense(f)(parts)`` equals ``nn.Dense(f)(concatenate(broadcast(parts), -1))`` and has the same parameters
+    (``kernel`` (sum of the parts' widths, f), ``bias`` (f,), flax's default initializers), so checkpoints of either
+    load in the other. Each part is multiplied by its rows of the kernel at its own shape and the products are summed
+    with broadcasting: in scoring, N poses x G grasps, the (N, G, 91) input is never built and the matrix product
+    runs on N + G rows instead of N x G (written by hand because flax has no broadcasting Dense over split inputs).
+    parts: arrays (..., d_i) whose leading shapes broadcast -> (broadcast shape, f)."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, parts):
+        dims = [x.shape[-1] for x in parts]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (sum(dims), self.features), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
+        y, start = bias, 0
+        for x, d in zip(parts, dims):
+            y = y + jnp.dot(x, kernel[start:start + d])
+            start += d
+        return y
+
+
 class _Scorer(nn.Module):
     """Encoder + MLP trunk; ``encode`` and ``head`` can be applied separately (``method=``) for batched scoring."""
 
     def setup(self):
         self.encoder = HeightmapEncoder()
-        self.mlp = [nn.Dense(w, name=f"fc{i}") for i, w in enumerate(MLP_WIDTHS)]
+        self.fc0 = SplitDense(MLP_WIDTHS[0])
+        self.mlp = [nn.Dense(w, name=f"fc{i}") for i, w in enumerate(MLP_WIDTHS) if i > 0]
 
     def encode(self, heightmap):
         return self.encoder(heightmap)
@@ -106,7 +133,8 @@ class _Scorer(nn.Module):
             if x.shape[-1] != d:
                 raise ValueError(f"{n} must have last dimension {d}, got shape {x.shape}")
         shape = jnp.broadcast_shapes(*(x.shape[:-1] for x in parts))
-        h = jnp.concatenate([jnp.broadcast_to(x, (*shape, x.shape[-1])) for x in parts], -1)
+        h = nn.relu(self.fc0(parts))  # the first layer on the parts (SplitDense): no (..., 91) concatenation
+        h = jnp.broadcast_to(h, (*shape, h.shape[-1]))
         for layer in self.mlp:
             h = nn.relu(layer(h))
         return h

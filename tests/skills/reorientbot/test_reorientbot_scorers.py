@@ -1,5 +1,6 @@
 """ReorientBot pose / waypoint models: shapes, parameter counts, losses, batched scoring, a training step, jit."""
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -136,6 +137,44 @@ def test_training_step_lowers_loss(pose_params, wp_params):
         assert float(l1) < float(l0)
 
 
+def _mlp_on_concatenation(params, feat, cls, init, grasp, pose):
+    """The trunk + pose head recomputed in numpy on the explicit (B, 91) concatenation (float64)."""
+    p = {k: {n: np.asarray(v, np.float64) for n, v in d.items()} for k, d in params["params"].items() if k != "encoder"}
+    h = np.concatenate([np.asarray(x, np.float64) for x in (feat, cls, init, grasp, pose)], -1)
+    for i in range(len(sc.MLP_WIDTHS)):
+        h = np.maximum(h @ p[f"fc{i}"]["kernel"] + p[f"fc{i}"]["bias"], 0.0)
+    return (h @ p["out"]["kernel"] + p["out"]["bias"])[..., 0]
+
+
+def test_split_first_layer_equals_dense_on_concatenation(pose_params):
+    """SplitDense (the first layer applied to the parts before broadcasting) = a Dense over the concatenation, with
+    the same parameter tree as nn.Dense; and the broadcast N x G head = the per-pair concatenated MLP."""
+    rng = np.random.default_rng(3)
+    parts = [jnp.asarray(rng.normal(size=s), jnp.float32) for s in ((5, 1, 4), (1, 3, 2), (3,))]
+    params = sc.SplitDense(6).init(jax.random.key(0), parts)
+    dense = nn.Dense(6).init(jax.random.key(0), jnp.zeros((1, 9)))
+    assert jax.tree_util.tree_structure(params) == jax.tree_util.tree_structure(dense)
+    assert params["params"]["kernel"].shape == (9, 6) and params["params"]["bias"].shape == (6,)
+    y = sc.SplitDense(6).apply(params, parts)
+    cat = np.concatenate([np.broadcast_to(np.asarray(x), (5, 3, x.shape[-1])) for x in parts], -1)
+    ref = nn.Dense(6).apply(params, jnp.asarray(cat))
+    assert y.shape == (5, 3, 6)
+    np.testing.assert_allclose(np.asarray(y), np.asarray(ref), rtol=1e-5, atol=1e-6)
+
+    hm, cls, init, _, _ = _batch(9, b=1)
+    feat = ENCODE(pose_params, hm)[0]
+    N, G = 11, 4
+    grasps = jnp.asarray(rng.normal(0, 0.05, (G, 6)), jnp.float32)
+    poses = jnp.asarray(rng.normal(0.5, 0.2, (N, 7)), jnp.float32)
+    logit = sc.PoseModel().apply(pose_params, feat, cls[0], init[0], grasps[None], poses[:, None],
+                                 method=sc.PoseModel.head)
+    assert logit.shape == (N, G)
+    b = lambda x, d: np.broadcast_to(np.asarray(x), (N, G, d))
+    ref = _mlp_on_concatenation(pose_params, b(feat, 64), b(cls[0], 7), b(init[0], 7), b(grasps[None], 6),
+                                b(poses[:, None], 7))
+    np.testing.assert_allclose(np.asarray(logit), ref, rtol=1e-4, atol=1e-5)
+
+
 def test_jit_matches_eager(wp_params):
     x = _batch(5)
     f = lambda p, *a: sc.WaypointModel().apply(p, *a)
@@ -191,3 +230,18 @@ def test_select_poses():
     idx, mask = SELECT(scores, jax.random.key(1), min_count=100, max_count=60, valid=valid)
     sel = np.asarray(idx)[np.asarray(mask)]
     assert len(sel) == 60 and sel.min() >= 10 and sel.max() < 130 and len(set(sel)) == 60
+
+
+def test_stored_scorers_load_into_the_split_first_layer():
+    """The scorers a results table used (saved before the first layer was split) load into the current models and
+    give the logits of the concatenated MLP."""
+    import pathlib
+
+    from skills.reorientbot import train as T
+
+    folder = pathlib.Path(__file__).parents[3] / "experiments/results/2026-12-18_cpu/reorientbot_learned_i/scorers"
+    params = T.load_scorer_params(folder / "pose_params.npz", "pose", "i")
+    x = _batch(4)
+    feat = ENCODE(params, x[0])
+    np.testing.assert_allclose(np.asarray(POSE(params, *x)), _mlp_on_concatenation(params, feat, *x[1:]),
+                               rtol=1e-4, atol=1e-4)
