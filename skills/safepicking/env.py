@@ -130,6 +130,7 @@ class EnvConfig:
     range_fraction: float = 0.96  # joint ranges used by IK
     noise_scale: float = 0.0  # pose noise of the *_init arrays (observation.detect)
     miss_threshold: float = 0.0
+    model_cache: int = 2  # pile models kept (LRU by class tuple; each ~100 MB with its renderer): piles rarely repeat one
 
     def scene_options(self, **kw) -> scn.SceneOptions:
         """The physics options of the episode scene (timestep, noslip; ``kw``: more SceneOptions fields)."""
@@ -139,6 +140,8 @@ class EnvConfig:
         lo, hi = self.visibility_range
         if not 0 <= lo < hi <= 1:
             raise ValueError(f"visibility_range must satisfy 0 <= lo < hi <= 1, got {self.visibility_range}")
+        if self.model_cache < 1:
+            raise ValueError(f"model_cache must be >= 1 (pile models kept), got {self.model_cache}")
         if self.rest_seconds < 0 or not (self.rest_translation > 0 and self.rest_rotation_deg > 0):
             raise ValueError(f"rest_seconds must be >= 0 s (0: no at-rest check), rest_translation > 0 m and "
                              f"rest_rotation_deg > 0 deg; got {self.rest_seconds}, {self.rest_translation}, "
@@ -223,8 +226,15 @@ class PickingEnv:
 
     # -- models ------------------------------------------------------------------------------------------
     def _load(self, class_ids: tuple) -> None:
-        """Make the model of a pile with these classes (slot order) current (cached per class tuple)."""
-        if class_ids not in self._models:
+        """Make the model of a pile with these classes (slot order) current: cached per class tuple, the
+        ``cfg.model_cache`` most recently used kept (an evicted model's renderer is closed). Eight slots of seven
+        classes give 7^8 tuples, so a pile set hardly ever repeats one: an unbounded cache grew by about 95 MB per
+        pile (a 600-pile evaluation swapped a 24 GB machine)."""
+        if class_ids in self._models:
+            self._models[class_ids] = self._models.pop(class_ids)  # most recently used last
+        else:
+            while len(self._models) >= self.cfg.model_cache:
+                self._models.pop(next(iter(self._models)))[-1].close()
             classes = [self.object_set.by_id(int(c)) for c in class_ids]
             spec, slot_ids = scn.scene_spec(classes, options=self.cfg.scene_options(offscreen=(640, 480)))
             rb.add_robot(spec, tool="i")

@@ -341,3 +341,34 @@ def test_rrt_connect_plans_against_estimated_poses(env, episode):
         assert att is None and not on[state.target]
     finally:
         env.cfg = cfg0
+
+
+def test_pile_models_cached_least_recently_used(oset, env, pile_set):
+    """At most ``model_cache`` pile models are kept, least recently used evicted first, with the evicted one's GL
+    context freed; an evicted model is rebuilt on use (piles of 8 from 7 classes hardly ever repeat a class tuple:
+    an unbounded cache grew by ~95 MB per pile)."""
+    tuples = {}
+    for p in pile_set.values():
+        tuples.setdefault(tuple(int(c) for c in p.class_ids), p)
+    assert len(tuples) >= 2
+    (t0, p0), (t1, p1) = list(tuples.items())[:2]
+    e = E.PickingEnv(oset, cfg=dataclasses.replace(env.cfg, model_cache=1))
+    try:
+        e._load(t0)
+        r0 = e.renderer
+        assert r0._ctx is not None
+        e._load(t1)
+        assert list(e._models) == [t1] and r0._ctx is None  # evicted: its GL context freed
+        e._load(t0)
+        assert list(e._models) == [t0] and e.renderer is not r0
+        e2 = E.PickingEnv(oset, cfg=dataclasses.replace(env.cfg, model_cache=2))
+        try:
+            for t in (t0, t1, t0):
+                e2._load(t)
+            assert list(e2._models) == [t1, t0]  # most recently used last
+        finally:
+            e2.close()
+    finally:
+        e.close()
+    with pytest.raises(ValueError, match="model_cache"):
+        E.EnvConfig(model_cache=0)
