@@ -16,6 +16,7 @@ class Config(config.Config):
     with_errors: bool
     max_steps: int
     n_resamples: int
+    table_piles: int
     gif_episodes: int
     gif_size: list[int]
     gif_frames: int

@@ -6,6 +6,7 @@ methods: [idle, naive, heuristic, rrt_connect]  # baselines (idle: no motion, th
 with_errors: true           # also noise scale 0.3 with miss thresholds 0.2, 0.3, 0.4, 0.5 (learned, rrt_connect)
 max_steps: 2                # motions per learned episode (as trained; design: 5)
 n_resamples: 2000           # bootstrap resamples of the 95 % intervals
+table_piles: 0              # tables over the first this many paired piles by id (the design's: 600 valid in every setting); 0 = all
 gif_episodes: 1             # GIFs (every method side by side, clean) of the first this many piles that reset
 gif_size: [160, 120]        # px (W, H) per method tile
 gif_frames: 8               # frames per GIF

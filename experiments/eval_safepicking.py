@@ -6,7 +6,8 @@ and with pose errors (noise 0.3, miss 0.2-0.5); piles with no valid target are s
 ``out``: ``episodes/`` (one JSON per episode, resumable: rerunning skips finished ones), ``tables.md`` (methods
 table and observation-ablation table: mean [95 % bootstrap interval] of translation (m) and max_speed (m/s); the
 thesis orderings, each a paired bootstrap interval of the per-pile difference with a verdict; the skipped piles
-by reason, e.g. PileNotAtRest), ``idle`` (in the default methods) gives the background,
+by reason, e.g. PileNotAtRest; ``table_piles`` > 0: the tables over the first this many paired piles by id, as the
+design's, which takes the first 600 scene ids valid in every configuration), ``idle`` (in the default methods) gives the background,
 ``summary.json`` and ``gifs/pile_<id>.gif`` (the methods side by side; of the first ``gif_episodes`` piles in
 id order that reset, whatever ``workers``).
 
@@ -55,6 +56,9 @@ def run(cfg) -> dict:
 
     if cfg.max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {cfg.max_steps}")
+    if cfg.table_piles < 0:
+        raise ValueError(f"table_piles must be >= 0 (0 = every paired pile; the design's tables: 600), got "
+                         f"{cfg.table_piles}")
     methods = ev.parse_methods(cfg.methods)
     ev.n_workers(cfg.workers, 1)  # bad values fail before any work
     t0 = time.perf_counter()
@@ -79,19 +83,23 @@ def run(cfg) -> dict:
             bar.update(int(r.first))
     records = [json.loads((out / "episodes" / f"{k}.json").read_text()) for k in sorted(shards.done)]
     names = [m.name for m in methods]
-    summ = ev.summarize(records, names, cfg.n_resamples)
-    orders = ev.orderings(records, methods, cfg.n_resamples)
+    summ = ev.summarize(records, names, cfg.n_resamples, cfg.table_piles)
+    orders = ev.orderings(records, methods, cfg.n_resamples, cfg.table_piles)
+    n_paired = len(ev.paired_piles(records, names))
     learned = [m.name for m in methods if m.kind == "learned"]
     text = ("## Methods (lower is better; mean [95 % bootstrap interval] over paired piles)\n\n"
             + _table(summ["rows"], names)
             + "\n\n## Observation ablation (learned policies)\n\n" + _table(summ["rows"], learned)
             + "\n\n## Thesis orderings (paired per-pile difference worse - better, 95 % bootstrap interval)\n\n"
             + _orderings_table(orders)
-            + f"\n\npaired piles: {len(summ['piles'])}; skipped piles (reset failed): {len(summ['skipped'])}"
+            + f"\n\npaired piles: {len(summ['piles'])}"
+            + (f" (the first {cfg.table_piles} by id of {n_paired})" if cfg.table_piles and n_paired >= cfg.table_piles
+               else f" (fewer than table_piles={cfg.table_piles}: evaluate more test piles)" if cfg.table_piles else "")
+            + f"; skipped piles (reset failed): {len(summ['skipped'])}"
             + (f" ({', '.join(f'{k}: {v}' for k, v in sorted(Counter(summ['skipped'].values()).items()))})"
                if summ["skipped"] else "") + "\n")
     sio.atomic_write_bytes(out / "tables.md", text.encode())
-    result = {**summ, "orderings": orders, "episodes": len(records), "seconds": time.perf_counter() - t0, "config": cfg.to_dict(),
+    result = {**summ, "paired_all": n_paired, "orderings": orders, "episodes": len(records), "seconds": time.perf_counter() - t0, "config": cfg.to_dict(),
               "gifs": sorted(str(p) for p in (out / "gifs").glob("*.gif"))}
     harness.write_json(out / "summary.json", result)
     print(text)

@@ -18,8 +18,9 @@ hold ``duration`` (s of physics of the extraction).
 
 Metrics per episode (over the whole extraction, non-target objects): ``translation`` (m, summed path length of
 their positions) and ``max_speed`` (m/s, summed per-object peak speed). Summaries keep the piles every method
-finished in every setting it runs (paired), average a pile over the miss thresholds for "with errors", and give
-the mean with a 95 % percentile bootstrap interval over piles (:func:`bootstrap_ci`); :func:`orderings` tests the
+finished in every setting it runs (paired), optionally only the first ``table_piles`` of them in id order (the
+design's ``summarize_logs.py`` takes the first 600 scene ids valid in every configuration), average a pile over the
+miss thresholds for "with errors", and give the mean with a 95 % percentile bootstrap interval over piles (:func:`bootstrap_ci`); :func:`orderings` tests the
 thesis' orderings on the same piles by paired bootstrap intervals of the per-pile differences.
 
 Running: :func:`run_piles` runs a pile's episodes (every method and setting, in :func:`pile_jobs` order) in this
@@ -165,10 +166,11 @@ def run_episode(env: PickingEnv, pile, method: Method, noise: float, miss: float
 bootstrap_ci = stats.mean_interval  # (mean, lo, hi) of per-pile values: mf.stats.mean_interval
 
 
-def summarize(records: Sequence[dict], methods: Sequence[str], n_resamples: int = 2000) -> dict:
+def summarize(records: Sequence[dict], methods: Sequence[str], n_resamples: int = 2000, table_piles: int = 0) -> dict:
     """Tables (module doc) from episode records: {"piles": paired pile ids, "skipped": {pile: reason},
-    "rows": [{method, setting ("clean" | "with errors"), n, <metric>, <metric>_lo, <metric>_hi}]}."""
-    ok, paired, skipped = _paired(records, methods)
+    "rows": [{method, setting ("clean" | "with errors"), n, <metric>, <metric>_lo, <metric>_hi}]}.
+    ``table_piles`` > 0: only the first this many paired piles (by id); 0: all of them."""
+    ok, paired, skipped = _paired(records, methods, table_piles)
     rows = []
     for m in methods:
         for group in ("clean", "with errors"):
@@ -182,8 +184,11 @@ def summarize(records: Sequence[dict], methods: Sequence[str], n_resamples: int 
     return {"piles": paired, "skipped": skipped, "rows": rows}
 
 
-def _paired(records: Sequence[dict], methods: Sequence[str]) -> tuple[list[dict], list[int], dict]:
-    """(finished records, the piles every method finished in every setting it ran, {skipped pile: reason})."""
+def _paired(records: Sequence[dict], methods: Sequence[str], table_piles: int = 0) -> tuple[list[dict], list[int], dict]:
+    """(finished records, the piles every method finished in every setting it ran (the first ``table_piles`` by id
+    when > 0), {skipped pile: reason})."""
+    if table_piles < 0:
+        raise ValueError(f"table_piles must be >= 0 (0 = every paired pile), got {table_piles}")
     ok = [r for r in records if not r.get("skipped")]
     skipped = {r["pile"]: r["skipped"] for r in records if r.get("skipped")}
     runs: dict[str, set] = {}  # method -> setting names it ran
@@ -192,7 +197,12 @@ def _paired(records: Sequence[dict], methods: Sequence[str]) -> tuple[list[dict]
     have = {(r["pile"], r["method"], _setting(r)) for r in ok}
     paired = [p for p in sorted({r["pile"] for r in ok})
               if all((p, m, s) in have for m in methods for s in runs.get(m, ()))]
-    return ok, paired, skipped
+    return ok, paired[:table_piles] if table_piles else paired, skipped
+
+
+def paired_piles(records: Sequence[dict], methods: Sequence[str], table_piles: int = 0) -> list[int]:
+    """The pile ids every method finished in every setting it ran, in id order (the first ``table_piles`` when > 0)."""
+    return _paired(records, methods, table_piles)[1]
 
 
 def per_pile(ok: Sequence[dict], paired: Sequence[int], method: str, group: str) -> np.ndarray | None:
@@ -229,13 +239,15 @@ def thesis_claims(methods: Sequence[Method]) -> list[tuple[str, str, str]]:
     return out
 
 
-def orderings(records: Sequence[dict], methods: Sequence[Method], n_resamples: int = 2000) -> list[dict]:
-    """Each thesis claim (:func:`thesis_claims`) tested on the paired piles, per metric: the mean per-pile
+def orderings(records: Sequence[dict], methods: Sequence[Method], n_resamples: int = 2000,
+              table_piles: int = 0) -> list[dict]:
+    """Each thesis claim (:func:`thesis_claims`) tested on the paired piles (``table_piles``: as in
+    :func:`summarize`), per metric: the mean per-pile
     difference worse - better (for "degradation": (worse with errors - worse clean) - (better with errors -
     better clean)) with its paired 95 % bootstrap interval and verdict (``mf.stats.paired_difference``): "held"
     (the interval above 0), "reversed" (below 0) or "not resolved"."""
     names = [m.name for m in methods]
-    ok, paired, _ = _paired(records, names)
+    ok, paired, _ = _paired(records, names, table_piles)
     rows = []
     for kind, worse, better in thesis_claims(methods):
         if kind == "degradation":

@@ -1,6 +1,7 @@
 """eval_safepicking's worker processes at tiny size: workers=2 gives the serial run's episode records and GIF, a
 rerun on the finished folder adds and rewrites nothing, a run that lost some episodes reruns only those, and a
-negative ``workers`` is a ValueError naming the key."""
+negative ``workers`` or ``table_piles`` is a ValueError naming the key; ``table_piles`` limits the tables to the
+first paired piles."""
 
 import json
 import math
@@ -52,6 +53,11 @@ def test_eval_workers_match_serial_and_resume(tmp_path):
     assert json.loads((par / "episodes" / "manifest.json").read_text())["items"] == items
     assert again["episodes"] == len(b) and len(again["rows"]) == len(res["rows"]) == 2
     assert all(_same(x, y) for x, y in zip(again["rows"], res["rows"]))
+    # the tables over the first paired pile only (table_piles), re-summarized from the finished folder
+    one = eval_safepicking.main([f"out={par}", *TINY, piles, "workers=2", "table_piles=1"])
+    assert one["piles"] == res["piles"][:1] and one["paired_all"] == len(res["piles"]) and one["rows"][0]["n"] == 1
+    assert one["rows"][0]["translation"] == pytest.approx(b[f"{first:05d}_idle_clean"]["translation"])
+    assert f"the first 1 by id of {len(res['piles'])}" in (par / "tables.md").read_text()
 
     # a run that stopped before recording the last pile's episodes: only those rerun, to the same records
     man = serial / "episodes" / "manifest.json"
@@ -65,3 +71,5 @@ def test_eval_workers_match_serial_and_resume(tmp_path):
 
     with pytest.raises(ValueError, match="workers must be >= 0, got -1"):
         eval_safepicking.main([f"out={tmp_path / 'bad'}", *TINY, "workers=-1"])
+    with pytest.raises(ValueError, match="table_piles must be >= 0"):
+        eval_safepicking.main([f"out={tmp_path / 'bad'}", *TINY, "table_piles=-1"])

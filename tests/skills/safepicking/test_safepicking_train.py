@@ -200,6 +200,29 @@ def test_orderings_verdicts_and_recomputation():
     assert r["lo"] < r["difference"] < r["hi"]
 
 
+def test_table_piles_keeps_the_first_paired_piles_by_id():
+    rng = np.random.default_rng(2)
+    methods = [ev.Method("naive", "naive"), ev.Method("heuristic", "heuristic")]
+    recs = [_rec(i, m, rng.uniform(0.1, 0.9), rng.uniform(0.5, 2.0)) for i in range(30) for m in ("naive", "heuristic")
+            if not (m == "heuristic" and i in (1, 4))]  # piles 1 and 4 unpaired
+    recs += [{"pile": 40, "method": "naive", "skipped": "NoValidTarget"}]
+    names = [m.name for m in methods]
+    assert ev.paired_piles(recs, names) == [i for i in range(30) if i not in (1, 4)]
+    first = [0, 2, 3, 5, 6, 7, 8, 9, 10, 11]
+    assert ev.paired_piles(recs, names, 10) == first
+    assert ev.paired_piles(recs, names, 100) == ev.paired_piles(recs, names)  # fewer than asked: all of them
+    # the same tables as over only those piles' records (an independent selection)
+    sub = [r for r in recs if r["pile"] in first]
+    a, b = ev.summarize(recs, names, 300, table_piles=10), ev.summarize(sub, names, 300)
+    assert a["piles"] == first and a["rows"] == b["rows"] and a["skipped"] == {40: "NoValidTarget"}
+    oa, ob = ev.orderings(recs, methods, 300, table_piles=10), ev.orderings(sub, methods, 300)
+    assert oa == ob and all(o["n"] == 10 for o in oa)
+    t = {(r["pile"], r["method"]): r["translation"] for r in sub}
+    assert oa[0]["difference"] == pytest.approx(np.mean([t[i, "naive"] - t[i, "heuristic"] for i in first]))
+    with pytest.raises(ValueError, match="table_piles"):
+        ev.summarize(recs, names, table_piles=-1)
+
+
 # ------------------------------------------------------------------------------------------------ real env CLIs
 
 
