@@ -9,7 +9,8 @@
 # Piles are carried (generate them on any machine: experiments/README.md, SafePicking): TRAIN_PILES
 # (.cache/sp_train) and TEST_PILES (.cache/sp_test). Sizes: N (700000) transitions, BATCH (128), CAP (50000),
 # STEPS (5) motions per episode, MEM (0.28) GPU memory fraction per process, EVAL_PILES ([] = every test pile of
-# the folder), EVAL_S (540) s of evaluation per call, WORKERS (0 = every core), GIFS (5), R (/tmp/spt).
+# the folder), TABLE_PILES (600: the tables over the first 600 piles valid for every method, as the design's),
+# EVAL_S (540) s of evaluation per call, WORKERS (0 = every core), GIFS (5), R (/tmp/spt).
 # Each call leaves <= 8 files (< 16 MiB) in $OUT: sp_train.tgz (params.npz, metrics.jsonl, curve.png,
 # summary.json and the log of each variant) or sp_eval.tgz (tables, summary, episode records, GIFs).
 [ -n "$NO_SETUP" ] || source tools/gpu/setup.sh
@@ -44,7 +45,7 @@ case $STEP in
   M="idle,naive,heuristic,rrt_connect"
   for vn in $VARIANTS; do v=${vn%%:*}; [ -f $R/$v/params.npz ] && M="$M,$v:$R/$v" || echo "no params for $v: run STEP=1 first"; done
   timeout ${EVAL_S:-540} python3 -m experiments.eval_safepicking out=$R/eval methods=[$M] piles.folder=$TEST_PILES \
-    piles.ids=${EVAL_PILES:-[]} max_steps=${STEPS:-5} gif_episodes=${GIFS:-5} workers=${WORKERS:-0} \
+    piles.ids=${EVAL_PILES:-[]} table_piles=${TABLE_PILES:-600} max_steps=${STEPS:-5} gif_episodes=${GIFS:-5} workers=${WORKERS:-0} \
     compile_cache=/tmp/jc >> $R/eval.log 2>&1
   echo "eval rc=$? (124: cut off, rerun STEP=2 to go on) $(( $(date +%s) - T0 )) s"; tail -30 $R/eval.log ;;
 esac
