@@ -4,6 +4,15 @@
 #   STEP=2 bash tools/gpu/posenet_converge.sh   # ~7 min: primitives, the three variants concurrently (val curves)
 #   STEP=3 bash tools/gpu/posenet_converge.sh   # ~7 min: YCB, the same
 #   STEP=4 bash tools/gpu/posenet_converge.sh   # ~4 min: evaluation of both sets with bootstrap statistics
+# Carry (64 MiB a call, the tracked tree ~10 MB included): .whl (mujoco, mujoco-mjx, trimesh, manifold3d, rtree,
+# pyopengl; ompl, glfw and websockets are not needed here) + .gl fill the first call, so the YCB set's
+# .cache/ycb_small.tgz (tar czf .cache/ycb_small.tgz -C ../shared/ycb models, ~30 MB) and .cache/hulls.tgz
+# (tar czf .cache/hulls.tgz -C ~/.cache clutterbot, ~17 MB) come in the second, on the warm machine (the wheels stay
+# installed in /tmp/site). The primitives need no hull cache. As calls:
+#   1 (.whl .gl):  SETS=p STEP=1 bash tools/gpu/posenet_converge.sh
+#   2 (.cache/ycb_small.tgz .cache/hulls.tgz):  SETS=y STEP=1 CACHE_MEM=0.12 bash tools/gpu/posenet_converge.sh &
+#        STEP=2 bash tools/gpu/posenet_converge.sh; wait
+#   3: STEP=3 ...;  4: STEP=4 ...
 # A step cut off can be rerun: generation, caches and training resume (train.max_minutes is per call, the cosine
 # schedule runs over DECAY steps in total). Each call leaves <= 8 files (< 16 MiB) in $OUT, packed on exit.
 # Sizes (env): SCENES_P / SCENES_Y (720 / 480) scenes of FPS (15) frames, FRAMES (3000) train and VAL_FRAMES (300)
