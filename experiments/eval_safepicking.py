@@ -56,11 +56,9 @@ def run(cfg) -> dict:
 
     if cfg.max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {cfg.max_steps}")
-    if cfg.table_piles < 0:
-        raise ValueError(f"table_piles must be >= 0 (0 = every paired pile; the design's tables: 600), got "
-                         f"{cfg.table_piles}")
     methods = ev.parse_methods(cfg.methods)
     ev.n_workers(cfg.workers, 1)  # bad values fail before any work
+    ev.paired_piles([], [], cfg.table_piles)
     t0 = time.perf_counter()
     piles, ids = load_or_generate_piles(cfg.piles, cfg.out, train_range=False)
     out = pathlib.Path(cfg.out)
@@ -86,16 +84,17 @@ def run(cfg) -> dict:
     summ = ev.summarize(records, names, cfg.n_resamples, cfg.table_piles)
     orders = ev.orderings(records, methods, cfg.n_resamples, cfg.table_piles)
     n_paired = len(ev.paired_piles(records, names))
+    selection = ""
+    if cfg.table_piles:
+        selection = (f" (the first {cfg.table_piles} by id of {n_paired})" if n_paired >= cfg.table_piles
+                     else f" (fewer than table_piles={cfg.table_piles}: evaluate more test piles)")
     learned = [m.name for m in methods if m.kind == "learned"]
     text = ("## Methods (lower is better; mean [95 % bootstrap interval] over paired piles)\n\n"
             + _table(summ["rows"], names)
             + "\n\n## Observation ablation (learned policies)\n\n" + _table(summ["rows"], learned)
             + "\n\n## Thesis orderings (paired per-pile difference worse - better, 95 % bootstrap interval)\n\n"
             + _orderings_table(orders)
-            + f"\n\npaired piles: {len(summ['piles'])}"
-            + (f" (the first {cfg.table_piles} by id of {n_paired})" if cfg.table_piles and n_paired >= cfg.table_piles
-               else f" (fewer than table_piles={cfg.table_piles}: evaluate more test piles)" if cfg.table_piles else "")
-            + f"; skipped piles (reset failed): {len(summ['skipped'])}"
+            + f"\n\npaired piles: {len(summ['piles'])}{selection}; skipped piles (reset failed): {len(summ['skipped'])}"
             + (f" ({', '.join(f'{k}: {v}' for k, v in sorted(Counter(summ['skipped'].values()).items()))})"
                if summ["skipped"] else "") + "\n")
     sio.atomic_write_bytes(out / "tables.md", text.encode())

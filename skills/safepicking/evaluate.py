@@ -188,7 +188,8 @@ def _paired(records: Sequence[dict], methods: Sequence[str], table_piles: int = 
     """(finished records, the piles every method finished in every setting it ran (the first ``table_piles`` by id
     when > 0), {skipped pile: reason})."""
     if table_piles < 0:
-        raise ValueError(f"table_piles must be >= 0 (0 = every paired pile), got {table_piles}")
+        raise ValueError(f"table_piles must be >= 0 (0 = every paired pile; the design's tables: 600), got "
+                         f"{table_piles}")
     ok = [r for r in records if not r.get("skipped")]
     skipped = {r["pile"]: r["skipped"] for r in records if r.get("skipped")}
     runs: dict[str, set] = {}  # method -> setting names it ran
