@@ -23,9 +23,14 @@ def _positive(*values):
     return all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in values)
 
 
+SCORERS_I = ROOT / "experiments" / "results" / "2026-12-18_cpu" / "reorientbot_learned_i" / "scorers"
+
+
 def test_bench_reorientbot_default_end_to_end(tmp_path):
-    s, rows, table = _bench(tmp_path)
-    assert s["scorers"]["scoring"].startswith("untrained") and s["scorers"]["planning"].startswith("untrained")
+    """Every task at the tiny default size; the planning rows with the repository's trained tool-I scorers
+    (planning.scorers: the summary says so), the scoring rows with untrained ones."""
+    s, rows, table = _bench(tmp_path, f"planning.scorers={SCORERS_I}")
+    assert s["scorers"]["scoring"].startswith("untrained") and s["scorers"]["planning"] == f"trained: {SCORERS_I}"
     cfg = s["config"]
     assert len(rows) == 6
     for impl, n, g in (("pose model", cfg["scoring"]["poses"], cfg["scoring"]["grasps"]),
@@ -60,17 +65,8 @@ def test_bench_reorientbot_default_end_to_end(tmp_path):
     assert bad.returncode == 2 and "unknown ['speed']" in bad.stderr and "Traceback" not in bad.stderr
 
 
-
-SCORERS_I = ROOT / "experiments" / "results" / "2026-12-18_cpu" / "reorientbot_learned_i" / "scorers"
-
-
-def test_bench_planning_with_trained_scorers_and_the_wrong_tool(tmp_path):
-    """planning.scorers: the learned planner with the repository's tool-I weights (the summary says so); weights of
-    tool I for tool L are a one-paragraph error."""
-    s, rows, _ = _bench(tmp_path, "tasks=[planning]", "planning.methods=[learned]", f"planning.scorers={SCORERS_I}")
-    assert s["scorers"]["planning"] == f"trained: {SCORERS_I}" and list(rows) == [("planning", "learned")]
-    r = rows[("planning", "learned")]
-    assert r["tasks"] == 1 and r["scoring_s"] > 0 and 0 <= r["ik_solved"] <= r["candidates"]
+def test_bench_planning_with_the_wrong_tool(tmp_path):
+    """Weights of tool I for tool L are a one-paragraph error, before any work."""
     bad = run_script("bench_reorientbot", f"out={tmp_path / 'l'}", "tool=l", "tasks=[planning]",
                      "planning.methods=[learned]", f"planning.scorers={SCORERS_I}", cwd=tmp_path, timeout=300)
     assert bad.returncode == 2 and "Traceback" not in bad.stderr, bad.stderr[-2000:]

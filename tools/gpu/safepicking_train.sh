@@ -11,6 +11,9 @@
 # STEPS (5) motions per episode, MEM (0.28) GPU memory fraction per process, EVAL_PILES ([] = every test pile of
 # the folder), TABLE_PILES (600: the tables over the first 600 piles valid for every method, as the design's),
 # EVAL_S (540) s of evaluation per call, WORKERS (0 = every core), GIFS (5), R (/tmp/spt).
+# Side by side, processes time-slice the GPU between CUDA contexts: three pose-network trainings got a third of one
+# process' aggregate steps/s that way (2026-12-24). Measure the variants' rates alone and side by side in the first
+# call (MPS=1 starts the CUDA MPS daemon in setup.sh; VARIANTS= one variant for a rate alone) before a long run.
 # Each call leaves <= 8 files (< 16 MiB) in $OUT: sp_train.tgz (params.npz, metrics.jsonl, curve.png,
 # summary.json and the log of each variant) or sp_eval.tgz (tables, summary, episode records, GIFs).
 [ -n "$NO_SETUP" ] || source tools/gpu/setup.sh
