@@ -81,22 +81,6 @@ _COACD_CALLS = [0]  # number of coacd.run_coacd calls in this process (cache-reu
 _COACD_LOCK = threading.Lock()
 
 
-def _coacd_module():
-    """The coacd module, its logger set up once under a lock: coacd creates its spdlog logger on first use, and two
-    threads doing that at once abort the process ("logger with name 'CoACD' already exists"), as the YCB loader's
-    thread pool did on an empty cache."""
-    import coacd
-
-    with _COACD_LOCK:
-        if not _COACD_READY[0]:
-            coacd.set_log_level("error")
-            _COACD_READY[0] = True
-    return coacd
-
-
-_COACD_READY = [False]
-
-
 def coacd_call_count() -> int:
     """How many times this process ran CoACD (cache hits do not count)."""
     return _COACD_CALLS[0]
@@ -239,8 +223,12 @@ def convex_decomposition(
     path = cache_dir / f"coacd-{key}.npz"
     parts = _read_parts(path)
     if parts is None:
-        coacd = _coacd_module()
+        import coacd
+
+        # under the lock: coacd creates its spdlog logger on first use, and two threads doing that at once abort the
+        # process ("logger with name 'CoACD' already exists"), as the YCB loader's thread pool did on an empty cache
         with _COACD_LOCK:
+            coacd.set_log_level("error")
             _COACD_CALLS[0] += 1
         out = coacd.run_coacd(
             coacd.Mesh(vertices, faces),

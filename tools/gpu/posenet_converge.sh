@@ -17,14 +17,15 @@
 #        STEP=data SETS=y CACHE_THREADS=8 bash tools/gpu/posenet_converge.sh & STEP=train JOBS="p:morefusion-occ p:densefusion" bash tools/gpu/posenet_converge.sh; wait
 #   3: STEP=train JOBS="y:morefusion y:morefusion-occ y:densefusion" bash tools/gpu/posenet_converge.sh
 #   4: STEP=eval bash tools/gpu/posenet_converge.sh
-# (the data step of one set runs beside training: it is CPU work; setup.sh is sourced once, before both.)
+# (the data step of one set runs beside training: mostly CPU work; setup.sh is sourced once, before both.)
 # A step cut off can be rerun: generation, caches and training resume (train.max_minutes is per run, the cosine
 # schedule runs over DECAY steps in total). Each call leaves <= 8 files (< 16 MiB) in $OUT, packed on exit.
 # Sizes (env): SCENES_P / SCENES_Y (720 / 480) scenes of FPS (15) frames, FRAMES (3000) train and VAL_FRAMES (300)
-# val frames of the caches, CACHE_THREADS (16), TRAIN_MIN (3.5) minutes per job at most, VAL_EVERY (500) steps,
-# (capped so that the call's jobs end within LIMIT (570) s), PATIENCE (4) validations, DECAY_MF / DECAY_DF (4800 / 5600) cosine-decay steps of morefusion(-occ) / densefusion
-# and their steps (MAX_STEPS; one process alone ran 34 / 40 steps/s: ~2.4 min a job; a morefusion run alone reached
-# its val-AUC plateau, 0.486, by ~5000 steps of a 6500-step schedule), EVAL_FRAMES_P / EVAL_FRAMES_Y (500 / 720:
+# val frames of the caches, CACHE_THREADS (16), TRAIN_MIN (3.5) minutes per job at most (less where the call's jobs
+# would not end within LIMIT (570) s), VAL_EVERY (500) steps, PATIENCE (4) validations, DECAY_MF / DECAY_DF
+# (4800 / 5600) cosine-decay steps of morefusion(-occ) / densefusion and their steps (MAX_STEPS; one process alone
+# ran 34 / 40 steps/s: ~2.4 min a job; a morefusion run alone reached its val-AUC plateau, 0.486, by ~5000 steps of
+# a 6500-step schedule), EVAL_FRAMES_P / EVAL_FRAMES_Y (500 / 720:
 # >= 3000 instances each, 6.2 / 4.2 instances a frame), N_BOOT (1000), EVAL_ARGS (refine=[none,icp]), BATCH (32),
 # MODEL (network keys), W / H (640 / 480) image size, CACHE_MEM / TRAIN_MEM (0.3 / 0.6) GPU memory fractions,
 # WORKERS (16) generation processes, YCB (YCB_DIR of setup.sh, else ../shared/ycb/models), R (/tmp/pnc) work
@@ -42,7 +43,7 @@ OBJ_p="objects=primitives"; OBJ_y="objects=ycb objects_dir=$YCB"
 pack() { tar czf $OUT/$1.tgz -C $R $(cd $R && ls -d $2 2>/dev/null) 2>/dev/null; }
 echo "STEP=$STEP R=$R"
 case $STEP in
-data|1)
+data)
   trap 'pack data_$(echo $SETS | tr -d " ") "gen_*.log cache_*.log summary_gen_*.json"' EXIT
   for s in $SETS; do
     [ -f $R/ds_$s/generate_summary.json ] && continue
@@ -84,7 +85,7 @@ train)
     cp $R/run_${s}_$v/train_summary.md $R/summary_${s}_$v.md 2>/dev/null
     cp $R/run_${s}_$v/$v/metrics.jsonl $R/metrics_${s}_$v.jsonl; cp $R/run_${s}_$v/$v/curves.png $R/curves_${s}_$v.png 2>/dev/null
   done ;;
-eval|4)
+eval)
   trap 'pack eval "eval_*.log eval_p/eval/*.md eval_p/eval/*.json eval_p/eval/*.png eval_y/eval/*.md eval_y/eval/*.json eval_y/eval/*.png"' EXIT
   for s in p y; do
     eval O=\$OBJ_$s; eval EF=\${EVAL_FRAMES_$(echo $s | tr py PY):-}; [ -n "$EF" ] || { [ $s = p ] && EF=500 || EF=720; }
